@@ -1,0 +1,61 @@
+"""Creating ghosted dolfinx meshes from node and cell arrays held on rank 0."""
+
+import basix.ufl
+import dolfinx
+import numpy as np
+import ufl
+from mpi4py import MPI
+
+
+def create_mesh(
+    comm: MPI.Comm, cells: np.ndarray, x: np.ndarray, cell: str, degree: int = 1
+) -> dolfinx.mesh.Mesh:
+    """A mesh ghosted by shared facets (the target metric needs the cells across them).
+
+    ``cells`` and ``x`` (in dolfinx's node order) are read on rank 0 and ignored elsewhere;
+    the geometry's input global indices are the rows of ``x``.
+    """
+    element = basix.ufl.element(
+        "Lagrange", cell, degree, basix.LagrangeVariant.equispaced, shape=(2,)
+    )
+    if comm.rank != 0:
+        cells = np.empty((0, cells.shape[1] if cells.ndim == 2 else 0), dtype=np.int64)
+        x = np.empty((0, 2))
+    partitioner = dolfinx.mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.shared_facet, 2)
+    return dolfinx.mesh.create_mesh(
+        comm, np.asarray(cells, dtype=np.int64), ufl.Mesh(element),
+        np.asarray(x[:, :2], dtype=np.float64), partitioner,
+    )
+
+
+def structured_quads(nx: int, ny: int) -> np.ndarray:
+    """Cells of an nx x ny-node tensor grid (node i + nx j) in dolfinx's quad order."""
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="xy")
+    v0 = (i + nx * j).ravel()
+    return np.stack([v0, v0 + 1, v0 + nx, v0 + nx + 1], axis=1)
+
+
+def split_quads(quads: np.ndarray, diagonal: str = "right") -> np.ndarray:
+    """Triangles from tensor-grid quads, split along the v1-v2 (``right``) diagonal."""
+    if diagonal != "right":
+        raise ValueError("only the 'right' diagonal is implemented")
+    return np.concatenate([quads[:, [0, 1, 2]], quads[:, [1, 3, 2]]])
+
+
+def transfinite(bottom, top, left, right, nx: int, ny: int) -> np.ndarray:
+    """Bilinear transfinite interpolation (Coons patch) of four curves on [0, 1].
+
+    Each curve maps an array of parameters to points of shape (n, 2); bottom/top run in s,
+    left/right in t. Returns the nx x ny nodes, node i + nx j at (s_i, t_j).
+    """
+    s = np.linspace(0.0, 1.0, nx)
+    t = np.linspace(0.0, 1.0, ny)
+    S, T = (a[..., None] for a in np.meshgrid(s, t, indexing="xy"))
+    B, Tp = bottom(s)[None, :, :], top(s)[None, :, :]
+    L, R = left(t)[:, None, :], right(t)[:, None, :]
+    p00, p10, p01, p11 = bottom(0.0), bottom(1.0), top(0.0), top(1.0)
+    x = (
+        (1 - T) * B + T * Tp + (1 - S) * L + S * R
+        - ((1 - S) * (1 - T) * p00 + S * (1 - T) * p10 + (1 - S) * T * p01 + S * T * p11)
+    )
+    return x.reshape(-1, 2)

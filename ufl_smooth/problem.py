@@ -1,0 +1,187 @@
+"""The nonlinear smoothing problem F(X) = 0 driven by PETSc SNES, with the exact Jacobian.
+
+Newton's Jacobian is the chain rule of DESIGN.md section 3,
+``dF/dX = (dF/dX at fixed T) + (dF/dT) M``, both partials being UFL derivatives and ``M`` the
+constant matrix of the affine target map T = M X + b. Picard (Eqs. 34-35) keeps only the first
+term: one "Newton" step at frozen T is exactly the solve K(T) X = f.
+"""
+
+from collections.abc import Callable
+
+import dolfinx
+import dolfinx.fem.petsc
+import ufl
+from petsc4py import PETSc
+
+from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
+from ufl_smooth.target import TargetMap, current_metric
+
+DEFAULT_PETSC_OPTIONS = {
+    "snes_type": "newtonls",
+    "snes_linesearch_type": "basic",
+    "snes_stol": 0.0,
+    "snes_atol": 0.0,
+    "ksp_type": "preonly",
+    "pc_type": "lu",
+    "pc_factor_mat_solver_type": "mumps",
+}
+
+
+class SmoothingProblem:
+    """Eq. 33 as a SNES problem on the vector field ``X`` of node positions.
+
+    Args:
+        X: node positions (a vector Lagrange field matching the coordinate element).
+        target: the affine target map, or ``None`` for the input mesh's own metric.
+        bcs: Dirichlet conditions holding the boundary nodes.
+        petsc_options_prefix: options prefix of the SNES and its objects (required).
+        petsc_options: options set on the SNES (and its KSP/PC) under that prefix.
+        jacobian: ``"newton"``, ``"picard"``, or a policy such as
+            :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step.
+        homotopy: a Constant s in [0, 1] blending the conductivities,
+            A = (1 - s) A(input metric) + s A(target): s = 0 is solved by the input mesh.
+    """
+
+    def __init__(
+        self,
+        X: dolfinx.fem.Function,
+        target: TargetMap | None,
+        bcs: list,
+        *,
+        petsc_options_prefix: str,
+        petsc_options: dict | None = None,
+        jacobian: str | Callable = "newton",
+        homotopy: dolfinx.fem.Constant | None = None,
+    ):
+        if not petsc_options_prefix:
+            raise ValueError("petsc_options_prefix cannot be empty")
+        V = X.function_space
+        mesh = V.mesh
+        self.X, self.target, self.bcs = X, target, bcs
+        self.jacobian = jacobian
+        self._mode = jacobian if isinstance(jacobian, str) else "newton"
+        self.linear_solves = 0
+
+        if target is None:
+            self.T = None
+            G = current_metric(mesh)
+        else:
+            self.T = dolfinx.fem.Function(target.space, name="target_jacobian")
+            target.update(X, self.T)
+            G = target_metric(self.T, target.metric_rule)
+        degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmap.degree)
+        A = conductivity(G)
+        if homotopy is not None:
+            A = (1 - homotopy) * conductivity(current_metric(mesh)) + homotopy * A
+        F = residual(X, ufl.TestFunction(V), A, degree)
+        self._F = dolfinx.fem.form(F)
+        self._J_X = dolfinx.fem.form(ufl.derivative(F, X, ufl.TrialFunction(V)))
+        self._b = dolfinx.fem.petsc.create_vector(V)
+        self._x = dolfinx.fem.petsc.create_vector(V)
+        self._A_X = dolfinx.fem.petsc.create_matrix(self._J_X)
+
+        # The chain-rule term only exists when T depends on X (M has entries).
+        self._chain = target is not None and target.M.getInfo()["nz_used"] > 0
+        if self._chain:
+            dT = ufl.TrialFunction(target.space)
+            self._J_T = dolfinx.fem.form(ufl.derivative(F, self.T, dT))
+            self._B = dolfinx.fem.petsc.assemble_matrix(self._J_T, bcs=bcs)
+            self._B.assemble()
+            self._C = self._B.matMult(target.M)
+            # The Jacobian's pattern is the union of both terms, built once.
+            self._A = self._C.copy()
+            self._A_X.zeroEntries()
+            dolfinx.fem.petsc.assemble_matrix(self._A_X, self._J_X, bcs=bcs)
+            self._A_X.assemble()
+            self._A.axpy(1.0, self._A_X, PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+        else:
+            self._A = self._A_X
+
+        self._snes = PETSc.SNES().create(mesh.comm)
+        self._snes.setFunction(self._residual, self._b)
+        self._snes.setJacobian(self._jacobian, self._A)
+        if callable(jacobian) and self._chain:
+            self._snes.setUpdate(self._update)
+        self._snes.setOptionsPrefix(petsc_options_prefix)
+        self._A.setOptionsPrefix(f"{petsc_options_prefix}A_")
+        self._b.setOptionsPrefix(f"{petsc_options_prefix}b_")
+        self._x.setOptionsPrefix(f"{petsc_options_prefix}x_")
+        options = PETSc.Options()
+        options.prefixPush(petsc_options_prefix)
+        merged = DEFAULT_PETSC_OPTIONS | (petsc_options or {})
+        for key, value in merged.items():
+            options[key] = value
+        self._snes.setFromOptions()
+        for key in merged:
+            del options[key]
+        options.prefixPop()
+
+    @property
+    def solver(self) -> PETSc.SNES:
+        """The SNES solver."""
+        return self._snes
+
+    def _assign(self, x: PETSc.Vec) -> None:
+        """Copy the SNES iterate into X and recompute the target from it."""
+        x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+        x.copy(self.X.x.petsc_vec)
+        self.X.x.scatter_forward()
+        if self.target is not None:
+            self.target.update(self.X, self.T)
+
+    def _residual(self, snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec) -> None:
+        """F(x); boundary rows hold x - g (zero while the boundary is kept)."""
+        self._assign(x)
+        with b.localForm() as b_local:
+            b_local.set(0.0)
+        dolfinx.fem.petsc.assemble_vector(b, self._F)
+        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        dolfinx.fem.petsc.set_bc(b, self.bcs, x0=x, alpha=-1.0)
+
+    def _update(self, snes: PETSc.SNES, iteration: int) -> None:
+        """Ask the policy for this step's Jacobian; it may first send x back to a checkpoint."""
+        x = snes.getSolution()
+        self._mode, restore = self.jacobian(snes, x)
+        if restore:
+            self.jacobian.restore(x)
+            self._residual(snes, x, snes.getFunction()[0])
+
+    def _jacobian(self, snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
+        """Exact Jacobian dF/dX|_T + (dF/dT) M, or its Picard part alone."""
+        self._assign(x)
+        self.linear_solves += 1
+        self._A_X.zeroEntries()
+        dolfinx.fem.petsc.assemble_matrix(self._A_X, self._J_X, bcs=self.bcs)
+        self._A_X.assemble()
+        if not self._chain:
+            return
+        A.zeroEntries()
+        A.axpy(1.0, self._A_X, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        if self._mode == "newton":
+            self._B.zeroEntries()
+            dolfinx.fem.petsc.assemble_matrix(self._B, self._J_T, bcs=self.bcs)
+            self._B.assemble()
+            self._B.matMult(self.target.M, result=self._C)
+            A.axpy(1.0, self._C, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        A.assemble()
+
+    def solve(self) -> int:
+        """Run SNES from the current X; X holds the last iterate. Returns the SNES reason."""
+        self.X.x.petsc_vec.copy(self._x)
+        self._snes.solve(None, self._x)
+        self._assign(self._x)
+        return self._snes.getConvergedReason()
+
+    def residual_norm(self) -> float:
+        """||F(X)|| at the current X."""
+        self.X.x.petsc_vec.copy(self._x)
+        self._residual(self._snes, self._x, self._b)
+        return self._b.norm()
+
+    def destroy(self) -> None:
+        """Free the PETSc objects."""
+        objects = [self._snes, self._b, self._x, self._A_X]
+        if self._chain:
+            objects += [self._A, self._B, self._C]
+        for obj in objects:
+            obj.destroy()

@@ -1,0 +1,115 @@
+"""Mesh quality (DESIGN.md section 4): smoothness functional, inverted cells, shape measures."""
+
+import functools
+
+import basix
+import dolfinx
+import numpy as np
+from mpi4py import MPI
+
+from ufl_smooth.forms.harmonic_map import quadrature_degree, smoothness_functional
+from ufl_smooth.reference import corner_cycle
+
+
+def _owned_cell_nodes(X: dolfinx.fem.Function) -> np.ndarray:
+    """Positions of each owned cell's nodes, shape (cells, nodes, 2)."""
+    V = X.function_space
+    num_owned = V.mesh.topology.index_map(V.mesh.topology.dim).size_local
+    return X.x.array.reshape(-1, 2)[V.dofmap.list[:num_owned]]
+
+
+def signed_corner_areas(X: dolfinx.fem.Function) -> np.ndarray:
+    """Shoelace area of each owned cell's corner polygon, positive when counter-clockwise."""
+    cycle = corner_cycle(X.function_space.mesh.basix_cell())
+    p = _owned_cell_nodes(X)[:, cycle]
+    q = np.roll(p, -1, axis=1)
+    return 0.5 * np.sum(p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1], axis=1)
+
+
+@functools.cache
+def _jacobian_tables(cell: basix.CellType, degree: int) -> np.ndarray:
+    """Reference derivatives of the basis at the nodes and quadrature points, (2, pts, dofs)."""
+    element = basix.create_element(
+        basix.ElementFamily.P, cell, degree, basix.LagrangeVariant.equispaced
+    )
+    gauss, _ = basix.make_quadrature(cell, quadrature_degree(cell.name, degree) + 2)
+    points = np.vstack([element.points, gauss])
+    return element.tabulate(1, points)[1:, :, :, 0]
+
+
+def jacobian_determinants(X: dolfinx.fem.Function) -> np.ndarray:
+    """det(grad_xi X) of each owned cell at its nodes and quadrature points, (cells, pts)."""
+    mesh = X.function_space.mesh
+    tables = _jacobian_tables(mesh.basix_cell(), mesh.geometry.cmap.degree)
+    J = np.einsum("cji,apj->cpia", _owned_cell_nodes(X), tables)
+    return J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+
+
+def inverted_cells(X: dolfinx.fem.Function, orientation: float) -> np.ndarray:
+    """Local indices of owned cells where det(grad_xi X) * orientation <= 0 somewhere."""
+    return np.flatnonzero(np.any(jacobian_determinants(X) * orientation <= 0.0, axis=1))
+
+
+def count_inverted(X: dolfinx.fem.Function, orientation: float) -> int:
+    """Global number of inverted cells."""
+    return X.function_space.mesh.comm.allreduce(len(inverted_cells(X, orientation)))
+
+
+class SmoothnessFunctional:
+    """Eq. 45 compiled once; ``value(X)`` assembles it over all ranks."""
+
+    def __init__(self, X: dolfinx.fem.Function, equilateral: bool = False):
+        mesh = X.function_space.mesh
+        if equilateral and mesh.basix_cell() != basix.CellType.triangle:
+            equilateral = False  # the reference square is already ordering-free
+        degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmap.degree) + 2
+        self._form = dolfinx.fem.form(smoothness_functional(X, degree, equilateral))
+        self._comm = mesh.comm
+
+    def value(self) -> float:
+        """The functional at the current values of X."""
+        local = dolfinx.fem.assemble_scalar(self._form)
+        return self._comm.allreduce(local, op=MPI.SUM)
+
+
+def corner_angles(X: dolfinx.fem.Function) -> np.ndarray:
+    """Interior angle (degrees) at each corner of each owned cell, (cells, corners)."""
+    cycle = corner_cycle(X.function_space.mesh.basix_cell())
+    p = _owned_cell_nodes(X)[:, cycle]
+    to_next = np.roll(p, -1, axis=1) - p
+    to_prev = np.roll(p, 1, axis=1) - p
+    cos = np.einsum("cki,cki->ck", to_next, to_prev) / (
+        np.linalg.norm(to_next, axis=-1) * np.linalg.norm(to_prev, axis=-1)
+    )
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def scaled_jacobians(X: dolfinx.fem.Function, orientation: float = 1.0) -> np.ndarray:
+    """Minimum corner scaled Jacobian of each owned cell (VTK's definition).
+
+    For a corner with edges a (to the next corner) and b (to the previous one), the value is
+    cross(a, b) / (|a| |b|); triangles are scaled by 2/sqrt(3) so that the equilateral
+    triangle scores 1. Negative values mark inverted corners.
+    """
+    cell = X.function_space.mesh.basix_cell()
+    p = _owned_cell_nodes(X)[:, corner_cycle(cell)]
+    a = np.roll(p, -1, axis=1) - p
+    b = np.roll(p, 1, axis=1) - p
+    cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    value = orientation * cross / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    if cell == basix.CellType.triangle:
+        value = value * 2 / np.sqrt(3)
+    return value.min(axis=1)
+
+
+def summary(X: dolfinx.fem.Function, orientation: float) -> dict:
+    """Global quality figures: inverted cells, minimum angle, minimum scaled Jacobian."""
+    comm = X.function_space.mesh.comm
+    angles = corner_angles(X)
+    sj = scaled_jacobians(X, orientation)
+    return {
+        "inverted_cells": count_inverted(X, orientation),
+        "min_angle_deg": comm.allreduce(angles.min() if angles.size else np.inf, op=MPI.MIN),
+        "max_angle_deg": comm.allreduce(angles.max() if angles.size else -np.inf, op=MPI.MAX),
+        "min_scaled_jacobian": comm.allreduce(sj.min() if sj.size else np.inf, op=MPI.MIN),
+    }

@@ -1,0 +1,238 @@
+"""The user-facing entry point: ``smooth(mesh, ...) -> SmoothResult``."""
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import basix
+import dolfinx
+import dolfinx.fem.petsc
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from ufl_smooth.problem import SmoothingProblem
+from ufl_smooth.quality import SmoothnessFunctional, count_inverted
+from ufl_smooth.strategy import PicardNewtonSwitch
+from ufl_smooth.target import (
+    BOUNDARY_RULES,
+    TARGETS,
+    TargetMap,
+    build_target,
+    mesh_orientation,
+    resolve_target,
+    tensor_space,
+)
+
+SOLVERS = ("auto", "newton", "picard")
+
+
+@dataclasses.dataclass
+class SmoothResult:
+    """What ``smooth`` returns: the smoothed positions, a new mesh and the solve record."""
+
+    coordinates: dolfinx.fem.Function
+    mesh: dolfinx.mesh.Mesh
+    converged: bool
+    reason: int
+    iterations: int
+    linear_solves: int
+    residual_history: list[float]
+    nsf_history: list[float]
+    steps: list[str]
+    inverted_cells_before: int
+    inverted_cells_after: int
+    target: str
+    boundary: str
+    solver: str
+    wall_time_s: float
+
+    def report(self) -> dict:
+        """The JSON-ready record of the run."""
+        mesh = self.mesh
+        tdim = mesh.topology.dim
+        return {
+            "converged": self.converged,
+            "snes_reason": self.reason,
+            "iterations": self.iterations,
+            "linear_solves": self.linear_solves,
+            "residual_history": self.residual_history,
+            "nsf_history": self.nsf_history,
+            "steps": self.steps,
+            "inverted_cells_before": self.inverted_cells_before,
+            "inverted_cells_after": self.inverted_cells_after,
+            "cells": mesh.topology.index_map(tdim).size_global,
+            "nodes": mesh.geometry.index_map().size_global,
+            "cell_type": mesh.basix_cell().name,
+            "degree": mesh.geometry.cmap.degree,
+            "target": self.target,
+            "boundary": self.boundary,
+            "solver": self.solver,
+            "wall_time_s": self.wall_time_s,
+        }
+
+
+def check_mesh(mesh: dolfinx.mesh.Mesh) -> None:
+    """Raise ValueError unless the mesh is a 2D triangle or quadrilateral mesh."""
+    if mesh.topology.dim != 2 or mesh.geometry.dim != 2:
+        raise ValueError(
+            f"ufl-smooth needs a 2D mesh with 2D coordinates, got topological dimension "
+            f"{mesh.topology.dim} and geometric dimension {mesh.geometry.dim}"
+        )
+    if mesh.basix_cell() not in (basix.CellType.triangle, basix.CellType.quadrilateral):
+        raise ValueError(f"unsupported cell type {mesh.basix_cell().name}")
+
+
+def coordinate_function(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.Function:
+    """The node positions as a vector field on the coordinate element's space."""
+    V = dolfinx.fem.functionspace(mesh, mesh.ufl_domain().ufl_coordinate_element())
+    X = dolfinx.fem.Function(V, name="coordinates")
+    X.x.array.reshape(-1, 2)[V.dofmap.list] = mesh.geometry.x[mesh.geometry.dofmap, :2]
+    return X
+
+
+def mesh_with_coordinates(X: dolfinx.fem.Function) -> dolfinx.mesh.Mesh:
+    """A new mesh with X's topology and node positions X (node numbering kept)."""
+    mesh = X.function_space.mesh
+    geometry = mesh.geometry
+    x = np.zeros_like(geometry.x)
+    x[geometry.dofmap, :2] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
+    new_geometry = dolfinx.mesh.create_geometry(
+        geometry.index_map(), geometry.dofmap, geometry.cmap, x, geometry.input_global_indices
+    )
+    cpp_mesh = type(mesh._cpp_object)(
+        mesh.comm, mesh.topology._cpp_object, new_geometry._cpp_object
+    )
+    return dolfinx.mesh.Mesh(cpp_mesh, ufl.Mesh(mesh.ufl_domain().ufl_coordinate_element()))
+
+
+def boundary_condition(X: dolfinx.fem.Function) -> dolfinx.fem.DirichletBC:
+    """All nodes on the domain boundary fixed at their input positions (Eq. 12)."""
+    V = X.function_space
+    mesh = V.mesh
+    mesh.topology.create_connectivity(1, 2)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    dofs = dolfinx.fem.locate_dofs_topological(V, 1, facets)
+    fixed = dolfinx.fem.Function(V)
+    fixed.x.array[:] = X.x.array
+    return dolfinx.fem.dirichletbc(fixed, dofs)
+
+
+def given_target(X: dolfinx.fem.Function, T: dolfinx.fem.Function) -> TargetMap:
+    """A user-supplied DG0 target: constant, so M = 0 and b = T."""
+    Q = tensor_space(X.function_space.mesh)
+    if T.function_space.dofmap.index_map.size_local != Q.dofmap.index_map.size_local or (
+        T.function_space.dofmap.index_map_bs != 4
+    ):
+        raise ValueError("a user target must be a DG0 2x2 tensor Function on the mesh")
+    target = build_target(X, "equilateral")
+    target.b.array_w[:] = T.x.petsc_vec.array_r
+    target.name = "user"
+    return target
+
+
+def smooth(
+    mesh: dolfinx.mesh.Mesh,
+    *,
+    target: str | dolfinx.fem.Function | Callable = "auto",
+    boundary: str = "continuous",
+    solver: str = "auto",
+    rtol: float = 1e-6,
+    max_it: int = 50,
+    delta: float | None = None,
+    petsc_options: dict | None = None,
+    petsc_options_prefix: str = "ufl_smooth_",
+    monitor: Callable[[int, float, float, int], None] | None = None,
+) -> SmoothResult:
+    """Smooth a 2D mesh with the finite-element elliptic method of Hansen et al.
+
+    Args:
+        mesh: triangle or quadrilateral mesh (any degree), ghosted by shared facets in
+            parallel. It is not modified.
+        target: ``auto``, ``neighbour``, ``paper-eq31``, ``equilateral``, ``orthogonal``,
+            ``current``, a DG0 2x2 tensor Function, or a callable ``f(X) -> Function``.
+        boundary: ghost rule for boundary cells: ``continuous``, ``orthogonal``, ``spacing``.
+        solver: ``auto`` (Picard/Newton switch), ``newton`` or ``picard``.
+        rtol: stop when ||F|| / ||F0|| <= rtol.
+        max_it: iteration limit.
+        delta: ghost spacing for ``boundary="spacing"`` (default: mean boundary cell width).
+        petsc_options: PETSc options for the SNES, its KSP and PC (override the defaults).
+        petsc_options_prefix: options prefix of the SNES.
+        monitor: called after every iteration with (iteration, ||F||, NSF, inverted cells).
+    """
+    start = time.perf_counter()
+    check_mesh(mesh)
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; choose from {', '.join(SOLVERS)}")
+    if boundary not in BOUNDARY_RULES:
+        raise ValueError(f"unknown boundary rule {boundary!r}; choose from {BOUNDARY_RULES}")
+    X = coordinate_function(mesh)
+    orientation = mesh_orientation(X)
+    bc = boundary_condition(X)
+
+    if isinstance(target, dolfinx.fem.Function):
+        target_map, target_name = given_target(X, target), "user"
+    elif callable(target):
+        target_map, target_name = given_target(X, target(X)), "user"
+    else:
+        if target not in TARGETS:
+            raise ValueError(f"unknown target {target!r}; choose from {', '.join(TARGETS)}")
+        target_name = resolve_target(target, mesh.basix_cell())
+        target_map = (
+            None
+            if target_name == "current"
+            else build_target(X, target_name, boundary, delta, orientation)
+        )
+
+    def inverted() -> int:
+        return count_inverted(X, orientation)
+
+    policy = PicardNewtonSwitch(inverted) if solver == "auto" else solver
+    options = {"snes_rtol": rtol, "snes_max_it": max_it} | (petsc_options or {})
+    problem = SmoothingProblem(
+        X, target_map, [bc], petsc_options_prefix=petsc_options_prefix,
+        petsc_options=options, jacobian=policy,
+    )
+    nsf = SmoothnessFunctional(X)
+    initial_value = nsf.value()
+    inverted_before = inverted()
+    residuals, nsf_history = [], []
+
+    def record(snes: PETSc.SNES, iteration: int, fnorm: float) -> None:
+        # X holds the last residual evaluation; make sure it is this iterate.
+        snes.getSolution().copy(X.x.petsc_vec)
+        X.x.scatter_forward()
+        residuals.append(float(fnorm))
+        nsf_history.append(nsf.value() / initial_value)
+        if monitor is not None:
+            monitor(iteration, float(fnorm), nsf_history[-1], inverted())
+
+    problem.solver.setMonitor(record)
+    reason = problem.solve()
+    inverted_after = inverted()
+    converged = reason > 0 and inverted_after == 0
+    result = SmoothResult(
+        coordinates=X,
+        mesh=mesh_with_coordinates(X),
+        converged=bool(converged),
+        reason=int(reason),
+        iterations=problem.solver.getIterationNumber(),
+        linear_solves=problem.linear_solves,
+        residual_history=residuals,
+        nsf_history=nsf_history,
+        steps=policy.modes if isinstance(policy, PicardNewtonSwitch) else [],
+        inverted_cells_before=inverted_before,
+        inverted_cells_after=inverted_after,
+        target=target_name,
+        boundary=boundary,
+        solver=solver,
+        wall_time_s=0.0,
+    )
+    problem.destroy()
+    if isinstance(policy, PicardNewtonSwitch):
+        policy.destroy()
+    if target_map is not None:
+        target_map.destroy()
+    result.wall_time_s = mesh.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
+    return result

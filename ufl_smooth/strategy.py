@@ -1,0 +1,66 @@
+"""Globalisation: when to take Picard steps and when Newton steps (DESIGN.md section 3)."""
+
+from collections.abc import Callable
+
+from petsc4py import PETSc
+
+
+class PicardNewtonSwitch:
+    """Newton where it works, Picard where it does not, with rejected Newton steps undone.
+
+    Before each step the policy looks at the current iterate. A Newton step that did not
+    lower ||F|| (or that folded more cells) is rejected: the iterate goes back to where that
+    step started, and Picard steps (which untangle, Section 6) follow until ||F|| has fallen
+    by ``factor`` below that point; then Newton is tried again. Newton is tried first unless
+    the input is folded.
+
+    Args:
+        count_inverted: the number of inverted cells at the current iterate.
+        factor: residual reduction Picard must reach before Newton is tried again.
+    """
+
+    def __init__(self, count_inverted: Callable[[], int], factor: float = 0.5):
+        self.count_inverted = count_inverted
+        self.factor = factor
+        self.modes: list[str] = []
+        self.rejected = 0
+        self._last = None  # (mode, fnorm, inverted) where the previous step started
+        self._checkpoint: PETSc.Vec | None = None
+        self._retry_below = 0.0
+
+    def __call__(self, snes: PETSc.SNES, x: PETSc.Vec) -> tuple[str, bool]:
+        """Return (Jacobian to use, whether x must first go back to the checkpoint)."""
+        fnorm = snes.getFunctionNorm()
+        inverted = self.count_inverted()
+        restore = False
+        if self._last is None:
+            mode = "newton" if inverted == 0 else "picard"
+            self._retry_below = self.factor * fnorm
+        else:
+            last_mode, last_fnorm, last_inverted = self._last
+            if last_mode == "newton" and (fnorm >= last_fnorm or inverted > last_inverted):
+                restore, mode = True, "picard"
+                self.rejected += 1
+                self.modes[-1] = "rejected"
+                fnorm, inverted = last_fnorm, last_inverted
+                self._retry_below = self.factor * last_fnorm
+            elif last_mode == "picard":
+                mode = "newton" if fnorm <= self._retry_below else "picard"
+            else:
+                mode = "newton"
+        if mode == "newton":
+            if self._checkpoint is None:
+                self._checkpoint = x.duplicate()
+            x.copy(self._checkpoint)
+        self._last = (mode, fnorm, inverted)
+        self.modes.append(mode)
+        return mode, restore
+
+    def restore(self, x: PETSc.Vec) -> None:
+        """Put the iterate back where the rejected Newton step started."""
+        self._checkpoint.copy(x)
+
+    def destroy(self) -> None:
+        """Free the checkpoint vector."""
+        if self._checkpoint is not None:
+            self._checkpoint.destroy()

@@ -1,0 +1,283 @@
+"""Target metrics from neighbour centres (Section 5, Eqs. 28-31) as an affine map T = M X + b.
+
+The target Jacobian ``T = [t_xi | t_eta]`` is a DG0 2x2 tensor field. For every rule here it
+is an affine function of the node positions X, because boundary nodes are fixed: the outward
+normals and the default ghost spacing are computed once from the input. ``M`` is assembled
+once as a PETSc matrix from vectorised triplets (no Python loop over cells); neighbours across
+process boundaries come from ghost cells, so the mesh must be ghosted by shared facets.
+"""
+
+import dataclasses
+
+import basix
+import dolfinx
+import dolfinx.fem.petsc
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from ufl_smooth.forms.harmonic_map import EQUILATERAL
+from ufl_smooth.reference import centre_weights, counterclockwise_facets, facet_dofs
+
+TARGETS = ("auto", "neighbour", "paper-eq31", "equilateral", "orthogonal", "current")
+BOUNDARY_RULES = ("continuous", "orthogonal", "spacing")
+
+# Coefficients beta[a, k] of t_a = sum_k beta[a, k] P_k, with P_k the centre across facet k
+# (or its ghost) and P_nf the cell's own centre O.
+_QUAD_NEIGHBOUR = np.array([[0, -0.5, 0.5, 0, 0], [-0.5, 0, 0, 0.5, 0]])  # Eqs. 28-30
+_TRIANGLE_DIFFERENCE = np.array([[1.0, -1, 0, 0], [1, 0, -1, 0]])  # c[f0]-c[f1], c[f0]-c[f2]
+# Eq. 31 with P1 = c[f0], P3 = c[f2]: P_k is the centre across the facet opposite the
+# paper's node k, the paper's nodes 1, 2, 3 being dolfinx's vertices 0, 1, 2.
+_TRIANGLE_EQ31 = np.array([[1.0, 0, 0, -1], [0, 0, 1, -1]])
+
+
+@dataclasses.dataclass
+class TargetMap:
+    """The affine target T = M X + b and the UFL rule that turns T into a metric G."""
+
+    space: dolfinx.fem.FunctionSpace
+    M: PETSc.Mat
+    b: PETSc.Vec
+    metric_rule: str
+    name: str
+
+    def update(self, X: dolfinx.fem.Function, T: dolfinx.fem.Function) -> None:
+        """Recompute T from X (owned cells by the matrix, ghost cells by a scatter)."""
+        self.M.mult(X.x.petsc_vec, T.x.petsc_vec)
+        T.x.petsc_vec.axpy(1.0, self.b)
+        T.x.scatter_forward()
+
+    def destroy(self) -> None:
+        """Free the PETSc objects."""
+        self.M.destroy()
+        self.b.destroy()
+
+
+def resolve_target(name: str, cell: basix.CellType) -> str:
+    """The rule ``auto`` stands for: ``neighbour`` on quadrilaterals, ``equilateral`` on triangles.
+
+    On triangles the neighbour rules can fold raw Delaunay meshes of random points, while the
+    equilateral target is X-independent, so its problem is linear and always solvable.
+    """
+    if name == "auto":
+        return "neighbour" if cell == basix.CellType.quadrilateral else "equilateral"
+    if name == "paper-eq31" and cell != basix.CellType.triangle:
+        raise ValueError("target 'paper-eq31' is defined for triangles only")
+    return name
+
+
+def _rule(name: str, cell: basix.CellType) -> tuple[np.ndarray, str]:
+    """Neighbour coefficients beta and metric rule for a target name."""
+    quad = cell == basix.CellType.quadrilateral
+    if name == "neighbour":
+        return (_QUAD_NEIGHBOUR if quad else _TRIANGLE_DIFFERENCE), "gram"
+    if name == "orthogonal":
+        return (_QUAD_NEIGHBOUR if quad else _TRIANGLE_DIFFERENCE), "orthogonal"
+    if name == "paper-eq31":
+        return _TRIANGLE_EQ31, "sixty"
+    raise ValueError(f"unknown target {name!r}; choose from {', '.join(TARGETS)}")
+
+
+def tensor_space(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.FunctionSpace:
+    """The DG0 2x2 tensor space of target Jacobians."""
+    return dolfinx.fem.functionspace(mesh, ("DG", 0, (2, 2)))
+
+
+def mesh_orientation(X: dolfinx.fem.Function) -> float:
+    """+1 if the mesh runs counter-clockwise: the sign of its total signed area.
+
+    The total is the boundary's enclosed area whatever the folding inside, so this is the
+    orientation of the input even for tangled meshes.
+    """
+    from ufl_smooth.quality import signed_corner_areas
+
+    area = signed_corner_areas(X).sum()
+    total = X.function_space.mesh.comm.allreduce(area, op=MPI.SUM)
+    if total == 0.0:
+        raise ValueError("the mesh has zero total area")
+    return 1.0 if total > 0 else -1.0
+
+
+def _neighbours(mesh: dolfinx.mesh.Mesh, num_cells: int) -> np.ndarray:
+    """Cell across each facet of the first ``num_cells`` cells, -1 on the domain boundary."""
+    tdim = mesh.topology.dim
+    mesh.topology.create_connectivity(tdim, tdim - 1)
+    mesh.topology.create_connectivity(tdim - 1, tdim)
+    c2f = mesh.topology.connectivity(tdim, tdim - 1)
+    f2c = mesh.topology.connectivity(tdim - 1, tdim)
+    facets = c2f.array.reshape(-1, len(c2f.links(0)))[:num_cells]
+    offsets = f2c.offsets
+    counts = np.diff(offsets)[facets]
+    first = f2c.array[offsets[facets]]
+    second = f2c.array[np.minimum(offsets[facets] + 1, len(f2c.array) - 1)]
+    cells = np.arange(num_cells)[:, None]
+    neighbour = np.where(counts == 2, first + second - cells, -1)
+
+    boundary = np.zeros(mesh.topology.index_map(tdim - 1).size_local
+                        + mesh.topology.index_map(tdim - 1).num_ghosts, dtype=bool)
+    boundary[dolfinx.mesh.exterior_facet_indices(mesh.topology)] = True
+    if np.any((neighbour < 0) & ~boundary[facets]):
+        raise ValueError(
+            "the mesh is not ghosted across process boundaries: create it with "
+            "ghost_mode=GhostMode.shared_facet (ufl_smooth.io readers do this)"
+        )
+    return neighbour
+
+
+def _outward_normals(x_facets: np.ndarray, cell: basix.CellType, orientation: float):
+    """Unit outward normals of the facets with vertex positions ``x_facets[..., 2, 2]``."""
+    tangent = x_facets[..., 1, :] - x_facets[..., 0, :]
+    sign = orientation * counterclockwise_facets(cell)
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1) * sign[None, :, None]
+    return normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+
+
+def _csr(rows, cols, vals, num_rows):
+    """Sum duplicate triplets and return CSR arrays."""
+    order = np.lexsort((cols, rows))
+    rows, cols, vals = rows[order], cols[order], vals[order]
+    keep = np.ones(len(rows), dtype=bool)
+    keep[1:] = (rows[1:] != rows[:-1]) | (cols[1:] != cols[:-1])
+    starts = np.flatnonzero(keep)
+    vals = np.add.reduceat(vals, starts) if len(vals) else vals
+    rows, cols = rows[starts], cols[starts]
+    indptr = np.zeros(num_rows + 1, dtype=PETSc.IntType)
+    np.add.at(indptr, rows + 1, 1)
+    return np.cumsum(indptr).astype(PETSc.IntType), cols.astype(PETSc.IntType), vals
+
+
+def build_target(
+    X: dolfinx.fem.Function,
+    name: str,
+    boundary: str = "continuous",
+    delta: float | None = None,
+    orientation: float | None = None,
+) -> TargetMap:
+    """Build T = M X + b for a neighbour-centre rule (DESIGN.md section 2).
+
+    Args:
+        X: node positions; the boundary nodes in it are the fixed ones.
+        name: ``neighbour``, ``orthogonal``, ``paper-eq31`` or ``equilateral``.
+        boundary: ghost centre for boundary facets, ``continuous`` (2 m_f - c_e),
+            ``orthogonal`` (m_f + d n_f, d the cell's own distance) or ``spacing``
+            (m_f + delta/2 n_f).
+        delta: ghost spacing for ``spacing``; default the mean boundary cell width.
+        orientation: +1/-1 orientation of the mesh; computed when not given.
+    """
+    V = X.function_space
+    mesh = V.mesh
+    cell = mesh.basix_cell()
+    degree = mesh.geometry.cmap.degree
+    Q = tensor_space(mesh)
+    num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
+    tdofs = Q.dofmap.list[:num_owned, 0]
+    b = dolfinx.fem.petsc.create_vector(Q)
+    b.set(0.0)
+
+    if name == "equilateral":
+        # Ideal shape (equilateral triangle, unit square): X-independent, so M = 0.
+        ideal = np.array(EQUILATERAL) if cell == basix.CellType.triangle else np.eye(2)
+        b.array_w[:] = _by_dof(np.broadcast_to(ideal, (num_owned, 2, 2)), tdofs)
+        M = _matrix(Q, V, *_csr(np.empty(0, np.int64), np.empty(0, np.int64),
+                               np.empty(0), 4 * num_owned))
+        return TargetMap(Q, M, b, "gram", name)
+
+    if boundary not in BOUNDARY_RULES:
+        raise ValueError(f"unknown boundary rule {boundary!r}; choose from {BOUNDARY_RULES}")
+    beta, metric_rule = _rule(name, cell)
+    if orientation is None:
+        orientation = mesh_orientation(X)
+
+    cell_dofs = V.dofmap.list
+    own = cell_dofs[:num_owned]
+    nd = own.shape[1]
+    w_c = centre_weights(cell, degree)
+    f_dofs, w_f = facet_dofs(cell, degree)
+    nf = f_dofs.shape[0]
+    x = X.x.array.reshape(-1, 2)
+    eye = np.eye(2)
+
+    neighbour = _neighbours(mesh, num_owned)
+    inside = neighbour >= 0
+    centres = np.einsum("j,cjd->cd", w_c, x[own])
+    facet_nodes = own[:, f_dofs]  # (cells, nf, nfd)
+    means = np.einsum("j,cfjd->cfd", w_f, x[facet_nodes])
+    normals = _outward_normals(x[facet_nodes[:, :, :2]], cell, orientation)
+    distance = np.abs(np.einsum("cfd,cfd->cf", centres[:, None, :] - means, normals))
+    if boundary == "spacing" and delta is None:
+        total = mesh.comm.allreduce(np.array([2 * distance[~inside].sum(), (~inside).sum()]))
+        delta = total[0] / max(total[1], 1)
+
+    # Entries (cell, point k, dof, 2x2 coefficient) of P_k = sum coefficient @ X[dof].
+    blocks = []
+    e_in, k_in = np.nonzero(inside)
+    blocks.append((e_in, k_in, cell_dofs[neighbour[e_in, k_in]], np.tile(w_c, (len(e_in), 1)),
+                   np.broadcast_to(eye, (len(e_in), nd, 2, 2))))
+    e_bd, k_bd = np.nonzero(~inside)
+    n = normals[e_bd, k_bd]
+    nn = np.einsum("ci,cj->cij", n, n)
+    if boundary == "continuous":  # point reflection of the own centre through the facet
+        facet_coeff, own_coeff = np.broadcast_to(2 * eye, nn.shape), np.broadcast_to(-eye, nn.shape)
+    elif boundary == "orthogonal":  # m_f - ((c_e - m_f).n) n: on the normal line through m_f
+        facet_coeff, own_coeff = eye + nn, -nn
+    else:  # spacing: m_f + delta/2 n (the normal part goes into b)
+        facet_coeff, own_coeff = np.broadcast_to(eye, nn.shape), np.zeros_like(nn)
+    nfd = f_dofs.shape[1]
+    blocks.append((e_bd, k_bd, facet_nodes[e_bd, k_bd], np.tile(w_f, (len(e_bd), 1)),
+                   np.broadcast_to(facet_coeff[:, None], (len(e_bd), nfd, 2, 2))))
+    blocks.append((e_bd, k_bd, own[e_bd], np.tile(w_c, (len(e_bd), 1)),
+                   np.broadcast_to(own_coeff[:, None], (len(e_bd), nd, 2, 2))))
+    cells = np.arange(num_owned)
+    blocks.append((cells, np.full(num_owned, nf), own, np.tile(w_c, (num_owned, 1)),
+                   np.broadcast_to(eye, (num_owned, nd, 2, 2))))
+
+    global_dofs = V.dofmap.index_map.local_to_global(np.arange(len(x), dtype=np.int32))
+    rows, cols, vals = [], [], []
+    for e, k, dofs, weights, coeff in blocks:
+        for a in range(2):
+            scale = beta[a, k]
+            use = scale != 0
+            if not np.any(use):
+                continue
+            # value[c, j, i, l] = beta[a, k] * w_j * coeff[j, i, l]
+            value = (scale[use, None] * weights[use])[:, :, None, None] * coeff[use]
+            i, l_ = np.meshgrid([0, 1], [0, 1], indexing="ij")
+            row = tdofs[e[use]][:, None, None, None] * 4 + 2 * i + a
+            col = global_dofs[dofs[use]][:, :, None, None] * 2 + l_
+            rows.append(np.broadcast_to(row, value.shape).ravel())
+            cols.append(np.broadcast_to(col, value.shape).ravel())
+            vals.append(value.ravel())
+    M = _matrix(Q, V, *_csr(np.concatenate(rows), np.concatenate(cols),
+                            np.concatenate(vals), 4 * num_owned))
+
+    if boundary == "spacing":
+        shift = 0.5 * delta * n  # (boundary entries, 2)
+        b_local = np.zeros((num_owned, 2, 2))
+        for a in range(2):
+            np.add.at(b_local[:, :, a], e_bd, beta[a, k_bd][:, None] * shift)
+        b.array_w[:] = _by_dof(b_local, tdofs)
+    return TargetMap(Q, M, b, metric_rule, name)
+
+
+def _by_dof(values: np.ndarray, tdofs: np.ndarray) -> np.ndarray:
+    """Reorder per-cell tensors into the DG0 dof order."""
+    out = np.empty_like(values)
+    out[tdofs] = values
+    return out.ravel()
+
+
+def _matrix(Q, V, indptr, indices, data) -> PETSc.Mat:
+    """The PETSc matrix M with rows in Q's owned layout and columns in V's."""
+    qmap, vmap = Q.dofmap.index_map, V.dofmap.index_map
+    rows = (4 * qmap.size_local, 4 * qmap.size_global)
+    cols = (2 * vmap.size_local, 2 * vmap.size_global)
+    M = PETSc.Mat().createAIJ((rows, cols), csr=(indptr, indices, data), comm=Q.mesh.comm)
+    M.assemble()
+    return M
+
+
+def current_metric(mesh: dolfinx.mesh.Mesh):
+    """Metric of the input mesh itself (Eq. 25), pointwise: the identity property holds exactly."""
+    J = ufl.Jacobian(mesh)
+    return J.T * J
