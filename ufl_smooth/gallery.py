@@ -109,3 +109,13 @@ def half_annulus_nodes(nx: int = 41, ny: int = 17, inner=(1.0, 0.5), outer=(2.0,
 def half_annulus(nx: int = 41, ny: int = 17, comm: MPI.Comm = MPI.COMM_WORLD):
     """A valid TFI quadrilateral grid of an elliptic half-annulus."""
     return create_mesh(comm, structured_quads(nx, ny), half_annulus_nodes(nx, ny), "quadrilateral")
+
+
+# Builders by name for the command line: each takes the number of nodes per side.
+BUILDERS = {
+    "swan": lambda n=21: swan(n),
+    "chevron": lambda n=20: chevron(n),
+    "perturbed-square": lambda n=21: perturbed_square(n),
+    "perturbed-triangles": lambda n=21: perturbed_square(n, "triangle"),
+    "half-annulus": lambda n=41: half_annulus(n, max(3, (n + 1) // 2 - 3)),
+}

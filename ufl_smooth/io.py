@@ -65,7 +65,7 @@ def _read_rank0(path: pathlib.Path):
             raise MeshFileError(f"{path}: a 3D mesh; ufl-smooth smooths 2D meshes")
         if len(types) > 1:
             raise MeshFileError(f"{path}: mixed cell types {list(types)} are not supported")
-        gmsh_type = int(types[0])
+        gmsh_type, nodes = int(types[0]), nodes[0]
         if gmsh_type not in GMSH_CELLS:
             name = gmsh.model.mesh.getElementProperties(gmsh_type)[0]
             raise MeshFileError(f"{path}: unsupported cell type '{name}' (gmsh type {gmsh_type})")
@@ -101,6 +101,8 @@ def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMes
             data = _read_rank0(path)
         except MeshFileError as exc:
             error = str(exc)
+        except Exception as exc:  # keep the other ranks from waiting on a crashed reader
+            error = f"{path}: cannot read the mesh ({type(exc).__name__}: {exc})"
     error = comm.bcast(error, root=0)
     if error:
         raise MeshFileError(error)
@@ -177,12 +179,12 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
     import dolfinx.io.gmsh
 
     x = gather_coordinates(mesh)
-    topology = mesh.geometry.dofmap[: mesh.topology.index_map(2).size_local]
+    topology = mesh.geometry.dofmaps[0][: mesh.topology.index_map(2).size_local]
     cells = mesh.geometry.input_global_indices[topology]
     cells = mesh.comm.gather(cells, root=0)
     if mesh.comm.rank == 0:
         cells = np.concatenate(cells)
-        cell, degree = mesh.basix_cell().name, mesh.geometry.cmap.degree
+        cell, degree = mesh.basix_cell().name, mesh.geometry.cmaps[0].degree
         gmsh_type = {v: k for k, v in GMSH_CELLS.items()}[(cell, degree)]
         perm = dolfinx.io.gmsh.cell_perm_array(dolfinx.mesh.to_type(cell), cells.shape[1])
         inverse = np.argsort(perm)

@@ -69,7 +69,7 @@ class SmoothingProblem:
             self.T = dolfinx.fem.Function(target.space, name="target_jacobian")
             target.update(X, self.T)
             G = target_metric(self.T, target.metric_rule)
-        degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmap.degree)
+        degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmaps[0].degree)
         A = conductivity(G)
         if homotopy is not None:
             A = (1 - homotopy) * conductivity(current_metric(mesh)) + homotopy * A

@@ -40,7 +40,7 @@ def _jacobian_tables(cell: basix.CellType, degree: int) -> np.ndarray:
 def jacobian_determinants(X: dolfinx.fem.Function) -> np.ndarray:
     """det(grad_xi X) of each owned cell at its nodes and quadrature points, (cells, pts)."""
     mesh = X.function_space.mesh
-    tables = _jacobian_tables(mesh.basix_cell(), mesh.geometry.cmap.degree)
+    tables = _jacobian_tables(mesh.basix_cell(), mesh.geometry.cmaps[0].degree)
     J = np.einsum("cji,apj->cpia", _owned_cell_nodes(X), tables)
     return J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
 
@@ -62,7 +62,7 @@ class SmoothnessFunctional:
         mesh = X.function_space.mesh
         if equilateral and mesh.basix_cell() != basix.CellType.triangle:
             equilateral = False  # the reference square is already ordering-free
-        degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmap.degree) + 2
+        degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmaps[0].degree) + 2
         self._form = dolfinx.fem.form(smoothness_functional(X, degree, equilateral))
         self._comm = mesh.comm
 
@@ -70,6 +70,15 @@ class SmoothnessFunctional:
         """The functional at the current values of X."""
         local = dolfinx.fem.assemble_scalar(self._form)
         return self._comm.allreduce(local, op=MPI.SUM)
+
+
+def collapsed_cells(X: dolfinx.fem.Function) -> np.ndarray:
+    """Local indices of owned cells with two consecutive corners at the same point."""
+    cycle = corner_cycle(X.function_space.mesh.basix_cell())
+    p = _owned_cell_nodes(X)[:, cycle]
+    edges = np.linalg.norm(np.roll(p, -1, axis=1) - p, axis=-1)
+    scale = np.abs(X.x.array).max(initial=1.0)
+    return np.flatnonzero(np.any(edges <= 1e-13 * scale, axis=1))
 
 
 def corner_angles(X: dolfinx.fem.Function) -> np.ndarray:

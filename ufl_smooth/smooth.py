@@ -13,7 +13,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from ufl_smooth.problem import SmoothingProblem
-from ufl_smooth.quality import SmoothnessFunctional, count_inverted
+from ufl_smooth.quality import SmoothnessFunctional, collapsed_cells, count_inverted
 from ufl_smooth.strategy import PicardNewtonSwitch
 from ufl_smooth.target import (
     BOUNDARY_RULES,
@@ -65,7 +65,7 @@ class SmoothResult:
             "cells": mesh.topology.index_map(tdim).size_global,
             "nodes": mesh.geometry.index_map().size_global,
             "cell_type": mesh.basix_cell().name,
-            "degree": mesh.geometry.cmap.degree,
+            "degree": mesh.geometry.cmaps[0].degree,
             "target": self.target,
             "boundary": self.boundary,
             "solver": self.solver,
@@ -88,7 +88,7 @@ def coordinate_function(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.Function:
     """The node positions as a vector field on the coordinate element's space."""
     V = dolfinx.fem.functionspace(mesh, mesh.ufl_domain().ufl_coordinate_element())
     X = dolfinx.fem.Function(V, name="coordinates")
-    X.x.array.reshape(-1, 2)[V.dofmap.list] = mesh.geometry.x[mesh.geometry.dofmap, :2]
+    X.x.array.reshape(-1, 2)[V.dofmap.list] = mesh.geometry.x[mesh.geometry.dofmaps[0], :2]
     return X
 
 
@@ -97,9 +97,9 @@ def mesh_with_coordinates(X: dolfinx.fem.Function) -> dolfinx.mesh.Mesh:
     mesh = X.function_space.mesh
     geometry = mesh.geometry
     x = np.zeros_like(geometry.x)
-    x[geometry.dofmap, :2] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
+    x[geometry.dofmaps[0], :2] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
     new_geometry = dolfinx.mesh.create_geometry(
-        geometry.index_map(), geometry.dofmap, geometry.cmap, x, geometry.input_global_indices
+        geometry.index_map(), geometry.dofmaps[0], geometry.cmaps[0], x, geometry.input_global_indices
     )
     cpp_mesh = type(mesh._cpp_object)(
         mesh.comm, mesh.topology._cpp_object, new_geometry._cpp_object
@@ -168,6 +168,14 @@ def smooth(
     if boundary not in BOUNDARY_RULES:
         raise ValueError(f"unknown boundary rule {boundary!r}; choose from {BOUNDARY_RULES}")
     X = coordinate_function(mesh)
+    if not np.all(np.isfinite(X.x.array)):
+        raise ValueError("node coordinates contain NaN or infinity")
+    collapsed = collapsed_cells(X)
+    if mesh.comm.allreduce(len(collapsed)):
+        where = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list[collapsed[:1], 0]]
+        count = mesh.comm.allreduce(len(collapsed))
+        first = f", one at ({where[0, 0]:.6g}, {where[0, 1]:.6g})" if len(where) else ""
+        raise ValueError(f"{count} cells of zero area (coincident nodes){first}")
     orientation = mesh_orientation(X)
     bc = boundary_condition(X)
 
@@ -189,7 +197,10 @@ def smooth(
         return count_inverted(X, orientation)
 
     policy = PicardNewtonSwitch(inverted) if solver == "auto" else solver
-    options = {"snes_rtol": rtol, "snes_max_it": max_it} | (petsc_options or {})
+    # Round-off floor: residual entries scale like coordinates, so ||F|| below 1e-12 ||X|| is
+    # as solved as it gets (the identity case starts there, with ||F0|| ~ 0).
+    atol = 1e-12 * X.x.petsc_vec.norm()
+    options = {"snes_rtol": rtol, "snes_atol": atol, "snes_max_it": max_it} | (petsc_options or {})
     problem = SmoothingProblem(
         X, target_map, [bc], petsc_options_prefix=petsc_options_prefix,
         petsc_options=options, jacobian=policy,

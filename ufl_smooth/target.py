@@ -168,7 +168,7 @@ def build_target(
     V = X.function_space
     mesh = V.mesh
     cell = mesh.basix_cell()
-    degree = mesh.geometry.cmap.degree
+    degree = mesh.geometry.cmaps[0].degree
     Q = tensor_space(mesh)
     num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
     tdofs = Q.dofmap.list[:num_owned, 0]

@@ -1,0 +1,167 @@
+"""The core mathematics: identity, fixed points, Jacobian, convergence, serial == parallel."""
+
+import numpy as np
+import pytest
+import ufl_smooth
+from helpers import max_over_ranks, nodes_by_input_index
+from mpi4py import MPI
+from petsc4py import PETSc
+from ufl_smooth import gallery
+from ufl_smooth.problem import SmoothingProblem
+from ufl_smooth.smooth import boundary_condition, coordinate_function
+from ufl_smooth.target import build_target, mesh_orientation
+
+pytestmark = pytest.mark.mpi
+
+
+def _problem(mesh, target="neighbour", boundary="continuous", jacobian="newton"):
+    X = coordinate_function(mesh)
+    bc = boundary_condition(X)
+    target_map = None if target == "current" else build_target(
+        X, target, boundary, orientation=mesh_orientation(X))
+    problem = SmoothingProblem(X, target_map, [bc], petsc_options_prefix="test_",
+                               jacobian=jacobian)
+    return problem, X, bc
+
+
+def _interior_perturbation(X, bc):
+    """A smooth, rank-independent direction vanishing on the boundary."""
+    x = X.x.array.reshape(-1, 2)
+    dX = np.column_stack([np.sin(7 * x[:, 0] + 3 * x[:, 1]), np.cos(5 * x[:, 0] - 4 * x[:, 1])])
+    dX = dX.ravel()
+    dofs = bc.dof_indices()[0]
+    dX[dofs] = 0.0
+    return dX
+
+
+@pytest.mark.parametrize("cell", ["quadrilateral", "triangle"])
+def test_identity_property(cell):
+    """With the input mesh's own metric, the input mesh solves the system (Section 6)."""
+    mesh = gallery.perturbed_square(13, cell, amplitude=0.4)
+    problem, X, _ = _problem(mesh, target="current")
+    F = problem.residual_norm()
+    problem.solver.computeJacobian(problem._x, problem._A)
+    scale = problem._A.norm() * X.x.petsc_vec.norm()
+    assert F <= 1e-12 * scale
+    result = ufl_smooth.smooth(mesh, target="current")
+    assert result.converged
+    moved = np.abs(result.mesh.geometry.x - mesh.geometry.x).max(initial=0.0)
+    assert max_over_ranks(moved) <= 1e-12
+
+
+@pytest.mark.parametrize("build", [
+    lambda: gallery.uniform_square(9, "quadrilateral"),
+    lambda: gallery.uniform_square(9, "triangle"),
+    lambda: gallery.equilateral(8, 7),
+], ids=["uniform-quads", "right-triangles", "equilateral"])
+def test_neighbour_fixed_points(build):
+    """Uniform grids are left where they are by the neighbour rule (DESIGN.md section 2)."""
+    mesh = build()
+    result = ufl_smooth.smooth(mesh, target="neighbour")
+    assert result.converged
+    moved = np.abs(result.mesh.geometry.x - mesh.geometry.x).max(initial=0.0)
+    assert max_over_ranks(moved) <= 1e-10
+
+
+@pytest.mark.parametrize("cell,target,boundary", [
+    ("quadrilateral", "neighbour", "continuous"),
+    ("quadrilateral", "orthogonal", "orthogonal"),
+    ("quadrilateral", "neighbour", "spacing"),
+    ("triangle", "neighbour", "continuous"),
+    ("triangle", "paper-eq31", "orthogonal"),
+])
+def test_taylor_jacobian(cell, target, boundary):
+    """|F(X + h dX) - F(X) - h J dX| falls like h^2: the chain-rule Jacobian is exact."""
+    mesh = gallery.perturbed_square(9, cell, amplitude=0.4, seed=3)
+    problem, X, bc = _problem(mesh, target, boundary)
+    snes = problem.solver
+    x0 = X.x.petsc_vec.copy()
+    F0 = x0.duplicate()
+    problem._residual(snes, x0, F0)
+    problem._jacobian(snes, x0, problem._A, problem._A)
+    dx = x0.duplicate()
+    dx.array_w[:] = _interior_perturbation(X, bc)[: len(dx.array_r)]
+    Jdx = x0.duplicate()
+    problem._A.mult(dx, Jdx)
+    remainders = []
+    steps = [1e-2 / 2**k for k in range(5)]
+    for h in steps:
+        x = x0.copy()
+        x.axpy(h, dx)
+        F = x0.duplicate()
+        problem._residual(snes, x, F)
+        F.axpy(-1.0, F0)
+        F.axpy(-h, Jdx)
+        remainders.append(F.norm())
+    orders = np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
+    assert orders.min() >= 1.9, orders
+
+
+def test_newton_quadratic_and_picard_linear():
+    """Newton converges quadratically near the solution; Picard needs many more steps."""
+    mesh = gallery.perturbed_square(21)
+    newton = ufl_smooth.smooth(mesh, solver="newton", rtol=1e-10)
+    picard = ufl_smooth.smooth(mesh, solver="picard", rtol=1e-6, max_it=600)
+    assert newton.converged and picard.converged
+    r = np.array(newton.residual_history) / newton.residual_history[0]
+    # Observed order log(r_{k+1}) / log(r_k) on the steps above round-off.
+    k = np.flatnonzero((r[1:] > 1e-13) & (r[:-1] < 1e-1))
+    assert len(k) >= 1
+    orders = np.log(r[k + 1]) / np.log(r[k])
+    assert orders.min() >= 1.8, orders
+    assert newton.iterations <= 6
+    # Picard's rate is linear: ~330 steps to 1e-6 here, against Newton's 5 to 1e-10.
+    assert picard.iterations >= 20 * newton.iterations
+    # Both go to the same mesh (Picard's slow rate leaves it ~1e-4 short; h = 0.05).
+    diff = np.abs(newton.mesh.geometry.x - picard.mesh.geometry.x).max(initial=0.0)
+    assert max_over_ranks(diff) < 1e-3
+
+
+@pytest.mark.parametrize("build", [lambda: gallery.swan(21), lambda: gallery.perturbed_square(21)],
+                         ids=["swan-21", "perturbed-square"])
+def test_untangles_and_smooths(build):
+    """The folded swan TFI and a perturbed grid converge, unfolded, smoother, boundary kept."""
+    mesh = build()
+    result = ufl_smooth.smooth(mesh)
+    assert result.converged
+    assert result.residual_history[-1] <= 1e-6 * result.residual_history[0]
+    assert result.inverted_cells_after == 0
+    assert result.nsf_history[-1] < 1.0
+    X = coordinate_function(mesh)
+    dofs = boundary_condition(X).dof_indices()[0]
+    moved = np.abs(result.coordinates.x.array[dofs] - X.x.array[dofs]).max(initial=0.0)
+    assert max_over_ranks(moved) <= 1e-12
+
+
+def test_swan_is_folded():
+    mesh = gallery.swan(21)
+    result = ufl_smooth.smooth(mesh)
+    assert result.inverted_cells_before > 0
+
+
+@pytest.mark.parametrize("build", [lambda comm: gallery.swan(21, comm=comm),
+                                   lambda comm: gallery.perturbed_square(15, "triangle",
+                                                                         comm=comm)],
+                         ids=["swan", "triangles"])
+def test_serial_equals_parallel(build):
+    """The run on all ranks gives the same nodes as a run on one rank, to 1e-10."""
+    world = ufl_smooth.smooth(build(MPI.COMM_WORLD), target="neighbour")
+    alone = ufl_smooth.smooth(build(MPI.COMM_SELF), target="neighbour",
+                              petsc_options_prefix=f"self{MPI.COMM_WORLD.rank}_")
+    assert world.converged and alone.converged
+    assert world.iterations == alone.iterations
+    x_world = nodes_by_input_index(world.mesh)
+    x_alone = alone.mesh.geometry.x[:, :2][np.argsort(alone.mesh.geometry.input_global_indices)]
+    assert np.abs(x_world - x_alone).max() <= 1e-10
+
+
+def test_negatively_oriented_mesh():
+    """A clockwise (negatively oriented) valid grid is smoothed without spurious folds."""
+    result = ufl_smooth.smooth(gallery.half_annulus(21, 9))
+    assert result.converged and result.inverted_cells_before == 0
+    assert result.inverted_cells_after == 0
+
+
+def test_reason_is_reported():
+    result = ufl_smooth.smooth(gallery.swan(21), max_it=2)
+    assert not result.converged and result.reason == PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT
