@@ -30,7 +30,8 @@ lint: setup
 	$(BIN)/ruff check ufl_smooth forms tests demos benchmarks
 
 demo: setup
-	$(BIN)/python demos/demo_swan.py
+	@for d in demos/demo_*.py; do echo "== $$d"; $(BIN)/python $$d || exit 1; done
+	@echo "results are in out/"
 
 bench: setup
 	$(BIN)/python benchmarks/bench_strategies.py --json out/bench_strategies.json

@@ -85,7 +85,9 @@ def smoothness_functional(X, degree: int, equilateral: bool = False):
 
 # An abstract instance for ffcx: bilinear quadrilaterals, neighbour target metric.
 _cell = "quadrilateral"
-_coordinate_element = basix.ufl.element("Lagrange", _cell, 1, shape=(2,))
+_coordinate_element = basix.ufl.element(
+    "Lagrange", _cell, 1, shape=(2,), lagrange_variant=basix.LagrangeVariant.equispaced
+)
 _mesh = ufl.Mesh(_coordinate_element)
 _V = ufl.FunctionSpace(_mesh, _coordinate_element)
 _Q = ufl.FunctionSpace(_mesh, basix.ufl.element("DG", _cell, 0, shape=(2, 2)))

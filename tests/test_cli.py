@@ -1,0 +1,109 @@
+"""The ufl-smooth command: output keeps the input's structure; bad input fails cleanly."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import gmsh
+import numpy as np
+import pytest
+from mpi4py import MPI
+from ufl_smooth import gallery
+from ufl_smooth.cli import main
+from ufl_smooth.io import gmsh_session, write_new_msh
+
+EXE = pathlib.Path(sys.executable).parent / "ufl-smooth"
+
+
+@pytest.fixture(scope="module")
+def swan_msh(tmp_path_factory):
+    folder = MPI.COMM_WORLD.bcast(str(tmp_path_factory.mktemp("cli")) if MPI.COMM_WORLD.rank == 0
+                                  else None)
+    path = pathlib.Path(folder) / "swan.msh"
+    write_new_msh(gallery.swan(21), path)
+    return path
+
+
+def _read(path):
+    with gmsh_session():
+        gmsh.open(str(path))
+        tags, x, _ = gmsh.model.mesh.getNodes()
+        types, etags, nodes = gmsh.model.mesh.getElements()
+        groups = gmsh.model.getPhysicalGroups()
+    return tags, x.reshape(-1, 3), [t.tolist() for t in etags], [n.tolist() for n in nodes], groups
+
+
+@pytest.mark.mpi
+def test_smooth_file_keeps_structure(swan_msh):
+    out = swan_msh.with_name(f"out{MPI.COMM_WORLD.size}.msh")
+    report = swan_msh.with_name(f"report{MPI.COMM_WORLD.size}.json")
+    assert main([str(swan_msh), "-o", str(out), "--report", str(report), "-q"]) == 0
+    if MPI.COMM_WORLD.rank == 0:
+        before, after = _read(swan_msh), _read(out)
+        assert np.array_equal(before[0], after[0])
+        assert before[2:] == after[2:]
+        moved = np.abs(after[1] - before[1]).max()
+        assert moved > 1e-3
+        data = json.loads(report.read_text())
+        for key in ["converged", "iterations", "residual_history", "nsf_history",
+                    "inverted_cells_before", "inverted_cells_after", "cells", "nodes",
+                    "cell_type", "degree", "wall_time_s"]:
+            assert key in data
+        assert data["converged"] and data["inverted_cells_after"] == 0
+        assert data["cells"] == 400 and data["nodes"] == 441
+        assert data["cell_type"] == "quadrilateral" and data["degree"] == 1
+
+
+@pytest.mark.serial
+def test_parallel_command_matches_serial(swan_msh):
+    serial, parallel = swan_msh.with_name("s.msh"), swan_msh.with_name("p.msh")
+    subprocess.run([str(EXE), str(swan_msh), "-o", str(serial), "-q"], check=True)
+    mpiexec = pathlib.Path(sys.executable).parent / "mpiexec"
+    subprocess.run([str(mpiexec), "-n", "2", str(EXE), str(swan_msh), "-o", str(parallel), "-q"],
+                   check=True, timeout=300)
+    assert np.abs(_read(serial)[1] - _read(parallel)[1]).max() <= 1e-10
+
+
+def _bad_inputs(folder: pathlib.Path) -> dict:
+    text = folder / "text.msh"
+    text.write_text("this is not a mesh\n")
+    empty = folder / "empty.msh"
+    empty.write_text("")
+    truncated = folder / "truncated.msh"
+    truncated.write_text((folder / "swan.msh").read_text()[:3000])
+    return {"missing": folder / "missing.msh", "text": text, "empty": empty,
+            "truncated": truncated}
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("case", ["missing", "text", "empty", "truncated"])
+def test_bad_input_one_line_no_output(swan_msh, case):
+    path = _bad_inputs(swan_msh.parent)[case]
+    before = path.read_bytes() if path.exists() else None
+    out = swan_msh.parent / f"bad-{case}.msh"
+    run = subprocess.run([str(EXE), str(path), "-o", str(out)], capture_output=True, text=True)
+    assert run.returncode == 1
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ufl-smooth: error:"), run.stderr
+    assert "Traceback" not in run.stderr
+    assert not out.exists()
+    assert (path.read_bytes() if path.exists() else None) == before
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("args", [["--target", "nonsense"], ["-o", "/no/such/folder/x.msh"]])
+def test_bad_options(swan_msh, args):
+    argv = [str(swan_msh), "-o", str(swan_msh.with_name("opt.msh"))] + args
+    run = subprocess.run([str(EXE), *argv], capture_output=True, text=True)
+    assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1, run.stderr
+    assert not swan_msh.with_name("opt.msh").exists()
+
+
+@pytest.mark.mpi
+def test_unconverged_writes_nothing(swan_msh):
+    out = swan_msh.with_name(f"unconverged{MPI.COMM_WORLD.size}.msh")
+    assert main([str(swan_msh), "-o", str(out), "--max-it", "2", "-q"]) == 2
+    assert not out.exists()
+    leftovers = [p for p in swan_msh.parent.iterdir() if p.name.startswith(".")]
+    assert leftovers == []

@@ -1,0 +1,68 @@
+"""Quality measures against independent implementations."""
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+from ufl_smooth import gallery
+from ufl_smooth.quality import (
+    SmoothnessFunctional,
+    count_inverted,
+    jacobian_determinants,
+    scaled_jacobians,
+)
+from ufl_smooth.smooth import coordinate_function
+from ufl_smooth.target import mesh_orientation
+
+pytestmark = pytest.mark.mpi
+
+
+def _triangles(X):
+    V = X.function_space
+    n = V.mesh.topology.index_map(2).size_local
+    return X.x.array.reshape(-1, 2)[V.dofmap.list[:n]]
+
+
+def test_smoothness_functional_p1_closed_form():
+    """Eq. 45 on P1 triangles: per cell |J|^2 / (2 |det J|) times the reference area 1/2."""
+    X = coordinate_function(gallery.perturbed_square(11, "triangle", amplitude=0.4))
+    p = _triangles(X)
+    J = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]], axis=-1)
+    det = np.linalg.det(J)
+    expected = MPI.COMM_WORLD.allreduce(np.sum((J**2).sum(axis=(1, 2)) / (2 * abs(det)) / 2))
+    assert np.isclose(SmoothnessFunctional(X).value(), expected, rtol=1e-12)
+    # The equilateral reference: (a^2 + b^2 + c^2) / (4 sqrt(3) area) per cell, times its area.
+    edges = [p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]]
+    sides = sum((e**2).sum(axis=1) for e in edges)
+    area = abs(det) / 2
+    quality = sides / (4 * np.sqrt(3) * area)  # 1 for an equilateral triangle
+    expected_eq = MPI.COMM_WORLD.allreduce(np.sum(quality * np.sqrt(3) / 4))
+    assert np.isclose(SmoothnessFunctional(X, equilateral=True).value(), expected_eq, rtol=1e-12)
+
+
+def test_inverted_cells_of_the_swan():
+    """Counted by quadrature points and nodes; corners alone (shoelace) can miss some."""
+    X = coordinate_function(gallery.swan(21))
+    orientation = mesh_orientation(X)
+    assert orientation == 1.0
+    det = jacobian_determinants(X)
+    # Bilinear corner determinants, computed independently from the corner triangles.
+    V = X.function_space
+    n = V.mesh.topology.index_map(2).size_local
+    p = X.x.array.reshape(-1, 2)[V.dofmap.list[:n]]
+    corner = []
+    for a, b, c in [(0, 1, 2), (1, 3, 0), (3, 2, 1), (2, 0, 3)]:
+        u, v = p[:, b] - p[:, a], p[:, c] - p[:, a]
+        corner.append(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+    folded_corner = np.any(np.array(corner) <= 0, axis=0)
+    assert np.array_equal(folded_corner, np.any(det[:, :4] <= 0, axis=1))
+    total = count_inverted(X, orientation)
+    assert total >= MPI.COMM_WORLD.allreduce(int(folded_corner.sum())) > 0
+
+
+def test_uniform_grids_score_one():
+    for cell in ["quadrilateral", "triangle"]:
+        X = coordinate_function(gallery.uniform_square(5, cell))
+        expected = 1.0 if cell == "quadrilateral" else np.sin(np.pi / 4) * 2 / np.sqrt(3)
+        assert np.allclose(scaled_jacobians(X), expected)
+    X = coordinate_function(gallery.equilateral(5, 5))
+    assert np.allclose(scaled_jacobians(X), 1.0)
