@@ -10,8 +10,9 @@
 import os
 import pathlib
 
-import ufl_smooth
 from mpi4py import MPI
+
+import ufl_smooth
 from ufl_smooth import gallery
 from ufl_smooth.io import write_new_msh
 from ufl_smooth.plot import before_after

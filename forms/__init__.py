@@ -1,0 +1,1 @@
+"""Standalone UFL form files (compiled by ffcx; imported by the package as ufl_smooth.forms)."""

@@ -9,6 +9,7 @@ import gmsh
 import numpy as np
 import pytest
 from mpi4py import MPI
+
 from ufl_smooth import gallery
 from ufl_smooth.cli import main
 from ufl_smooth.io import gmsh_session, write_new_msh

@@ -2,14 +2,16 @@
 
 import numpy as np
 import pytest
-import ufl_smooth
 from helpers import max_over_ranks, nodes_by_input_index
 from mpi4py import MPI
 from petsc4py import PETSc
+
+import ufl_smooth
 from ufl_smooth import gallery
+from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.problem import SmoothingProblem
 from ufl_smooth.smooth import boundary_condition, coordinate_function
-from ufl_smooth.target import build_target, mesh_orientation
+from ufl_smooth.target import build_target
 
 pytestmark = pytest.mark.mpi
 

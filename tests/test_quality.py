@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 from mpi4py import MPI
+
 from ufl_smooth import gallery
+from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import (
     SmoothnessFunctional,
     count_inverted,
@@ -11,7 +13,6 @@ from ufl_smooth.quality import (
     scaled_jacobians,
 )
 from ufl_smooth.smooth import coordinate_function
-from ufl_smooth.target import mesh_orientation
 
 pytestmark = pytest.mark.mpi
 
@@ -43,7 +44,7 @@ def test_inverted_cells_of_the_swan():
     """Counted by quadrature points and nodes; corners alone (shoelace) can miss some."""
     X = coordinate_function(gallery.swan(21))
     orientation = mesh_orientation(X)
-    assert orientation == 1.0
+    assert np.all(orientation == 1.0)
     det = jacobian_determinants(X)
     # Bilinear corner determinants, computed independently from the corner triangles.
     V = X.function_space

@@ -37,7 +37,7 @@ class MshMesh:
 
 @contextlib.contextmanager
 def gmsh_session():
-    """gmsh initialised quietly for the duration of the block."""
+    """Gmsh initialised quietly for the duration of the block."""
     import gmsh
 
     gmsh.initialize(interruptible=False)

@@ -45,12 +45,13 @@ def jacobian_determinants(X: dolfinx.fem.Function) -> np.ndarray:
     return J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
 
 
-def inverted_cells(X: dolfinx.fem.Function, orientation: float) -> np.ndarray:
+def inverted_cells(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:
     """Local indices of owned cells where det(grad_xi X) * orientation <= 0 somewhere."""
-    return np.flatnonzero(np.any(jacobian_determinants(X) * orientation <= 0.0, axis=1))
+    det = jacobian_determinants(X) * np.reshape(orientation, (-1, 1))
+    return np.flatnonzero(np.any(det <= 0.0, axis=1))
 
 
-def count_inverted(X: dolfinx.fem.Function, orientation: float) -> int:
+def count_inverted(X: dolfinx.fem.Function, orientation: np.ndarray) -> int:
     """Global number of inverted cells."""
     return X.function_space.mesh.comm.allreduce(len(inverted_cells(X, orientation)))
 
@@ -93,7 +94,7 @@ def corner_angles(X: dolfinx.fem.Function) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def scaled_jacobians(X: dolfinx.fem.Function, orientation: float = 1.0) -> np.ndarray:
+def scaled_jacobians(X: dolfinx.fem.Function, orientation: np.ndarray | float = 1.0) -> np.ndarray:
     """Minimum corner scaled Jacobian of each owned cell (VTK's definition).
 
     For a corner with edges a (to the next corner) and b (to the previous one), the value is
@@ -105,13 +106,14 @@ def scaled_jacobians(X: dolfinx.fem.Function, orientation: float = 1.0) -> np.nd
     a = np.roll(p, -1, axis=1) - p
     b = np.roll(p, 1, axis=1) - p
     cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    value = orientation * cross / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    lengths = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
+    value = np.reshape(orientation, (-1, 1)) * cross / lengths
     if cell == basix.CellType.triangle:
         value = value * 2 / np.sqrt(3)
     return value.min(axis=1)
 
 
-def summary(X: dolfinx.fem.Function, orientation: float) -> dict:
+def summary(X: dolfinx.fem.Function, orientation: np.ndarray) -> dict:
     """Global quality figures: inverted cells, minimum angle, minimum scaled Jacobian."""
     comm = X.function_space.mesh.comm
     angles = corner_angles(X)

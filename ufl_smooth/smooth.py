@@ -99,7 +99,8 @@ def mesh_with_coordinates(X: dolfinx.fem.Function) -> dolfinx.mesh.Mesh:
     x = np.zeros_like(geometry.x)
     x[geometry.dofmaps[0], :2] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
     new_geometry = dolfinx.mesh.create_geometry(
-        geometry.index_map(), geometry.dofmaps[0], geometry.cmaps[0], x, geometry.input_global_indices
+        geometry.index_map(), geometry.dofmaps[0], geometry.cmaps[0], x,
+        geometry.input_global_indices,
     )
     cpp_mesh = type(mesh._cpp_object)(
         mesh.comm, mesh.topology._cpp_object, new_geometry._cpp_object

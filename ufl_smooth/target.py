@@ -14,10 +14,10 @@ import dolfinx
 import dolfinx.fem.petsc
 import numpy as np
 import ufl
-from mpi4py import MPI
 from petsc4py import PETSc
 
 from ufl_smooth.forms.harmonic_map import EQUILATERAL
+from ufl_smooth.orientation import facet_neighbours, mesh_orientation
 from ufl_smooth.reference import centre_weights, counterclockwise_facets, facet_dofs
 
 TARGETS = ("auto", "neighbour", "paper-eq31", "equilateral", "orthogonal", "current")
@@ -84,52 +84,11 @@ def tensor_space(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.FunctionSpace:
     return dolfinx.fem.functionspace(mesh, ("DG", 0, (2, 2)))
 
 
-def mesh_orientation(X: dolfinx.fem.Function) -> float:
-    """+1 if the mesh runs counter-clockwise: the sign of its total signed area.
-
-    The total is the boundary's enclosed area whatever the folding inside, so this is the
-    orientation of the input even for tangled meshes.
-    """
-    from ufl_smooth.quality import signed_corner_areas
-
-    area = signed_corner_areas(X).sum()
-    total = X.function_space.mesh.comm.allreduce(area, op=MPI.SUM)
-    if total == 0.0:
-        raise ValueError("the mesh has zero total area")
-    return 1.0 if total > 0 else -1.0
-
-
-def _neighbours(mesh: dolfinx.mesh.Mesh, num_cells: int) -> np.ndarray:
-    """Cell across each facet of the first ``num_cells`` cells, -1 on the domain boundary."""
-    tdim = mesh.topology.dim
-    mesh.topology.create_connectivity(tdim, tdim - 1)
-    mesh.topology.create_connectivity(tdim - 1, tdim)
-    c2f = mesh.topology.connectivity(tdim, tdim - 1)
-    f2c = mesh.topology.connectivity(tdim - 1, tdim)
-    facets = c2f.array.reshape(-1, len(c2f.links(0)))[:num_cells]
-    offsets = f2c.offsets
-    counts = np.diff(offsets)[facets]
-    first = f2c.array[offsets[facets]]
-    second = f2c.array[np.minimum(offsets[facets] + 1, len(f2c.array) - 1)]
-    cells = np.arange(num_cells)[:, None]
-    neighbour = np.where(counts == 2, first + second - cells, -1)
-
-    boundary = np.zeros(mesh.topology.index_map(tdim - 1).size_local
-                        + mesh.topology.index_map(tdim - 1).num_ghosts, dtype=bool)
-    boundary[dolfinx.mesh.exterior_facet_indices(mesh.topology)] = True
-    if np.any((neighbour < 0) & ~boundary[facets]):
-        raise ValueError(
-            "the mesh is not ghosted across process boundaries: create it with "
-            "ghost_mode=GhostMode.shared_facet (ufl_smooth.io readers do this)"
-        )
-    return neighbour
-
-
-def _outward_normals(x_facets: np.ndarray, cell: basix.CellType, orientation: float):
-    """Unit outward normals of the facets with vertex positions ``x_facets[..., 2, 2]``."""
+def _outward_normals(x_facets: np.ndarray, cell: basix.CellType, orientation: np.ndarray):
+    """Unit outward normals of the facets with vertex positions ``x_facets[cell, k, 2, 2]``."""
     tangent = x_facets[..., 1, :] - x_facets[..., 0, :]
-    sign = orientation * counterclockwise_facets(cell)
-    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1) * sign[None, :, None]
+    sign = orientation[:, None] * counterclockwise_facets(cell)[None, :]
+    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1) * sign[..., None]
     return normal / np.linalg.norm(normal, axis=-1, keepdims=True)
 
 
@@ -152,7 +111,7 @@ def build_target(
     name: str,
     boundary: str = "continuous",
     delta: float | None = None,
-    orientation: float | None = None,
+    orientation: np.ndarray | None = None,
 ) -> TargetMap:
     """Build T = M X + b for a neighbour-centre rule (DESIGN.md section 2).
 
@@ -163,7 +122,7 @@ def build_target(
             ``orthogonal`` (m_f + d n_f, d the cell's own distance) or ``spacing``
             (m_f + delta/2 n_f).
         delta: ghost spacing for ``spacing``; default the mean boundary cell width.
-        orientation: +1/-1 orientation of the mesh; computed when not given.
+        orientation: +-1 orientation of each owned cell; computed when not given.
     """
     V = X.function_space
     mesh = V.mesh
@@ -198,7 +157,7 @@ def build_target(
     x = X.x.array.reshape(-1, 2)
     eye = np.eye(2)
 
-    neighbour = _neighbours(mesh, num_owned)
+    neighbour = facet_neighbours(mesh, num_owned)
     inside = neighbour >= 0
     centres = np.einsum("j,cjd->cd", w_c, x[own])
     facet_nodes = own[:, f_dofs]  # (cells, nf, nfd)
