@@ -24,7 +24,7 @@ test-serial: setup
 	$(BIN)/python -m pytest -q
 
 test-mpi: setup
-	$(BIN)/mpiexec -n 2 $(BIN)/python -m pytest -q -m mpi -p no:cacheprovider
+	$(BIN)/mpiexec -n 2 $(BIN)/python -m pytest -q -m 'mpi and not serial' -p no:cacheprovider
 
 lint: setup
 	$(BIN)/ruff check ufl_smooth forms tests demos benchmarks
