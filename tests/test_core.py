@@ -167,3 +167,22 @@ def test_negatively_oriented_mesh():
 def test_reason_is_reported():
     result = ufl_smooth.smooth(gallery.swan(21), max_it=2)
     assert not result.converged and result.reason == PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT
+
+
+def test_user_target_function_and_callable():
+    """A DG0 target given by the user acts like the built-in rule with the same values."""
+    import dolfinx
+    from ufl_smooth.forms.harmonic_map import EQUILATERAL
+
+    from ufl_smooth.target import tensor_space
+
+    mesh = gallery.perturbed_square(11, "triangle", amplitude=0.4)
+    T = dolfinx.fem.Function(tensor_space(mesh))
+    T.x.array.reshape(-1, 4)[:] = np.array(EQUILATERAL).ravel()
+    reference = ufl_smooth.smooth(mesh, target="equilateral")
+    for target in (T, lambda X: T):
+        result = ufl_smooth.smooth(mesh, target=target)
+        assert result.converged and result.target == "user"
+        diff = np.abs(result.mesh.geometry.x - reference.mesh.geometry.x).max(initial=0.0)
+        assert max_over_ranks(diff) <= 1e-12
+    assert max_over_ranks(np.abs(reference.mesh.geometry.x - mesh.geometry.x).max()) > 1e-3
