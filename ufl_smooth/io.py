@@ -78,9 +78,9 @@ def _read_rank0(path: pathlib.Path):
         raise MeshFileError(f"{path}: nodes are not in a plane z = const; a 2D mesh is needed")
     order = np.argsort(tags)
     tags = tags[order]
-    index = np.searchsorted(tags, nodes.reshape(-1, nodes_per_cell))
-    if np.any(index >= len(tags)) or np.any(tags[np.minimum(index, len(tags) - 1)]
-                                            != nodes.reshape(-1, nodes_per_cell)):
+    nodes = nodes.reshape(-1, nodes_per_cell)
+    index = np.searchsorted(tags, nodes)
+    if np.any(index >= len(tags)) or np.any(tags[np.minimum(index, len(tags) - 1)] != nodes):
         raise MeshFileError(f"{path}: cells refer to missing nodes")
     perm = dolfinx.io.gmsh.cell_perm_array(dolfinx.mesh.to_type(cell), nodes_per_cell)
     return tags, coords[order, :2], index[:, perm], cell, degree

@@ -15,13 +15,13 @@ from mpi4py import MPI
 from ufl_smooth.reference import counterclockwise_facets
 
 
-def _facet_directions(mesh: dolfinx.mesh.Mesh, num_cells: int) -> np.ndarray:
+def _facet_directions(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
     """+1 where a cell's reference cycle runs facet k from its lower to its higher vertex."""
     import basix
 
     topology = mesh.topology
     topology.create_connectivity(2, 0)
-    c2v = topology.connectivity(2, 0).array.reshape(num_cells_all(mesh), -1)[:num_cells]
+    c2v = topology.connectivity(2, 0).array.reshape(num_cells_all(mesh), -1)
     vertices = topology.index_map(0).local_to_global(c2v.ravel()).reshape(c2v.shape)
     facets = np.array(basix.topology(mesh.basix_cell())[1])
     a, b = vertices[:, facets[:, 0]], vertices[:, facets[:, 1]]
@@ -42,7 +42,7 @@ def topological_parity(mesh: dolfinx.mesh.Mesh, neighbour: np.ndarray) -> np.nda
     are searched breadth-first, in serial only.
     """
     num_owned = neighbour.shape[0]
-    directions = _facet_directions(mesh, num_cells_all(mesh))
+    directions = _facet_directions(mesh)
     tdim = mesh.topology.dim
     c2f = mesh.topology.connectivity(tdim, tdim - 1).array.reshape(num_cells_all(mesh), -1)
     e, k = np.nonzero(neighbour >= 0)

@@ -38,8 +38,6 @@ class SmoothingProblem:
         petsc_options: options set on the SNES (and its KSP/PC) under that prefix.
         jacobian: ``"newton"``, ``"picard"``, or a policy such as
             :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step.
-        homotopy: a Constant s in [0, 1] blending the conductivities,
-            A = (1 - s) A(input metric) + s A(target): s = 0 is solved by the input mesh.
     """
 
     def __init__(
@@ -51,7 +49,6 @@ class SmoothingProblem:
         petsc_options_prefix: str,
         petsc_options: dict | None = None,
         jacobian: str | Callable = "newton",
-        homotopy: dolfinx.fem.Constant | None = None,
     ):
         if not petsc_options_prefix:
             raise ValueError("petsc_options_prefix cannot be empty")
@@ -70,10 +67,7 @@ class SmoothingProblem:
             target.update(X, self.T)
             G = target_metric(self.T, target.metric_rule)
         degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmaps[0].degree)
-        A = conductivity(G)
-        if homotopy is not None:
-            A = (1 - homotopy) * conductivity(current_metric(mesh)) + homotopy * A
-        F = residual(X, ufl.TestFunction(V), A, degree)
+        F = residual(X, ufl.TestFunction(V), conductivity(G), degree)
         self._F = dolfinx.fem.form(F)
         self._J_X = dolfinx.fem.form(ufl.derivative(F, X, ufl.TrialFunction(V)))
         self._b = dolfinx.fem.petsc.create_vector(V)

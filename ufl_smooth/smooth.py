@@ -172,9 +172,8 @@ def smooth(
     if not np.all(np.isfinite(X.x.array)):
         raise ValueError("node coordinates contain NaN or infinity")
     collapsed = collapsed_cells(X)
-    if mesh.comm.allreduce(len(collapsed)):
+    if count := mesh.comm.allreduce(len(collapsed)):
         where = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list[collapsed[:1], 0]]
-        count = mesh.comm.allreduce(len(collapsed))
         first = f", one at ({where[0, 0]:.6g}, {where[0, 1]:.6g})" if len(where) else ""
         raise ValueError(f"{count} cells of zero area (coincident nodes){first}")
     orientation = mesh_orientation(X)
