@@ -18,11 +18,16 @@ CASES = {
     "swan-31": lambda: gallery.swan(31),
     "swan-41": lambda: gallery.swan(41),
     "perturbed-square-p1-21": lambda: gallery.perturbed_square(21, "triangle"),
+    "horseshoe-11": lambda: gallery.horseshoe(11),
+    "chevron-20": lambda: gallery.chevron(20),
+    "engine-24": lambda: gallery.engine(24),
+    "engine-40": lambda: gallery.engine(40),
 }
 STRATEGIES = {
     "auto": {"solver": "auto"},
     "newton": {"solver": "newton"},
     "newton-bt": {"solver": "newton", "petsc_options": {"snes_linesearch_type": "bt"}},
+    "newton-l2": {"solver": "newton", "petsc_options": {"snes_linesearch_type": "l2"}},
     "newton-tr": {"solver": "newton", "petsc_options": {"snes_type": "newtontr"}},
     "picard": {"solver": "picard"},
 }

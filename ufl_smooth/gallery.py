@@ -1,9 +1,24 @@
-"""Test grids: the paper's transfinite grids and simple reference meshes (DESIGN.md section 5)."""
+"""Test grids: the paper's six grids (Section 7, DESIGN.md section 5) and reference meshes.
+
+Single-block TFI grids (swan, chevron, horseshoe, half-annulus) are the closed-form Coons
+patch of the boundary curves; the multi-block engine is a gmsh transfinite mesh; the
+Delaunay grids come from Shewchuk's Triangle. Every builder takes a resolution and an
+element order: degree-2 TFI nodes are the patch on the finer grid (curved cells), degree-2
+triangles are straight-sided, and gmsh places the engine's mid-edge nodes on its curves.
+"""
+
+import importlib.resources
 
 import numpy as np
 from mpi4py import MPI
 
-from ufl_smooth.meshes import create_mesh, split_quads, structured_quads, transfinite
+from ufl_smooth.meshes import (
+    create_mesh,
+    elevate_triangles,
+    split_quads,
+    structured_quads,
+    transfinite,
+)
 
 
 def _curve(fx, fy):
@@ -33,14 +48,50 @@ def chevron_nodes(n: int = 20) -> np.ndarray:
     )
 
 
-def swan(n: int = 21, comm: MPI.Comm = MPI.COMM_WORLD):
-    """The swan TFI quadrilateral mesh."""
-    return create_mesh(comm, structured_quads(n, n), swan_nodes(n), "quadrilateral")
+def _tfi_mesh(nodes, nx: int, ny: int, order: int, comm: MPI.Comm):
+    """A quadrilateral mesh of nx x ny corners from ``nodes(mx, my)`` on the order-p grid."""
+    x = nodes(order * (nx - 1) + 1, order * (ny - 1) + 1)
+    return create_mesh(comm, structured_quads(nx, ny, order), x, "quadrilateral", order)
 
 
-def chevron(n: int = 20, comm: MPI.Comm = MPI.COMM_WORLD):
-    """The chevron TFI quadrilateral mesh."""
-    return create_mesh(comm, structured_quads(n, n), chevron_nodes(n), "quadrilateral")
+def swan(n: int = 21, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The swan TFI quadrilateral mesh, n x n corners."""
+    return _tfi_mesh(lambda mx, my: swan_nodes(mx), n, n, order, comm)
+
+
+def chevron(n: int = 20, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The chevron TFI quadrilateral mesh, n x n corners (20 x 20 in the paper)."""
+    return _tfi_mesh(lambda mx, my: chevron_nodes(mx), n, n, order, comm)
+
+
+def _polyline(points) -> callable:
+    """The path through ``points`` parametrised by arc length on [0, 1]."""
+    points = np.asarray(points, dtype=float)
+    length = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    length /= length[-1]
+    return lambda u: np.stack(
+        [np.interp(u, length, points[:, 0]), np.interp(u, length, points[:, 1])], axis=-1
+    )
+
+
+# The rectangular horseshoe: a U-shaped channel opening downwards (DESIGN.md section 5).
+HORSESHOE_INNER = [(-1.0, -2.0), (-1.0, 0.0), (1.0, 0.0), (1.0, -2.0)]
+HORSESHOE_OUTER = [(-2.0, -2.0), (-2.0, 1.0), (2.0, 1.0), (2.0, -2.0)]
+
+
+def horseshoe_nodes(nx: int, ny: int) -> np.ndarray:
+    """TFI between the inner and outer paths, both uniform in arc length; nx along the U."""
+    return transfinite(
+        _polyline(HORSESHOE_INNER), _polyline(HORSESHOE_OUTER),
+        _polyline([HORSESHOE_INNER[0], HORSESHOE_OUTER[0]]),
+        _polyline([HORSESHOE_INNER[-1], HORSESHOE_OUTER[-1]]),
+        nx, ny,
+    )
+
+
+def horseshoe(n: int = 11, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The rectangular horseshoe TFI mesh: n corners across the channel, 5 (n - 1) + 1 along."""
+    return _tfi_mesh(horseshoe_nodes, 5 * (n - 1) + 1, n, order, comm)
 
 
 def unit_square_nodes(n: int) -> np.ndarray:
@@ -61,12 +112,31 @@ def perturbed_square_nodes(n: int, amplitude: float = 0.3, seed: int = 0) -> np.
 
 def perturbed_square(
     n: int = 21, cell: str = "quadrilateral", amplitude: float = 0.3, seed: int = 0,
-    comm: MPI.Comm = MPI.COMM_WORLD,
+    order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD,
 ):
-    """A randomly perturbed grid of the unit square, quadrilaterals or right triangles."""
-    quads = structured_quads(n, n)
-    cells = quads if cell == "quadrilateral" else split_quads(quads)
-    return create_mesh(comm, cells, perturbed_square_nodes(n, amplitude, seed), cell)
+    """A randomly perturbed grid of the unit square, quadrilaterals or right triangles.
+
+    Only the corner nodes are perturbed: higher-order nodes stay at their straight places.
+    """
+    x = perturbed_square_nodes(n, amplitude, seed)
+    cells = structured_quads(n, n)
+    if cell == "triangle":
+        cells, x = elevate_triangles(split_quads(cells), x, order)
+    elif order > 1:
+        cells = structured_quads(n, n, order)
+        x = _elevate_grid(x, n, order)
+    return create_mesh(comm, cells, x, cell, order)
+
+
+def _elevate_grid(x: np.ndarray, n: int, order: int) -> np.ndarray:
+    """Nodes of the order-p grid, bilinear in each cell of the n x n grid ``x``."""
+    m = order * (n - 1) + 1
+    grid = x.reshape(n, n, 2)
+    u = np.arange(m) / order
+    i = np.minimum(u.astype(int), n - 2)
+    f = (u - i)[:, None]
+    rows = grid[:, i] * (1 - f) + grid[:, i + 1] * f  # (n, m, 2): refined along x
+    return (rows[i] * (1 - f[:, :, None]) + rows[i + 1] * f[:, :, None]).reshape(-1, 2)
 
 
 def uniform_square(n: int = 11, cell: str = "quadrilateral", comm: MPI.Comm = MPI.COMM_WORLD):
@@ -106,16 +176,173 @@ def half_annulus_nodes(nx: int = 41, ny: int = 17, inner=(1.0, 0.5), outer=(2.0,
     )
 
 
-def half_annulus(nx: int = 41, ny: int = 17, comm: MPI.Comm = MPI.COMM_WORLD):
-    """A valid TFI quadrilateral grid of an elliptic half-annulus."""
-    return create_mesh(comm, structured_quads(nx, ny), half_annulus_nodes(nx, ny), "quadrilateral")
+def half_annulus(nx: int = 41, ny: int = 17, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
+    """A valid TFI quadrilateral grid of an elliptic half-annulus (curved cells for order 2)."""
+    return _tfi_mesh(half_annulus_nodes, nx, ny, order, comm)
 
 
-# Builders by name for the command line: each takes the number of nodes per side.
+# The engine: three valve chambers (squares with a circular hole each, O-grids), a domed head
+# above them (convex) and a cylinder below the middle one (two re-entrant corners).
+ENGINE_HOLE_RADII = (0.45, 0.3, 0.45)
+
+
+def _engine_head(x):
+    """Height of the domed cylinder head over the chambers' top edge y = 2."""
+    return 2.5 + 0.5 * np.sin(np.pi * np.asarray(x) / 6.0)
+
+
+def _engine_blocks(gmsh, n: int) -> None:
+    """The engine's 16 transfinite blocks in the current gmsh model (geo kernel)."""
+    geo = gmsh.model.geo
+    points, lines = {}, {}
+
+    def point(x, y):
+        key = (round(x, 12), round(y, 12))
+        if key not in points:
+            points[key] = geo.addPoint(x, y, 0.0)
+        return points[key]
+
+    def line(a, b, nodes, curve=None):
+        """Curve from point a to b, made once and reused reversed; ``curve`` makes it."""
+        if (b, a) in lines:
+            return -lines[(b, a)]
+        if (a, b) not in lines:
+            lines[(a, b)] = curve() if curve else geo.addLine(a, b)
+            geo.mesh.setTransfiniteCurve(lines[(a, b)], nodes)
+        return lines[(a, b)]
+
+    def block(loop):
+        surface = geo.addPlaneSurface([geo.addCurveLoop(loop)])
+        geo.mesh.setTransfiniteSurface(surface)
+        geo.mesh.setRecombine(2, surface)
+
+    for c, radius in enumerate(ENGINE_HOLE_RADII):
+        x0, centre = 2.0 * c, point(2.0 * c + 1.0, 1.0)
+        corners = [point(x0 + dx, dy) for dx, dy in [(0, 0), (2, 0), (2, 2), (0, 2)]]
+        on_circle = [
+            point(x0 + 1.0 + radius * np.cos(a), 1.0 + radius * np.sin(a))
+            for a in np.pi / 4 * np.array([5, 7, 1, 3])
+        ]
+        for k in range(4):
+            a, b = corners[k], corners[(k + 1) % 4]
+            p, q = on_circle[k], on_circle[(k + 1) % 4]
+            arc = line(p, q, n, lambda p=p, q=q, o=centre: geo.addCircleArc(p, o, q))
+            block([line(a, b, n), line(b, q, n), -arc, line(p, a, n)])
+        top = [point(x0 + t, _engine_head(x0 + t)) for t in np.linspace(0.0, 2.0, 9)]
+        dome = line(top[-1], top[0], n, lambda top=top: geo.addSpline(top[::-1]))
+        block([line(corners[3], corners[2], n), line(corners[2], top[-1], n // 2 + 1), dome,
+               line(top[0], corners[3], n // 2 + 1)])
+    below = [point(2.0, -1.5), point(4.0, -1.5)]
+    block([line(below[0], below[1], n), line(below[1], point(4.0, 0.0), n),
+           line(point(4.0, 0.0), point(2.0, 0.0), n), line(point(2.0, 0.0), below[0], n)])
+    geo.synchronize()
+
+
+def engine(n: int = 40, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The engine-like multi-block TFI mesh; n nodes per block side (14.5 n^2 nodes in all)."""
+    x = cells = None
+    if comm.rank == 0:
+        from ufl_smooth.io import gmsh_session, model_arrays
+
+        with gmsh_session() as gmsh:
+            gmsh.model.add("engine")
+            _engine_blocks(gmsh, n)
+            gmsh.model.mesh.generate(2)
+            gmsh.model.mesh.setOrder(order)
+            _, x, cells, _, _ = model_arrays(gmsh)
+    return create_mesh(comm, cells, x, "quadrilateral", order)
+
+
+def _delaunay_mesh(triangulation: dict, order: int, comm: MPI.Comm):
+    cells, x = elevate_triangles(triangulation["triangles"], triangulation["vertices"], order)
+    return create_mesh(comm, cells, x, "triangle", order)
+
+
+def random_delaunay(n: int = 100, order: int = 1, seed: int = 0, comm: MPI.Comm = MPI.COMM_WORLD):
+    """Delaunay triangles of n seeded random points in the unit square (Triangle)."""
+    import triangle
+
+    points = np.random.default_rng(seed).uniform(0.0, 1.0, size=(n, 2))
+    triangulation = triangle.triangulate({"vertices": points}) if comm.rank == 0 else None
+    return _delaunay_mesh(triangulation or _EMPTY, order, comm)
+
+
+_EMPTY = {"triangles": np.empty((0, 3), dtype=np.int64), "vertices": np.empty((0, 2))}
+
+
+def read_poly(path) -> dict:
+    """Vertices, segments and holes of a Triangle .poly file (1-based numbering)."""
+    rows = [line.split("#")[0].split() for line in open(path)]
+    rows = [r for r in rows if r]
+    nv = int(rows[0][0])
+    vertices = np.array(rows[1 : 1 + nv], dtype=float)[:, 1:3]
+    ns = int(rows[1 + nv][0])
+    segments = np.array(rows[2 + nv : 2 + nv + ns], dtype=np.int64)[:, 1:3] - 1
+    nh = int(rows[2 + nv + ns][0])
+    holes = np.array(rows[3 + nv + ns : 3 + nv + ns + nh], dtype=float)[:, 1:3]
+    return {"vertices": vertices, "segments": segments, "holes": holes}
+
+
+def _relocate(tri: dict, fraction: float, share: float, seed: int) -> dict:
+    """Move a share of the interior vertices part of the way to a neighbour (Section 7).
+
+    A move is kept only if every triangle round the vertex keeps its orientation, so the
+    result is a valid but poorer mesh, as the paper's relocated Lake Superior grid.
+    """
+    x, cells = tri["vertices"].copy(), tri["triangles"]
+    boundary = np.zeros(len(x), dtype=bool)
+    boundary[tri["segments"].ravel()] = True
+    rng = np.random.default_rng(seed)
+    interior = np.flatnonzero(~boundary)
+    chosen = rng.choice(interior, size=int(share * len(interior)), replace=False)
+
+    def areas(c):
+        p = x[cells[c]]
+        u, v = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+        return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+
+    for vertex in chosen:  # a one-off build step over a few dozen vertices
+        around = np.flatnonzero(np.any(cells == vertex, axis=1))
+        before, old = np.sign(areas(around)), x[vertex].copy()
+        neighbour = rng.choice(np.setdiff1d(cells[around], [vertex]))
+        x[vertex] = old + fraction * (x[neighbour] - old)
+        if np.any(np.sign(areas(around)) != before):
+            x[vertex] = old
+    return {**tri, "vertices": x}
+
+
+def lake_superior(
+    n: int = 1, order: int = 1, seed: int = 0, comm: MPI.Comm = MPI.COMM_WORLD
+):
+    """Lake Superior (518-vertex outline, 6 islands) meshed by Triangle, then degraded.
+
+    ``n`` refines: the maximum triangle area is the outline's bounding-box area / (400 n^2).
+    """
+    import triangle
+
+    tri = _EMPTY
+    if comm.rank == 0:
+        poly = read_poly(importlib.resources.files("ufl_smooth") / "data" / "lake_superior.poly")
+        box = np.ptp(poly["vertices"], axis=0).prod()
+        tri = triangle.triangulate(poly, f"pq30a{box / (400 * n * n):.8f}")
+        tri = _relocate(tri, fraction=0.7, share=0.05, seed=seed)
+    return _delaunay_mesh(tri, order, comm)
+
+
+# The paper's six grids (Section 7) in Table 1's order, with their default resolution.
+PAPER_GRIDS = {
+    "horseshoe": horseshoe,
+    "chevron": chevron,
+    "swan": swan,
+    "random-delaunay": random_delaunay,
+    "lake-superior": lake_superior,
+    "engine": engine,
+}
+
+# Builders by name for the command line: each takes a resolution n and an element order.
 BUILDERS = {
-    "swan": lambda n=21: swan(n),
-    "chevron": lambda n=20: chevron(n),
-    "perturbed-square": lambda n=21: perturbed_square(n),
-    "perturbed-triangles": lambda n=21: perturbed_square(n, "triangle"),
-    "half-annulus": lambda n=41: half_annulus(n, max(3, (n + 1) // 2 - 3)),
+    **PAPER_GRIDS,
+    "perturbed-square": lambda n=21, order=1: perturbed_square(n, order=order),
+    "perturbed-triangles": lambda n=21, order=1: perturbed_square(n, "triangle", order=order),
+    "half-annulus": lambda n=41, order=1: half_annulus(n, max(3, (n + 1) // 2 - 3), order),
 }

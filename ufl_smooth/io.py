@@ -55,22 +55,29 @@ def _read_rank0(path: pathlib.Path):
             gmsh.open(str(path))
         except Exception as error:
             raise MeshFileError(f"{path}: not a readable gmsh mesh ({error})") from None
-        tags, coords, _ = gmsh.model.mesh.getNodes()
-        types, _, nodes = gmsh.model.mesh.getElements(dim=2)
-        if len(types) == 0:
-            has3d = len(gmsh.model.mesh.getElements(dim=3)[0]) > 0
-            kind = "a 3D mesh" if has3d else "no 2D cells (a 1D mesh or an empty file?)"
-            raise MeshFileError(f"{path}: {kind}; ufl-smooth smooths 2D meshes")
-        if len(gmsh.model.mesh.getElements(dim=3)[0]) > 0:
-            raise MeshFileError(f"{path}: a 3D mesh; ufl-smooth smooths 2D meshes")
-        if len(types) > 1:
-            raise MeshFileError(f"{path}: mixed cell types {list(types)} are not supported")
-        gmsh_type, nodes = int(types[0]), nodes[0]
-        if gmsh_type not in GMSH_CELLS:
-            name = gmsh.model.mesh.getElementProperties(gmsh_type)[0]
-            raise MeshFileError(f"{path}: unsupported cell type '{name}' (gmsh type {gmsh_type})")
-        cell, degree = GMSH_CELLS[gmsh_type]
-        nodes_per_cell = gmsh.model.mesh.getElementProperties(gmsh_type)[3]
+        return model_arrays(gmsh, path)
+
+
+def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
+    """Node tags, nodes, cells (dolfinx order), cell name and degree of the current model."""
+    import dolfinx.io.gmsh  # noqa: F401
+
+    tags, coords, _ = gmsh.model.mesh.getNodes()
+    types, _, nodes = gmsh.model.mesh.getElements(dim=2)
+    if len(types) == 0:
+        has3d = len(gmsh.model.mesh.getElements(dim=3)[0]) > 0
+        kind = "a 3D mesh" if has3d else "no 2D cells (a 1D mesh or an empty file?)"
+        raise MeshFileError(f"{path}: {kind}; ufl-smooth smooths 2D meshes")
+    if len(gmsh.model.mesh.getElements(dim=3)[0]) > 0:
+        raise MeshFileError(f"{path}: a 3D mesh; ufl-smooth smooths 2D meshes")
+    if len(types) > 1:
+        raise MeshFileError(f"{path}: mixed cell types {list(types)} are not supported")
+    gmsh_type, nodes = int(types[0]), nodes[0]
+    if gmsh_type not in GMSH_CELLS:
+        name = gmsh.model.mesh.getElementProperties(gmsh_type)[0]
+        raise MeshFileError(f"{path}: unsupported cell type '{name}' (gmsh type {gmsh_type})")
+    cell, degree = GMSH_CELLS[gmsh_type]
+    nodes_per_cell = gmsh.model.mesh.getElementProperties(gmsh_type)[3]
     coords = coords.reshape(-1, 3)
     if not np.all(np.isfinite(coords)):
         raise MeshFileError(f"{path}: node coordinates contain NaN or infinity")
@@ -88,8 +95,6 @@ def _read_rank0(path: pathlib.Path):
 
 def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMesh:
     """Read every 2D cell of a gmsh .msh file into a ghosted dolfinx mesh."""
-    import dolfinx.io.gmsh  # noqa: F401
-
     path = pathlib.Path(path)
     data, error = None, None
     if comm.rank == 0:

@@ -28,11 +28,53 @@ def create_mesh(
     )
 
 
-def structured_quads(nx: int, ny: int) -> np.ndarray:
-    """Cells of an nx x ny-node tensor grid (node i + nx j) in dolfinx's quad order."""
+def _reference_points(cell: str, degree: int) -> np.ndarray:
+    """The equispaced Lagrange nodes of the basix reference cell, in dolfinx's order."""
+    element = basix.create_element(
+        basix.ElementFamily.P, basix.CellType[cell], degree, basix.LagrangeVariant.equispaced
+    )
+    return element.points
+
+
+def structured_quads(nx: int, ny: int, degree: int = 1) -> np.ndarray:
+    """Cells of a tensor grid of nx x ny cell corners in dolfinx's order.
+
+    The grid has (degree (nx - 1) + 1) x (degree (ny - 1) + 1) nodes, node i + n j at column
+    i, row j, so a degree-p mesh takes its nodes from a TFI on the finer grid.
+    """
+    n = degree * (nx - 1) + 1
+    steps = np.rint(degree * _reference_points("quadrilateral", degree)).astype(np.int64)
     i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="xy")
-    v0 = (i + nx * j).ravel()
-    return np.stack([v0, v0 + 1, v0 + nx, v0 + nx + 1], axis=1)
+    corner = (degree * i + n * degree * j).ravel()
+    return corner[:, None] + steps[None, :, 0] + n * steps[None, :, 1]
+
+
+def elevate_triangles(cells: np.ndarray, x: np.ndarray, degree: int) -> tuple:
+    """Straight-sided degree-p triangles from linear ones: (cells, nodes).
+
+    A node is identified by the vertices it lies between and its barycentric weights, so the
+    nodes on a shared edge are made once.
+    """
+    if degree == 1:
+        return cells, x
+    weights = np.rint(degree * _barycentric(_reference_points("triangle", degree))).astype(int)
+    # Key of node k of every cell: its (vertex, weight) pairs sorted by vertex.
+    vertices = np.repeat(cells[:, None, :], len(weights), axis=1)
+    w = np.broadcast_to(weights, vertices.shape)
+    vertices = np.where(w > 0, vertices, -1)
+    order = np.argsort(vertices, axis=2)
+    keys = np.concatenate(
+        [np.take_along_axis(vertices, order, 2), np.take_along_axis(w, order, 2)], axis=2
+    ).reshape(-1, 6)
+    unique, first, index = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    points = np.einsum("npk,nkd->npd", np.broadcast_to(weights, vertices.shape) / degree,
+                       x[cells]).reshape(-1, x.shape[1])
+    return index.reshape(len(cells), -1), points[first]
+
+
+def _barycentric(points: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (vertex 0, 1, 2) of reference-triangle points."""
+    return np.column_stack([1 - points.sum(axis=1), points[:, 0], points[:, 1]])
 
 
 def split_quads(quads: np.ndarray, diagonal: str = "right") -> np.ndarray:

@@ -37,7 +37,8 @@ class SmoothingProblem:
         petsc_options_prefix: options prefix of the SNES and its objects (required).
         petsc_options: options set on the SNES (and its KSP/PC) under that prefix.
         jacobian: ``"newton"``, ``"picard"``, or a policy such as
-            :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step.
+            :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step for
+            the Jacobian and the line search type (its ``linesearch`` dict) of that step.
     """
 
     def __init__(
@@ -136,6 +137,7 @@ class SmoothingProblem:
         """Ask the policy for this step's Jacobian; it may first send x back to a checkpoint."""
         x = snes.getSolution()
         self._mode, restore = self.jacobian(snes, x)
+        snes.getLineSearch().setType(self.jacobian.linesearch[self._mode])
         if restore:
             self.jacobian.restore(x)
             self._residual(snes, x, snes.getFunction()[0])

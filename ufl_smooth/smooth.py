@@ -200,7 +200,10 @@ def smooth(
     # Round-off floor: residual entries scale like coordinates, so ||F|| below 1e-12 ||X|| is
     # as solved as it gets (the identity case starts there, with ||F0|| ~ 0).
     atol = 1e-12 * X.x.petsc_vec.norm()
-    options = {"snes_rtol": rtol, "snes_atol": atol, "snes_max_it": max_it} | (petsc_options or {})
+    options = {"snes_rtol": rtol, "snes_atol": atol, "snes_max_it": max_it}
+    if solver == "auto":  # a failed Newton line search is the policy's to reject, not fatal
+        options["snes_max_fail"] = max_it
+    options |= petsc_options or {}
     problem = SmoothingProblem(
         X, target_map, [bc], petsc_options_prefix=petsc_options_prefix,
         petsc_options=options, jacobian=policy,

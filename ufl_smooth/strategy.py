@@ -14,14 +14,23 @@ class PicardNewtonSwitch:
     by ``factor`` below that point; then Newton is tried again. Newton is tried first unless
     the input is folded.
 
+    Newton steps are taken with the ``l2`` line search (minimising ||F||^2 along the step), Picard
+    steps in full: a Picard step is the solve K(T) X = f, not a descent direction for ||F||.
+    On the engine grid (40 nodes per block side) full Newton steps diverge from a valid mesh;
+    with ``l2`` it converges in 8 steps (``benchmarks/bench_strategies.py``).
+
     Args:
         count_inverted: the number of inverted cells at the current iterate.
         factor: residual reduction Picard must reach before Newton is tried again.
+        newton_linesearch: SNES line search type of the Newton steps.
     """
 
-    def __init__(self, count_inverted: Callable[[], int], factor: float = 0.5):
+    def __init__(
+        self, count_inverted: Callable[[], int], factor: float = 0.5, newton_linesearch="l2"
+    ):
         self.count_inverted = count_inverted
         self.factor = factor
+        self.linesearch = {"newton": newton_linesearch, "picard": "basic"}
         self.modes: list[str] = []
         self.rejected = 0
         self._last = None  # (mode, fnorm, inverted) where the previous step started
