@@ -90,7 +90,10 @@ def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
     if np.any(index >= len(tags)) or np.any(tags[np.minimum(index, len(tags) - 1)] != nodes):
         raise MeshFileError(f"{path}: cells refer to missing nodes")
     perm = dolfinx.io.gmsh.cell_perm_array(dolfinx.mesh.to_type(cell), nodes_per_cell)
-    return tags, coords[order, :2], index[:, perm], cell, degree
+    # Nodes of no cell (a circle's centre, say) are left out: dolfinx would drop them.
+    used, index = np.unique(index, return_inverse=True)
+    index = index.reshape(-1, nodes_per_cell)
+    return tags[used], coords[order][used, :2], index[:, perm], cell, degree
 
 
 def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMesh:

@@ -19,7 +19,7 @@ def create_mesh(
         "Lagrange", cell, degree, basix.LagrangeVariant.equispaced, shape=(2,)
     )
     if comm.rank != 0:
-        cells = np.empty((0, cells.shape[1] if cells.ndim == 2 else 0), dtype=np.int64)
+        cells = np.empty((0, len(_reference_points(cell, degree))), dtype=np.int64)
         x = np.empty((0, 2))
     partitioner = dolfinx.mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.shared_facet, 2)
     return dolfinx.mesh.create_mesh(
