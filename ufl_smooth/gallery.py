@@ -253,8 +253,11 @@ def engine(n: int = 40, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
     return create_mesh(comm, cells, x, "quadrilateral", order)
 
 
-def _delaunay_mesh(triangulation: dict, order: int, comm: MPI.Comm):
-    cells, x = elevate_triangles(triangulation["triangles"], triangulation["vertices"], order)
+def _delaunay_mesh(triangulation: dict | None, order: int, comm: MPI.Comm):
+    """A triangle mesh from Triangle's output on rank 0 (``None`` elsewhere)."""
+    cells = x = None
+    if comm.rank == 0:
+        cells, x = elevate_triangles(triangulation["triangles"], triangulation["vertices"], order)
     return create_mesh(comm, cells, x, "triangle", order)
 
 
@@ -264,10 +267,7 @@ def random_delaunay(n: int = 100, order: int = 1, seed: int = 0, comm: MPI.Comm 
 
     points = np.random.default_rng(seed).uniform(0.0, 1.0, size=(n, 2))
     triangulation = triangle.triangulate({"vertices": points}) if comm.rank == 0 else None
-    return _delaunay_mesh(triangulation or _EMPTY, order, comm)
-
-
-_EMPTY = {"triangles": np.empty((0, 3), dtype=np.int64), "vertices": np.empty((0, 2))}
+    return _delaunay_mesh(triangulation, order, comm)
 
 
 def read_poly(path) -> dict:
@@ -320,7 +320,7 @@ def lake_superior(
     """
     import triangle
 
-    tri = _EMPTY
+    tri = None
     if comm.rank == 0:
         poly = read_poly(importlib.resources.files("ufl_smooth") / "data" / "lake_superior.poly")
         box = np.ptp(poly["vertices"], axis=0).prod()
