@@ -3,6 +3,11 @@
 import numpy as np
 from mpi4py import MPI
 
+from ufl_smooth.orientation import mesh_orientation
+from ufl_smooth.problem import SmoothingProblem
+from ufl_smooth.smooth import boundary_condition, coordinate_function
+from ufl_smooth.target import build_target
+
 
 def nodes_by_input_index(mesh) -> dict:
     """Owned node positions keyed by input global index, gathered on every rank."""
@@ -18,3 +23,48 @@ def nodes_by_input_index(mesh) -> dict:
 
 def max_over_ranks(value: float) -> float:
     return MPI.COMM_WORLD.allreduce(value, op=MPI.MAX)
+
+
+def smoothing_problem(mesh, target="neighbour", boundary="continuous", jacobian="newton"):
+    X = coordinate_function(mesh)
+    bc = boundary_condition(X)
+    target_map = None if target == "current" else build_target(
+        X, target, boundary, orientation=mesh_orientation(X))
+    problem = SmoothingProblem(X, target_map, [bc], petsc_options_prefix="test_",
+                               jacobian=jacobian)
+    return problem, X, bc
+
+
+def interior_perturbation(X, bc):
+    """A smooth, rank-independent direction vanishing on the boundary."""
+    x = X.x.array.reshape(-1, 2)
+    dX = np.column_stack([np.sin(7 * x[:, 0] + 3 * x[:, 1]), np.cos(5 * x[:, 0] - 4 * x[:, 1])])
+    dX = dX.ravel()
+    dofs = bc.dof_indices()[0]
+    dX[dofs] = 0.0
+    return dX
+
+
+def taylor_orders(mesh, target, boundary) -> np.ndarray:
+    """Observed orders of |F(X + h dX) - F(X) - h J dX| over h = 1e-2 / 2^k, k = 0..4."""
+    problem, X, bc = smoothing_problem(mesh, target, boundary)
+    snes = problem.solver
+    x0 = X.x.petsc_vec.copy()
+    F0 = x0.duplicate()
+    problem._residual(snes, x0, F0)
+    problem._jacobian(snes, x0, problem._A, problem._A)
+    dx = x0.duplicate()
+    dx.array_w[:] = interior_perturbation(X, bc)[: len(dx.array_r)]
+    Jdx = x0.duplicate()
+    problem._A.mult(dx, Jdx)
+    remainders = []
+    for h in [1e-2 / 2**k for k in range(5)]:
+        x = x0.copy()
+        x.axpy(h, dx)
+        F = x0.duplicate()
+        problem._residual(snes, x, F)
+        F.axpy(-1.0, F0)
+        F.axpy(-h, Jdx)
+        remainders.append(F.norm())
+    problem.destroy()
+    return np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))

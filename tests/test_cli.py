@@ -108,3 +108,22 @@ def test_unconverged_writes_nothing(swan_msh):
     assert not out.exists()
     leftovers = [p for p in swan_msh.parent.iterdir() if p.name.startswith(".")]
     assert leftovers == []
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize(("name", "gmsh_type"), [("annulus", 9), ("annulus-quads", 10)])
+def test_second_order_round_trip(tmp_path, name, gmsh_type):
+    """An order-2 gmsh file in, the same file with moved interior nodes out; the mid-edge
+    nodes of the circles stay on them."""
+    source, out = tmp_path / "in.msh", tmp_path / "out.msh"
+    assert main(["gallery", name, "--n", "4", "--order", "2", "-o", str(source)]) == 0
+    assert main([str(source), "-o", str(out), "-q"]) == 0
+    before, after = _read(source), _read(out)
+    assert np.array_equal(before[0], after[0]) and before[2:] == after[2:]
+    with gmsh_session():
+        gmsh.open(str(out))
+        assert list(gmsh.model.mesh.getElementTypes(2)) == [gmsh_type]
+    radius = np.linalg.norm(before[1][:, :2], axis=1)
+    on_circle = (np.abs(radius - 1) < 1e-12) | (np.abs(radius - 0.5) < 1e-12)
+    assert np.abs(after[1][on_circle] - before[1][on_circle]).max() <= 1e-12
+    assert np.abs(after[1][~on_circle] - before[1][~on_circle]).max() > 1e-4

@@ -2,45 +2,22 @@
 
 import numpy as np
 import pytest
-from helpers import max_over_ranks, nodes_by_input_index
+from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem, taylor_orders
 from mpi4py import MPI
 from petsc4py import PETSc
 
 import ufl_smooth
 from ufl_smooth import gallery
-from ufl_smooth.orientation import mesh_orientation
-from ufl_smooth.problem import SmoothingProblem
 from ufl_smooth.smooth import boundary_condition, coordinate_function
-from ufl_smooth.target import build_target
 
 pytestmark = pytest.mark.mpi
-
-
-def _problem(mesh, target="neighbour", boundary="continuous", jacobian="newton"):
-    X = coordinate_function(mesh)
-    bc = boundary_condition(X)
-    target_map = None if target == "current" else build_target(
-        X, target, boundary, orientation=mesh_orientation(X))
-    problem = SmoothingProblem(X, target_map, [bc], petsc_options_prefix="test_",
-                               jacobian=jacobian)
-    return problem, X, bc
-
-
-def _interior_perturbation(X, bc):
-    """A smooth, rank-independent direction vanishing on the boundary."""
-    x = X.x.array.reshape(-1, 2)
-    dX = np.column_stack([np.sin(7 * x[:, 0] + 3 * x[:, 1]), np.cos(5 * x[:, 0] - 4 * x[:, 1])])
-    dX = dX.ravel()
-    dofs = bc.dof_indices()[0]
-    dX[dofs] = 0.0
-    return dX
 
 
 @pytest.mark.parametrize("cell", ["quadrilateral", "triangle"])
 def test_identity_property(cell):
     """With the input mesh's own metric, the input mesh solves the system (Section 6)."""
     mesh = gallery.perturbed_square(13, cell, amplitude=0.4)
-    problem, X, _ = _problem(mesh, target="current")
+    problem, X, _ = smoothing_problem(mesh, target="current")
     F = problem.residual_norm()
     problem.solver.computeJacobian(problem._x, problem._A)
     scale = problem._A.norm() * X.x.petsc_vec.norm()
@@ -75,27 +52,7 @@ def test_neighbour_fixed_points(build):
 def test_taylor_jacobian(cell, target, boundary):
     """|F(X + h dX) - F(X) - h J dX| falls like h^2: the chain-rule Jacobian is exact."""
     mesh = gallery.perturbed_square(9, cell, amplitude=0.4, seed=3)
-    problem, X, bc = _problem(mesh, target, boundary)
-    snes = problem.solver
-    x0 = X.x.petsc_vec.copy()
-    F0 = x0.duplicate()
-    problem._residual(snes, x0, F0)
-    problem._jacobian(snes, x0, problem._A, problem._A)
-    dx = x0.duplicate()
-    dx.array_w[:] = _interior_perturbation(X, bc)[: len(dx.array_r)]
-    Jdx = x0.duplicate()
-    problem._A.mult(dx, Jdx)
-    remainders = []
-    steps = [1e-2 / 2**k for k in range(5)]
-    for h in steps:
-        x = x0.copy()
-        x.axpy(h, dx)
-        F = x0.duplicate()
-        problem._residual(snes, x, F)
-        F.axpy(-1.0, F0)
-        F.axpy(-h, Jdx)
-        remainders.append(F.norm())
-    orders = np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
+    orders = taylor_orders(mesh, target, boundary)
     assert orders.min() >= 1.9, orders
 
 

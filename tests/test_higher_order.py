@@ -3,11 +3,13 @@
 import dolfinx
 import numpy as np
 import pytest
-from helpers import max_over_ranks
+from helpers import max_over_ranks, nodes_by_input_index, taylor_orders
 from mpi4py import MPI
 
 import ufl_smooth
+from ufl_smooth import gallery
 from ufl_smooth.meshes import create_mesh
+from ufl_smooth.smooth import boundary_condition, coordinate_function, mesh_with_coordinates
 
 pytestmark = pytest.mark.mpi
 
@@ -55,3 +57,54 @@ def test_dolfinx_unit_square_mixed_vertex_order():
     result = ufl_smooth.smooth(mesh, target="neighbour")
     assert result.converged and result.inverted_cells_before == 0
     assert np.abs(result.mesh.geometry.x - mesh.geometry.x).max() <= 1e-10
+
+
+def _perturbed(mesh, amplitude):
+    """Interior nodes moved by a smooth, rank-independent field; boundary nodes kept."""
+    X = coordinate_function(mesh)
+    x = X.x.array.reshape(-1, 2)
+    shift = amplitude * np.column_stack([np.sin(41 * x[:, 0] + 13 * x[:, 1]),
+                                         np.cos(37 * x[:, 0] - 29 * x[:, 1])]).ravel()
+    shift[boundary_condition(X).dof_indices()[0]] = 0.0
+    X.x.array[:] += shift
+    return mesh_with_coordinates(X)
+
+
+@pytest.mark.parametrize("cell", ["triangle", "quadrilateral"])
+def test_curved_annulus_keeps_every_boundary_node(cell):
+    """Mid-edge nodes on the circles stay on them to 1e-12; the folded P2 mesh untangles."""
+    mesh = _perturbed(gallery.annulus(6, 2, cell), 0.04)
+    before = nodes_by_input_index(mesh)
+    result = ufl_smooth.smooth(mesh)
+    assert result.inverted_cells_before > 0
+    assert result.converged and result.inverted_cells_after == 0
+    after = nodes_by_input_index(result.mesh)
+    radius = np.linalg.norm(before, axis=1)
+    on_circle = (np.abs(radius - 1) < 1e-12) | (np.abs(radius - 0.5) < 1e-12)
+    assert on_circle.sum() == 240  # 60 edges per circle, corner and mid-edge nodes
+    assert np.abs(after[on_circle] - before[on_circle]).max() <= 1e-12
+    assert np.abs(after[~on_circle] - before[~on_circle]).max() > 1e-3
+
+
+@pytest.mark.parametrize(("cell", "target", "boundary"), [
+    ("quadrilateral", "neighbour", "continuous"),
+    ("quadrilateral", "orthogonal", "spacing"),
+    ("triangle", "neighbour", "continuous"),
+    ("triangle", "paper-eq31", "orthogonal"),
+])
+def test_taylor_jacobian_second_order(cell, target, boundary):
+    """The exact Jacobian holds for P2 and Q2: the Taylor remainder falls like h^2."""
+    mesh = _perturbed(gallery.annulus(3, 2, cell), 0.01)
+    assert taylor_orders(mesh, target, boundary).min() >= 1.9
+
+
+@pytest.mark.parametrize("cell", ["triangle", "quadrilateral"])
+def test_second_order_serial_equals_parallel(cell):
+    world = ufl_smooth.smooth(_perturbed(gallery.annulus(4, 2, cell), 0.02))
+    alone = ufl_smooth.smooth(
+        _perturbed(gallery.annulus(4, 2, cell, comm=MPI.COMM_SELF), 0.02),
+        petsc_options_prefix=f"self{MPI.COMM_WORLD.rank}_",
+    )
+    assert world.converged and alone.converged and world.iterations == alone.iterations
+    x_alone = alone.mesh.geometry.x[:, :2][np.argsort(alone.mesh.geometry.input_global_indices)]
+    assert np.abs(nodes_by_input_index(world.mesh) - x_alone).max() <= 1e-10

@@ -56,7 +56,9 @@ def gallery_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ufl-smooth gallery", description="Write a test grid as .msh.")
     parser.add_argument("name", choices=sorted(BUILDERS))
     parser.add_argument("-o", "--output", type=pathlib.Path, required=True)
-    parser.add_argument("--n", type=int, default=None, help="nodes per side")
+    parser.add_argument("--n", type=int, default=None,
+                        help="resolution (nodes per side for TFI grids; see the builder)")
+    parser.add_argument("--order", type=int, choices=(1, 2), default=1, help="element order")
     return parser
 
 
@@ -109,7 +111,7 @@ def run_gallery(argv: list[str]) -> int:
     from ufl_smooth.io import write_new_msh
 
     args = gallery_parser().parse_args(argv)
-    kwargs = {} if args.n is None else {"n": args.n}
+    kwargs = {"order": args.order} | ({} if args.n is None else {"n": args.n})
     write_new_msh(BUILDERS[args.name](**kwargs), args.output)
     return 0
 

@@ -253,6 +253,51 @@ def engine(n: int = 40, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
     return create_mesh(comm, cells, x, "quadrilateral", order)
 
 
+def annulus(
+    n: int = 8, order: int = 2, cell: str = "triangle", inner: float = 0.5,
+    comm: MPI.Comm = MPI.COMM_WORLD,
+):
+    """An annulus (radii ``inner`` and 1) meshed by gmsh, n cells across its width.
+
+    Quadrilaterals are a structured O-grid (transfinite, 4 blocks); triangles are gmsh's
+    unstructured mesh. gmsh places the degree-2 nodes of boundary edges on the circles.
+    """
+    x = cells = None
+    if comm.rank == 0:
+        from ufl_smooth.io import gmsh_session, model_arrays
+
+        with gmsh_session() as gmsh:
+            gmsh.model.add("annulus")
+            geo = gmsh.model.geo
+            centre = geo.addPoint(0.0, 0.0, 0.0)
+            angles = np.pi / 2 * np.arange(4)
+            rings = [[geo.addPoint(r * np.cos(a), r * np.sin(a), 0.0) for a in angles]
+                     for r in (inner, 1.0)]
+            arcs = [[geo.addCircleArc(p[k], centre, p[(k + 1) % 4]) for k in range(4)]
+                    for p in rings]
+            around = int(np.ceil(np.pi / 2 * (1 + inner) / 2 / ((1 - inner) / n)))
+            if cell == "quadrilateral":
+                spokes = [geo.addLine(rings[0][k], rings[1][k]) for k in range(4)]
+                for k in range(4):
+                    loop = [arcs[0][k], spokes[(k + 1) % 4], -arcs[1][k], -spokes[k]]
+                    surface = geo.addPlaneSurface([geo.addCurveLoop(loop)])
+                    geo.mesh.setTransfiniteSurface(surface)
+                    geo.mesh.setRecombine(2, surface)
+                for spoke in spokes:
+                    geo.mesh.setTransfiniteCurve(spoke, n + 1)
+            else:
+                geo.addPlaneSurface([geo.addCurveLoop(arcs[1]), geo.addCurveLoop(arcs[0])])
+            for arc in arcs[0] + arcs[1]:
+                geo.mesh.setTransfiniteCurve(arc, around + 1)
+            geo.synchronize()
+            gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+            gmsh.option.setNumber("Mesh.MeshSizeMax", (1 - inner) / n)
+            gmsh.model.mesh.generate(2)
+            gmsh.model.mesh.setOrder(order)
+            _, x, cells, _, _ = model_arrays(gmsh)
+    return create_mesh(comm, cells, x, cell, order)
+
+
 def _delaunay_mesh(triangulation: dict | None, order: int, comm: MPI.Comm):
     """A triangle mesh from Triangle's output on rank 0 (``None`` elsewhere)."""
     cells = x = None
@@ -345,4 +390,6 @@ BUILDERS = {
     "perturbed-square": lambda n=21, order=1: perturbed_square(n, order=order),
     "perturbed-triangles": lambda n=21, order=1: perturbed_square(n, "triangle", order=order),
     "half-annulus": lambda n=41, order=1: half_annulus(n, max(3, (n + 1) // 2 - 3), order),
+    "annulus": lambda n=8, order=1: annulus(n, order),
+    "annulus-quads": lambda n=8, order=1: annulus(n, order, "quadrilateral"),
 }

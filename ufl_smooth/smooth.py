@@ -96,8 +96,8 @@ def mesh_with_coordinates(X: dolfinx.fem.Function) -> dolfinx.mesh.Mesh:
     """A new mesh with X's topology and node positions X (node numbering kept)."""
     mesh = X.function_space.mesh
     geometry = mesh.geometry
-    x = np.zeros_like(geometry.x)
-    x[geometry.dofmaps[0], :2] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
+    x = np.zeros((geometry.x.shape[0], 2))  # (nodes, gdim): a 2D geometry, like the input's
+    x[geometry.dofmaps[0]] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
     new_geometry = dolfinx.mesh.create_geometry(
         geometry.index_map(), geometry.dofmaps[0], geometry.cmaps[0], x,
         geometry.input_global_indices,
