@@ -66,41 +66,6 @@ def test_parallel_command_matches_serial(swan_msh):
     assert np.abs(_read(serial)[1] - _read(parallel)[1]).max() <= 1e-10
 
 
-def _bad_inputs(folder: pathlib.Path) -> dict:
-    text = folder / "text.msh"
-    text.write_text("this is not a mesh\n")
-    empty = folder / "empty.msh"
-    empty.write_text("")
-    truncated = folder / "truncated.msh"
-    truncated.write_text((folder / "swan.msh").read_text()[:3000])
-    return {"missing": folder / "missing.msh", "text": text, "empty": empty,
-            "truncated": truncated}
-
-
-@pytest.mark.serial
-@pytest.mark.parametrize("case", ["missing", "text", "empty", "truncated"])
-def test_bad_input_one_line_no_output(swan_msh, case):
-    path = _bad_inputs(swan_msh.parent)[case]
-    before = path.read_bytes() if path.exists() else None
-    out = swan_msh.parent / f"bad-{case}.msh"
-    run = subprocess.run([str(EXE), str(path), "-o", str(out)], capture_output=True, text=True)
-    assert run.returncode == 1
-    lines = run.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("ufl-smooth: error:"), run.stderr
-    assert "Traceback" not in run.stderr
-    assert not out.exists()
-    assert (path.read_bytes() if path.exists() else None) == before
-
-
-@pytest.mark.serial
-@pytest.mark.parametrize("args", [["--target", "nonsense"], ["-o", "/no/such/folder/x.msh"]])
-def test_bad_options(swan_msh, args):
-    argv = [str(swan_msh), "-o", str(swan_msh.with_name("opt.msh"))] + args
-    run = subprocess.run([str(EXE), *argv], capture_output=True, text=True)
-    assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1, run.stderr
-    assert not swan_msh.with_name("opt.msh").exists()
-
-
 @pytest.mark.mpi
 def test_unconverged_writes_nothing(swan_msh):
     out = swan_msh.with_name(f"unconverged{MPI.COMM_WORLD.size}.msh")

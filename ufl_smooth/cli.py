@@ -1,4 +1,4 @@
-"""The ``ufl-smooth`` command: smooth a gmsh .msh file, or build a gallery grid.
+"""The ``ufl-smooth`` command: smooth a mesh file, report its quality, or build a test grid.
 
 Errors end with one line on stderr and a non-zero exit: 1 for bad input or options, 2 for a
 run that did not converge (no output mesh is written then).
@@ -28,15 +28,20 @@ class _Parser(argparse.ArgumentParser):
 
 
 def smooth_parser() -> argparse.ArgumentParser:
-    """Options of ``ufl-smooth INPUT.msh -o OUTPUT.msh``."""
+    """Options of ``ufl-smooth INPUT -o OUTPUT``."""
     from ufl_smooth.smooth import SOLVERS
     from ufl_smooth.target import BOUNDARY_RULES, TARGETS
 
-    parser = _Parser(prog="ufl-smooth", description="Smooth and untangle a 2D gmsh mesh "
-                     "(Hansen et al.'s finite-element elliptic method).")
-    parser.add_argument("input", type=pathlib.Path, help="input mesh (.msh)")
-    parser.add_argument("-o", "--output", type=pathlib.Path, required=True,
-                        help="output mesh (.msh)")
+    parser = _Parser(prog="ufl-smooth", description="Smooth and untangle a 2D mesh "
+                     "(Hansen et al.'s finite-element elliptic method). Subcommands: "
+                     "'ufl-smooth quality FILE', 'ufl-smooth gallery NAME -o FILE'.")
+    parser.add_argument("input", type=pathlib.Path, help="input mesh (.msh or .xdmf)")
+    parser.add_argument("-o", "--output", type=pathlib.Path,
+                        help="output mesh (.msh, .xdmf or .bp, by suffix)")
+    parser.add_argument("--in-place", action="store_true",
+                        help="replace the input file (only when smoothing succeeded)")
+    parser.add_argument("--keep-unconverged", action="store_true",
+                        help="write an unconverged result as OUTPUT.unconverged.SUFFIX")
     parser.add_argument("--target", choices=TARGETS, default="auto")
     parser.add_argument("--boundary", choices=BOUNDARY_RULES, default="continuous")
     parser.add_argument("--delta", type=float, default=None,
@@ -45,6 +50,8 @@ def smooth_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rtol", type=float, default=1e-6)
     parser.add_argument("--max-it", type=int, default=50)
     parser.add_argument("--report", type=pathlib.Path, help="write a JSON report here")
+    parser.add_argument("--plot", type=pathlib.Path,
+                        help="draw the mesh before and after (PNG), coloured by quality")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     return parser
 
@@ -68,40 +75,104 @@ def _progress(iteration: int, fnorm: float, nsf: float, inverted: int) -> None:
               file=sys.stderr, flush=True)
 
 
-def run_smooth(argv: list[str]) -> int:
-    """Smooth INPUT into OUTPUT; return the exit status."""
-    import ufl_smooth
-    from ufl_smooth.io import atomic_path, read_msh, write_msh
+def _output_path(args) -> pathlib.Path:
+    """The output file: a known suffix, in an existing folder, not the input (unless in place)."""
+    from ufl_smooth.io import SUFFIXES
 
-    args = smooth_parser().parse_args(argv)
-    if args.output.suffix != ".msh":
-        raise CliError(f"{args.output}: the output must be a .msh file")
+    if args.in_place:
+        if args.output is not None and args.output.resolve() != args.input.resolve():
+            raise CliError("--in-place writes to the input: do not give another -o")
+        return args.input
+    if args.output is None:
+        raise CliError("ufl-smooth: the following arguments are required: -o/--output "
+                       "(or --in-place)")
+    if args.output.suffix not in SUFFIXES:
+        raise CliError(f"{args.output}: unknown output format (use {', '.join(SUFFIXES)})")
     if not args.output.parent.is_dir():
         raise CliError(f"{args.output.parent}: output folder does not exist")
     if args.output.resolve() == args.input.resolve():
-        raise CliError(f"{args.output}: refusing to overwrite the input")
+        raise CliError(f"{args.output}: refusing to overwrite the input (use --in-place)")
+    return args.output
+
+
+def run_smooth(argv: list[str]) -> int:
+    """Smooth INPUT into OUTPUT; return the exit status."""
+    import ufl_smooth
+    from ufl_smooth.io import atomic_path, read_mesh, write_mesh
+
+    args = smooth_parser().parse_args(argv)
+    output = _output_path(args)
     if args.rtol <= 0 or args.max_it < 1:
         raise CliError("--rtol must be positive and --max-it at least 1")
-    source = read_msh(args.input)
+    if args.plot is not None and not args.plot.parent.is_dir():
+        raise CliError(f"{args.plot.parent}: output folder does not exist")
+    source = read_mesh(args.input)
     result = ufl_smooth.smooth(
         source.mesh, target=args.target, boundary=args.boundary, delta=args.delta,
         solver=args.solver, rtol=args.rtol, max_it=args.max_it,
         monitor=None if args.quiet else _progress,
     )
-    report = result.report()
     if args.report is not None and MPI.COMM_WORLD.rank == 0:
         with atomic_path(args.report) as tmp:
-            tmp.write_text(json.dumps(report, indent=1))
+            tmp.write_text(json.dumps(result.report(), indent=1))
+    if args.plot is not None:
+        from ufl_smooth.plot import before_after
+
+        before_after(source.mesh, result.mesh, args.plot, colour=True,
+                     titles=("input", f"smoothed, NSF {result.nsf_history[-1]:.4f}"))
     if not result.converged:
+        if args.keep_unconverged:
+            kept = output.with_name(f"{output.stem}.unconverged{output.suffix}")
+            write_mesh(source, result.mesh, kept)
         last = result.residual_history[-1] / result.residual_history[0]
-        why = (f"{result.inverted_cells_after} inverted cells remain"
-               if result.reason > 0 else f"SNES reason {result.reason}")
+        if result.reason > 0:
+            where = ", ".join(f"({x:.4g}, {y:.4g})" for x, y in result.inverted_at[:3])
+            why = f"{result.inverted_cells_after} inverted cells remain, at {where}"
+        else:
+            why = f"SNES reason {result.reason}"
+        written = f"wrote {kept}" if args.keep_unconverged else "no output written"
         raise CliError(f"not converged after {result.iterations} iterations ({why}, "
-                       f"|F|/|F0| = {last:.2e}); no output written", EXIT_UNCONVERGED)
-    write_msh(source, result.mesh, args.output)
+                       f"|F|/|F0| = {last:.2e}); {written}", EXIT_UNCONVERGED)
+    write_mesh(source, result.mesh, output)
     if not args.quiet and MPI.COMM_WORLD.rank == 0:
         print(f"converged in {result.iterations} iterations, NSF {result.nsf_history[-1]:.4f}, "
-              f"wrote {args.output}", file=sys.stderr)
+              f"wrote {output}", file=sys.stderr)
+    return 0
+
+
+def run_quality(argv: list[str]) -> int:
+    """Print the quality of a mesh file: NSF, inverted cells, angles, scaled Jacobian."""
+    from ufl_smooth.io import read_mesh
+    from ufl_smooth.orientation import mesh_orientation
+    from ufl_smooth.quality import SmoothnessFunctional, inverted_locations, summary, worst_cells
+    from ufl_smooth.smooth import check_mesh, coordinate_function
+
+    parser = _Parser(prog="ufl-smooth quality", description="Mesh quality of a 2D mesh.")
+    parser.add_argument("input", type=pathlib.Path)
+    parser.add_argument("--worst", type=int, default=5, help="how many worst cells to list")
+    args = parser.parse_args(argv)
+    mesh = read_mesh(args.input).mesh
+    check_mesh(mesh)
+    X = coordinate_function(mesh)
+    orientation = mesh_orientation(X)
+    figures = summary(X, orientation)
+    smoothness = SmoothnessFunctional(X).value()
+    equilateral = SmoothnessFunctional(X, equilateral=True).value()
+    worst = worst_cells(X, orientation, args.worst)
+    inverted = inverted_locations(X, orientation, args.worst)
+    if MPI.COMM_WORLD.rank == 0:
+        cells = mesh.topology.index_map(2).size_global
+        print(f"{args.input}: {cells} {mesh.basix_cell().name} cells, degree "
+              f"{mesh.geometry.cmaps[0].degree}")
+        print(f"smoothness functional (Eq. 45): {smoothness:.6g} "
+              f"(equilateral reference: {equilateral:.6g})")
+        print(f"inverted cells: {figures['inverted_cells']}"
+              + "".join(f"\n  inverted at ({x:.6g}, {y:.6g})" for x, y in inverted))
+        print(f"angles: min {figures['min_angle_deg']:.2f} deg, "
+              f"max {figures['max_angle_deg']:.2f} deg")
+        print(f"scaled Jacobian: min {figures['min_scaled_jacobian']:.4f}; worst cells:")
+        for value, x, y in worst:
+            print(f"  {value:8.4f} at ({x:.6g}, {y:.6g})")
     return 0
 
 
@@ -122,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if argv and argv[0] == "gallery":
             return run_gallery(argv[1:])
+        if argv and argv[0] == "quality":
+            return run_quality(argv[1:])
         return run_smooth(argv)
     except CliError as error:
         status, message = error.code, str(error)

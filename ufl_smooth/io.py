@@ -9,6 +9,7 @@ import contextlib
 import dataclasses
 import os
 import pathlib
+import shutil
 import tempfile
 
 import dolfinx
@@ -157,6 +158,9 @@ def atomic_path(target: pathlib.Path):
         raise FileNotFoundError(f"{target.parent}: output folder does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=target.suffix, dir=target.parent)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a new file gets the usual mode
     try:
         yield pathlib.Path(tmp)
         os.replace(tmp, target)
@@ -206,4 +210,100 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
             )
             gmsh.model.addPhysicalGroup(2, [surface], physical)
             gmsh.write(str(tmp))
+    mesh.comm.barrier()
+
+
+SUFFIXES = (".msh", ".xdmf", ".bp")
+
+
+def read_mesh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMesh:
+    """Read a .msh or .xdmf mesh (the suffix decides); XDMF meshes have no gmsh node tags."""
+    path = pathlib.Path(path)
+    if path.suffix == ".msh":
+        return read_msh(path, comm)
+    if path.suffix != ".xdmf":
+        raise MeshFileError(f"{path}: unknown mesh format (use .msh or .xdmf)")
+    if not path.is_file():
+        raise MeshFileError(f"{path}: no such file")
+    try:
+        with dolfinx.io.XDMFFile(comm, str(path), "r") as xdmf:
+            mesh = xdmf.read_mesh(ghost_mode=dolfinx.mesh.GhostMode.shared_facet)
+    except Exception as error:
+        message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise MeshFileError(f"{path}: not a readable XDMF mesh ({message})") from None
+    if mesh.geometry.dim == 3 and comm.allreduce(
+        np.abs(mesh.geometry.x[:, 2]).max(initial=0.0), op=MPI.MAX
+    ) > 0.0:
+        raise MeshFileError(f"{path}: nodes are not in the plane z = 0; a 2D mesh is needed")
+    if mesh.topology.dim != 2:
+        raise MeshFileError(f"{path}: a {mesh.topology.dim}D mesh; ufl-smooth smooths 2D meshes")
+    return MshMesh(_planar(mesh), None, path)
+
+
+def _planar(mesh: dolfinx.mesh.Mesh) -> dolfinx.mesh.Mesh:
+    """The mesh with 2D coordinates (XDMF stores z = 0 as a third coordinate)."""
+    if mesh.geometry.dim == 2:
+        return mesh
+    import basix.ufl
+    import ufl
+
+    geometry = mesh.geometry
+    cmap = geometry.cmaps[0]
+    element = basix.ufl.element("Lagrange", mesh.basix_cell().name, cmap.degree,
+                                cmap.variant, shape=(2,))
+    planar = dolfinx.mesh.create_geometry(
+        geometry.index_map(), geometry.dofmaps[0],
+        dolfinx.fem.coordinate_element(mesh.basix_cell(), cmap.degree, cmap.variant),
+        np.ascontiguousarray(geometry.x[:, :2]), geometry.input_global_indices,
+    )
+    cpp = type(mesh._cpp_object)(mesh.comm, mesh.topology._cpp_object, planar._cpp_object)
+    return dolfinx.mesh.Mesh(cpp, ufl.Mesh(element))
+
+
+@contextlib.contextmanager
+def _atomic_folder(targets: list[pathlib.Path]):
+    """A temporary folder beside the targets; its files of the same names replace them."""
+    parent = targets[0].parent
+    if not parent.is_dir():
+        raise FileNotFoundError(f"{parent}: output folder does not exist")
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=".ufl-smooth.", dir=parent))
+    try:
+        yield tmp
+        for target in targets:
+            if target.is_dir():
+                shutil.rmtree(target)
+            os.replace(tmp / target.name, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_mesh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike) -> None:
+    """Write the smoothed mesh in the format of ``path``'s suffix, atomically.
+
+    .msh keeps the input file's structure when the input was .msh; .xdmf writes the mesh
+    (an .xdmf and an .h5 file); .bp writes a VTX folder for ParaView.
+    """
+    path = pathlib.Path(path)
+    if path.suffix == ".msh":
+        if source.node_tags is not None or source.path.suffix == ".msh":
+            write_msh(source, mesh, path)
+        else:
+            write_new_msh(mesh, path)
+        return
+    if path.suffix not in SUFFIXES:
+        raise ValueError(f"{path}: unknown output format (use {', '.join(SUFFIXES)})")
+    targets = [path, path.with_suffix(".h5")] if path.suffix == ".xdmf" else [path]
+    folder = mesh.comm.bcast(None, root=0) if mesh.comm.rank else None
+    with contextlib.ExitStack() as stack:
+        if mesh.comm.rank == 0:
+            folder = stack.enter_context(_atomic_folder(targets))
+            mesh.comm.bcast(folder, root=0)
+        out = pathlib.Path(folder) / path.name
+        if path.suffix == ".xdmf":
+            with dolfinx.io.XDMFFile(mesh.comm, str(out), "w") as xdmf:
+                xdmf.write_mesh(mesh)
+        else:
+            with dolfinx.io.VTXWriter(mesh.comm, str(out), mesh, engine="BP4") as vtx:
+                vtx.write(0.0)
+        mesh.comm.barrier()
     mesh.comm.barrier()

@@ -6,6 +6,8 @@ constant matrix of the affine target map T = M X + b. Picard (Eqs. 34-35) keeps 
 term: one "Newton" step at frozen T is exactly the solve K(T) X = f.
 """
 
+import collections
+import time
 from collections.abc import Callable
 
 import dolfinx
@@ -25,6 +27,26 @@ DEFAULT_PETSC_OPTIONS = {
     "pc_type": "lu",
     "pc_factor_mat_solver_type": "mumps",
 }
+
+
+# Above this many unknowns a linear problem (a target that does not depend on X) is solved by
+# CG + GAMG. Its matrix is the SPD stiffness of Eq. 33 at a fixed target, which AMG handles.
+KRYLOV_THRESHOLD = 50_000
+
+
+def linear_solver_options(depends_on_x: bool, num_unknowns: int, rtol: float):
+    """(name, PETSc options) of the linear solver for a problem of this kind and size.
+
+    With the exact Newton Jacobian (targets that depend on X) the default is MUMPS LU at any
+    size: on a 40,000-cell grid GMRES with GAMG or ILU(1) had not converged after 300 (GAMG)
+    and 1,000 (ILU, and also LU of the Picard matrix as preconditioner) iterations,
+    against one LU solve; the chain-rule term changes the operator too much for an elliptic
+    preconditioner (``benchmarks/bench_linear.py``).
+    """
+    if not depends_on_x and num_unknowns > KRYLOV_THRESHOLD:
+        return "cg-gamg", {"ksp_type": "cg", "pc_type": "gamg",
+                           "ksp_rtol": min(1e-8, 1e-2 * rtol)}
+    return "lu-mumps", {}
 
 
 class SmoothingProblem:
@@ -59,6 +81,8 @@ class SmoothingProblem:
         self.jacobian = jacobian
         self._mode = jacobian if isinstance(jacobian, str) else "newton"
         self.linear_solves = 0
+        # Seconds per phase (the linear solve is what SNES spends outside the callbacks).
+        self.timings: dict[str, float] = collections.defaultdict(float)
 
         if target is None:
             self.T = None
@@ -104,6 +128,8 @@ class SmoothingProblem:
         options = PETSc.Options()
         options.prefixPush(petsc_options_prefix)
         merged = DEFAULT_PETSC_OPTIONS | (petsc_options or {})
+        if merged["pc_type"] != "lu" and "pc_factor_mat_solver_type" not in (petsc_options or {}):
+            del merged["pc_factor_mat_solver_type"]  # only LU uses the default MUMPS
         for key, value in merged.items():
             options[key] = value
         self._snes.setFromOptions()
@@ -122,16 +148,20 @@ class SmoothingProblem:
         x.copy(self.X.x.petsc_vec)
         self.X.x.scatter_forward()
         if self.target is not None:
+            start = time.perf_counter()
             self.target.update(self.X, self.T)
+            self.timings["target_update"] += time.perf_counter() - start
 
     def _residual(self, snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec) -> None:
         """F(x); boundary rows hold x - g (zero while the boundary is kept)."""
         self._assign(x)
+        start = time.perf_counter()
         with b.localForm() as b_local:
             b_local.set(0.0)
         dolfinx.fem.petsc.assemble_vector(b, self._F)
         b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         dolfinx.fem.petsc.set_bc(b, self.bcs, x0=x, alpha=-1.0)
+        self.timings["residual_assembly"] += time.perf_counter() - start
 
     def _update(self, snes: PETSc.SNES, iteration: int) -> None:
         """Ask the policy for this step's Jacobian; it may first send x back to a checkpoint."""
@@ -146,25 +176,33 @@ class SmoothingProblem:
         """Exact Jacobian dF/dX|_T + (dF/dT) M, or its Picard part alone."""
         self._assign(x)
         self.linear_solves += 1
+        start = time.perf_counter()
         self._A_X.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(self._A_X, self._J_X, bcs=self.bcs)
         self._A_X.assemble()
-        if not self._chain:
-            return
-        A.zeroEntries()
-        A.axpy(1.0, self._A_X, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-        if self._mode == "newton":
+        if self._chain:
+            A.zeroEntries()
+            A.axpy(1.0, self._A_X, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        self.timings["jacobian_assembly"] += time.perf_counter() - start
+        if self._chain and self._mode == "newton":
+            start = time.perf_counter()
             self._B.zeroEntries()
             dolfinx.fem.petsc.assemble_matrix(self._B, self._J_T, bcs=self.bcs)
             self._B.assemble()
             self._B.matMult(self.target.M, result=self._C)
             A.axpy(1.0, self._C, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-        A.assemble()
+            self.timings["chain_rule"] += time.perf_counter() - start
+        if self._chain:
+            A.assemble()
 
     def solve(self) -> int:
         """Run SNES from the current X; X holds the last iterate. Returns the SNES reason."""
         self.X.x.petsc_vec.copy(self._x)
+        before = sum(self.timings.values())
+        start = time.perf_counter()
         self._snes.solve(None, self._x)
+        elapsed = time.perf_counter() - start
+        self.timings["linear_solve"] += elapsed - (sum(self.timings.values()) - before)
         self._assign(self._x)
         return self._snes.getConvergedReason()
 

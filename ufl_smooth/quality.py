@@ -124,3 +124,26 @@ def summary(X: dolfinx.fem.Function, orientation: np.ndarray) -> dict:
         "max_angle_deg": comm.allreduce(angles.max() if angles.size else -np.inf, op=MPI.MAX),
         "min_scaled_jacobian": comm.allreduce(sj.min() if sj.size else np.inf, op=MPI.MIN),
     }
+
+
+def cell_centres(X: dolfinx.fem.Function, cells: np.ndarray) -> np.ndarray:
+    """Mean corner position of the given owned cells, (len(cells), 2)."""
+    corners = corner_cycle(X.function_space.mesh.basix_cell())
+    return _owned_cell_nodes(X)[cells][:, corners].mean(axis=1)
+
+
+def worst_cells(X: dolfinx.fem.Function, orientation: np.ndarray, count: int = 5) -> list:
+    """(scaled Jacobian, x, y) of the ``count`` worst cells over all ranks, worst first."""
+    sj = scaled_jacobians(X, orientation)
+    local = np.argsort(sj)[:count]
+    centres = cell_centres(X, local)
+    mine = [(float(sj[c]), float(x), float(y)) for c, (x, y) in zip(local, centres, strict=True)]
+    everyone = X.function_space.mesh.comm.allgather(mine)
+    return sorted(sum(everyone, []))[:count]
+
+
+def inverted_locations(X: dolfinx.fem.Function, orientation: np.ndarray, count: int = 5) -> list:
+    """Centres (x, y) of up to ``count`` inverted cells, gathered from all ranks."""
+    centres = cell_centres(X, inverted_cells(X, orientation)[:count])
+    everyone = X.function_space.mesh.comm.allgather([tuple(map(float, c)) for c in centres])
+    return sum(everyone, [])[:count]

@@ -12,8 +12,13 @@ import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from ufl_smooth.problem import SmoothingProblem
-from ufl_smooth.quality import SmoothnessFunctional, collapsed_cells, count_inverted
+from ufl_smooth.problem import SmoothingProblem, linear_solver_options
+from ufl_smooth.quality import (
+    SmoothnessFunctional,
+    collapsed_cells,
+    count_inverted,
+    inverted_locations,
+)
 from ufl_smooth.strategy import PicardNewtonSwitch
 from ufl_smooth.target import (
     BOUNDARY_RULES,
@@ -47,6 +52,9 @@ class SmoothResult:
     boundary: str
     solver: str
     wall_time_s: float
+    timings: dict = dataclasses.field(default_factory=dict)
+    linear_solver: str = ""
+    inverted_at: list = dataclasses.field(default_factory=list)
 
     def report(self) -> dict:
         """The JSON-ready record of the run."""
@@ -70,6 +78,16 @@ class SmoothResult:
             "boundary": self.boundary,
             "solver": self.solver,
             "wall_time_s": self.wall_time_s,
+            "timings_s": self.timings,
+            "linear_solver": self.linear_solver,
+            "inverted_cells_at": self.inverted_at,
+            "iterations_table": [
+                {"iteration": k, "residual": r, "nsf": q,
+                 "step": "start" if k == 0 else (self.steps[k - 1] if k <= len(self.steps)
+                                                 else self.solver)}
+                for k, (r, q) in enumerate(zip(self.residual_history, self.nsf_history,
+                                               strict=True))
+            ],
         }
 
 
@@ -193,17 +211,25 @@ def smooth(
             else build_target(X, target_name, boundary, delta, orientation)
         )
 
+    quality_time = [0.0]
+
     def inverted() -> int:
-        return count_inverted(X, orientation)
+        start = time.perf_counter()
+        count = count_inverted(X, orientation)
+        quality_time[0] += time.perf_counter() - start
+        return count
 
     policy = PicardNewtonSwitch(inverted) if solver == "auto" else solver
     # Round-off floor: residual entries scale like coordinates, so ||F|| below 1e-12 ||X|| is
     # as solved as it gets (the identity case starts there, with ||F0|| ~ 0).
     atol = 1e-12 * X.x.petsc_vec.norm()
-    options = {"snes_rtol": rtol, "snes_atol": atol, "snes_max_it": max_it}
+    depends_on_x = target_map is not None and target_map.M.getInfo()["nz_used"] > 0
+    linear, options = linear_solver_options(depends_on_x, X.x.petsc_vec.getSize(), rtol)
+    options |= {"snes_rtol": rtol, "snes_atol": atol, "snes_max_it": max_it}
     if solver == "auto":  # a failed Newton line search is the policy's to reject, not fatal
         options["snes_max_fail"] = max_it
-    options |= petsc_options or {}
+    if petsc_options:
+        linear, options = "user", options | petsc_options
     problem = SmoothingProblem(
         X, target_map, [bc], petsc_options_prefix=petsc_options_prefix,
         petsc_options=options, jacobian=policy,
@@ -218,13 +244,19 @@ def smooth(
         snes.getSolution().copy(X.x.petsc_vec)
         X.x.scatter_forward()
         residuals.append(float(fnorm))
+        start = time.perf_counter()
         nsf_history.append(nsf.value() / initial_value)
+        quality_time[0] += time.perf_counter() - start
         if monitor is not None:
             monitor(iteration, float(fnorm), nsf_history[-1], inverted())
 
     problem.solver.setMonitor(record)
     reason = problem.solve()
     inverted_after = inverted()
+    timings = dict(problem.timings)
+    # Quality checks run inside SNES (monitor, policy): take them out of the solve's share.
+    timings["linear_solve"] -= quality_time[0]
+    timings["quality"] = quality_time[0]
     converged = reason > 0 and inverted_after == 0
     result = SmoothResult(
         coordinates=X,
@@ -242,6 +274,9 @@ def smooth(
         boundary=boundary,
         solver=solver,
         wall_time_s=0.0,
+        timings=timings,
+        linear_solver=linear,
+        inverted_at=inverted_locations(X, orientation) if inverted_after else [],
     )
     problem.destroy()
     if isinstance(policy, PicardNewtonSwitch):

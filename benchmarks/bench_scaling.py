@@ -1,0 +1,116 @@
+"""Time and memory against size, by phase, with a vector Poisson solve as the floor.
+
+Run: ``python benchmarks/bench_scaling.py [--sizes 31 101 ...] [--json FILE] [--mpi]``.
+Each (cell type, size) runs in a fresh process (``--one``), so its peak memory (maxrss) is
+its own. A size n is an n x n-node perturbed unit square: (n - 1)^2 quadrilaterals or twice as
+many triangles. Quadrilaterals use the default ``neighbour`` target (nonlinear: Newton with
+the exact Jacobian, MUMPS LU); triangles the default ``equilateral`` one (a linear problem:
+one CG + GAMG solve above 50,000 unknowns). The floor is one vector Poisson solve
+(P1/Q1, CG + GAMG, rtol 1e-8) on the same mesh: assembly plus solve.
+"""
+
+import argparse
+import json
+import pathlib
+import resource
+import subprocess
+import sys
+import time
+
+SIZES = {"quadrilateral": [33, 101, 201, 317, 448], "triangle": [23, 71, 224, 501, 708]}
+
+
+def poisson_floor(mesh) -> float:
+    """Seconds for one vector Poisson problem on ``mesh`` (assembly + CG/GAMG solve)."""
+    import dolfinx
+    import dolfinx.fem.petsc
+    import numpy as np
+    import ufl
+
+    start = time.perf_counter()
+    V = dolfinx.fem.functionspace(mesh, ("Lagrange", 1, (2,)))
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    mesh.topology.create_connectivity(1, 2)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    zero = dolfinx.fem.Function(V)
+    bc = dolfinx.fem.dirichletbc(zero, dolfinx.fem.locate_dofs_topological(V, 1, facets))
+    f = dolfinx.fem.Constant(mesh, np.array([1.0, 1.0]))
+    problem = dolfinx.fem.petsc.LinearProblem(
+        ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx, ufl.inner(f, v) * ufl.dx, bcs=[bc],
+        petsc_options_prefix="floor_",
+        petsc_options={"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-8},
+    )
+    problem.solve()
+    from mpi4py import MPI
+
+    return mesh.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
+
+
+def one(cell: str, n: int) -> dict:
+    """Smooth one perturbed square and measure it (run in its own process)."""
+    from mpi4py import MPI
+
+    import ufl_smooth
+    from ufl_smooth import gallery
+
+    mesh = gallery.perturbed_square(n, cell, amplitude=0.3)
+    poisson_floor(mesh)  # the first call may compile the forms
+    floor = poisson_floor(mesh)
+    result = ufl_smooth.smooth(mesh)
+    memory = MPI.COMM_WORLD.allreduce(
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, op=MPI.SUM)
+    return {
+        "cell": cell, "n": n, "ranks": MPI.COMM_WORLD.size,
+        "cells": mesh.topology.index_map(2).size_global,
+        "converged": result.converged, "iterations": result.iterations,
+        "linear_solver": result.linear_solver, "time_s": result.wall_time_s,
+        "phases_s": result.timings, "poisson_floor_s": floor,
+        "ratio_to_floor": result.wall_time_s / floor, "peak_memory_mb": memory,
+    }
+
+
+def run(cell: str, n: int, ranks: int = 1) -> dict:
+    """``one`` in a fresh process (under mpiexec for ranks > 1)."""
+    command = [sys.executable, __file__, "--one", cell, str(n)]
+    if ranks > 1:
+        command = [str(pathlib.Path(sys.executable).parent / "mpiexec"), "-n", str(ranks),
+                   *command]
+    output = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+    return json.loads(output.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--json", type=pathlib.Path)
+    parser.add_argument("--cells", nargs="+", default=list(SIZES))
+    parser.add_argument("--max-n", type=int, default=10_000, help="skip larger sizes")
+    parser.add_argument("--mpi", action="store_true", help="also 2 ranks on the largest size")
+    parser.add_argument("--one", nargs=2, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one:
+        from mpi4py import MPI
+
+        record = one(args.one[0], int(args.one[1]))
+        if MPI.COMM_WORLD.rank == 0:
+            print(json.dumps(record))
+        return
+    rows = []
+    print(f"{'cell':13s} {'ranks':>5s} {'cells':>9s} {'its':>4s} {'time[s]':>8s} "
+          f"{'floor[s]':>8s} {'ratio':>6s} {'mem[MB]':>8s}  phases [s]")
+    for cell in args.cells:
+        sizes = [n for n in SIZES[cell] if n <= args.max_n]
+        for n, ranks in [(n, 1) for n in sizes] + ([(sizes[-1], 2)] if args.mpi else []):
+            row = run(cell, n, ranks)
+            rows.append(row)
+            phases = " ".join(f"{k}={v:.2f}" for k, v in row["phases_s"].items())
+            print(f"{cell:13s} {ranks:5d} {row['cells']:9d} {row['iterations']:4d} "
+                  f"{row['time_s']:8.2f} {row['poisson_floor_s']:8.2f} "
+                  f"{row['ratio_to_floor']:6.1f} {row['peak_memory_mb']:8.0f}  {phases}",
+                  flush=True)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
