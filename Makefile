@@ -35,6 +35,7 @@ demo: setup
 
 bench: setup
 	$(BIN)/python benchmarks/bench_strategies.py --json out/bench_strategies.json
+	$(BIN)/python benchmarks/bench_scaling.py --mpi --json out/bench_scaling.json --plot out/bench_scaling.png
 
 clean:
 	rm -rf $(VENV) out

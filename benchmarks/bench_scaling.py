@@ -17,7 +17,8 @@ import subprocess
 import sys
 import time
 
-SIZES = {"quadrilateral": [33, 101, 201, 317, 448], "triangle": [23, 71, 224, 501, 708]}
+SIZES = {"quadrilateral": [33, 101, 201, 317, 448], "triangle": [23, 71, 224, 501, 708],
+         "engine": [40]}  # the engine: n nodes per block side, 22,560 nodes at n = 40
 
 
 def poisson_floor(mesh) -> float:
@@ -53,10 +54,12 @@ def one(cell: str, n: int) -> dict:
     import ufl_smooth
     from ufl_smooth import gallery
 
-    mesh = gallery.perturbed_square(n, cell, amplitude=0.3)
+    mesh = gallery.engine(n) if cell == "engine" else gallery.perturbed_square(
+        n, cell, amplitude=0.3)
     poisson_floor(mesh)  # the first call may compile the forms
     floor = poisson_floor(mesh)
     result = ufl_smooth.smooth(mesh)
+    baselines = engine_baselines(mesh) if cell == "engine" else {}
     memory = MPI.COMM_WORLD.allreduce(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, op=MPI.SUM)
     return {
@@ -65,8 +68,20 @@ def one(cell: str, n: int) -> dict:
         "converged": result.converged, "iterations": result.iterations,
         "linear_solver": result.linear_solver, "time_s": result.wall_time_s,
         "phases_s": result.timings, "poisson_floor_s": floor,
-        "ratio_to_floor": result.wall_time_s / floor, "peak_memory_mb": memory,
+        "ratio_to_floor": result.wall_time_s / floor, "peak_memory_mb": memory, **baselines,
     }
+
+
+def engine_baselines(mesh) -> dict:
+    """Laplace smoothing (to its fixed point, and to a settled NSF) and gmsh's Laplace2D."""
+    from ufl_smooth.gmsh_optimize import gmsh_optimize
+    from ufl_smooth.laplace import laplace_smooth
+
+    laplace = laplace_smooth(mesh)
+    return {"laplace_fixed_point_s": laplace.wall_time_s,
+            "laplace_settled_nsf_s": laplace.settled_time_s,
+            "laplace_inverted_cells": laplace.inverted_cells,
+            "gmsh_laplace2d_s": gmsh_optimize(mesh, "Laplace2D").optimize_time_s}
 
 
 def run(cell: str, n: int, ranks: int = 1) -> dict:
@@ -82,9 +97,10 @@ def run(cell: str, n: int, ranks: int = 1) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--json", type=pathlib.Path)
-    parser.add_argument("--cells", nargs="+", default=list(SIZES))
+    parser.add_argument("--cells", nargs="+", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--max-n", type=int, default=10_000, help="skip larger sizes")
     parser.add_argument("--mpi", action="store_true", help="also 2 ranks on the largest size")
+    parser.add_argument("--plot", type=pathlib.Path, help="time against size (PNG)")
     parser.add_argument("--one", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
@@ -99,7 +115,8 @@ def main() -> None:
           f"{'floor[s]':>8s} {'ratio':>6s} {'mem[MB]':>8s}  phases [s]")
     for cell in args.cells:
         sizes = [n for n in SIZES[cell] if n <= args.max_n]
-        for n, ranks in [(n, 1) for n in sizes] + ([(sizes[-1], 2)] if args.mpi else []):
+        mpi = args.mpi and cell != "engine"
+        for n, ranks in [(n, 1) for n in sizes] + ([(sizes[-1], 2)] if mpi else []):
             row = run(cell, n, ranks)
             rows.append(row)
             phases = " ".join(f"{k}={v:.2f}" for k, v in row["phases_s"].items())
@@ -107,9 +124,40 @@ def main() -> None:
                   f"{row['time_s']:8.2f} {row['poisson_floor_s']:8.2f} "
                   f"{row['ratio_to_floor']:6.1f} {row['peak_memory_mb']:8.0f}  {phases}",
                   flush=True)
+            if cell == "engine":
+                print(f"{'':13s} Laplace: fixed point {row['laplace_fixed_point_s']:.2f} s "
+                      f"({row['laplace_inverted_cells']} inverted), NSF settled after "
+                      f"{row['laplace_settled_nsf_s']:.2f} s; gmsh Laplace2D "
+                      f"{row['gmsh_laplace2d_s']:.2f} s", flush=True)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1))
+    if args.plot:
+        plot(rows, args.plot)
+
+
+def plot(rows: list[dict], path: pathlib.Path) -> None:
+    """Log-log time against cells, smoothing and the Poisson floor, per cell type."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for cell, marker in [("quadrilateral", "s"), ("triangle", "^")]:
+        serial = [r for r in rows if r["cell"] == cell and r["ranks"] == 1]
+        if not serial:
+            continue
+        cells = [r["cells"] for r in serial]
+        ax.loglog(cells, [r["time_s"] for r in serial], marker=marker, label=f"{cell}: smooth")
+        ax.loglog(cells, [r["poisson_floor_s"] for r in serial], marker=marker, ls="--",
+                  label=f"{cell}: vector Poisson (CG + GAMG)")
+    ax.set_xlabel("cells")
+    ax.set_ylabel("wall time [s]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 if __name__ == "__main__":
