@@ -1,12 +1,14 @@
 """Time and memory against size, by phase, with a vector Poisson solve as the floor.
 
-Run: ``python benchmarks/bench_scaling.py [--sizes 31 101 ...] [--json FILE] [--mpi]``.
-Each (cell type, size) runs in a fresh process (``--one``), so its peak memory (maxrss) is
-its own. A size n is an n x n-node perturbed unit square: (n - 1)^2 quadrilaterals or twice as
-many triangles. Quadrilaterals use the default ``neighbour`` target (nonlinear: Newton with
-the exact Jacobian, MUMPS LU); triangles the default ``equilateral`` one (a linear problem:
-one CG + GAMG solve above 50,000 unknowns). The floor is one vector Poisson solve
-(P1/Q1, CG + GAMG, rtol 1e-8) on the same mesh: assembly plus solve.
+Run: ``python benchmarks/bench_scaling.py [--cells ...] [--max-n N] [--json FILE] [--mpi]
+[--plot FILE]``. Each (cell type, size) runs in a fresh process (``--one``), so its peak
+memory (maxrss) is its own; the floor runs first, and the peak after it (mesh + Poisson) is
+reported too. A size n is an n x n-node perturbed unit square: (n - 1)^2 quadrilaterals or
+twice as many triangles; ``engine`` is the paper-sized engine grid, with the Laplace and gmsh
+baselines. Quadrilaterals use the default ``neighbour`` target (nonlinear: Newton with the
+exact Jacobian, MUMPS LU); triangles the default ``equilateral`` one (a linear problem: one
+CG + GAMG solve above 50,000 unknowns). The floor is one vector Poisson solve (P1/Q1,
+CG + GAMG, rtol 1e-8) on the same mesh: assembly plus solve.
 """
 
 import argparse
@@ -58,6 +60,8 @@ def one(cell: str, n: int) -> dict:
         n, cell, amplitude=0.3)
     poisson_floor(mesh)  # the first call may compile the forms
     floor = poisson_floor(mesh)
+    floor_memory = MPI.COMM_WORLD.allreduce(
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, op=MPI.SUM)
     result = ufl_smooth.smooth(mesh)
     baselines = engine_baselines(mesh) if cell == "engine" else {}
     memory = MPI.COMM_WORLD.allreduce(
@@ -68,7 +72,8 @@ def one(cell: str, n: int) -> dict:
         "converged": result.converged, "iterations": result.iterations,
         "linear_solver": result.linear_solver, "time_s": result.wall_time_s,
         "phases_s": result.timings, "poisson_floor_s": floor,
-        "ratio_to_floor": result.wall_time_s / floor, "peak_memory_mb": memory, **baselines,
+        "ratio_to_floor": result.wall_time_s / floor, "peak_memory_mb": memory,
+        "peak_memory_after_floor_mb": floor_memory, **baselines,
     }
 
 
