@@ -317,8 +317,8 @@ def random_delaunay(n: int = 100, order: int = 1, seed: int = 0, comm: MPI.Comm 
 
 def read_poly(path) -> dict:
     """Vertices, segments and holes of a Triangle .poly file (1-based numbering)."""
-    rows = [line.split("#")[0].split() for line in open(path)]
-    rows = [r for r in rows if r]
+    with open(path) as f:
+        rows = [r for r in (line.split("#")[0].split() for line in f) if r]
     nv = int(rows[0][0])
     vertices = np.array(rows[1 : 1 + nv], dtype=float)[:, 1:3]
     ns = int(rows[1 + nv][0])

@@ -1,9 +1,9 @@
 """Laplace smoothing, the baseline of Table 2: point Jacobi on the analogue of Eq. 47.
 
-Each interior node moves to the mean of its edge neighbours, all nodes at once (Jacobi), until
-the normalised smoothness functional (NSF) has settled to four significant figures, the
-paper's stopping rule. The edge graph is a PETSc matrix built once, so an iteration is two
-matrix-vector products and it runs in parallel.
+Each interior node moves to the mean of its edge neighbours, all nodes at once (Jacobi), up to
+the fixed point; the time to "convergence" in Table 2's sense is when the normalised
+smoothness functional (NSF) reached its final value to four significant figures. The edge
+graph is a PETSc matrix built once, so a sweep is two matrix-vector products, in parallel.
 """
 
 import dataclasses

@@ -38,10 +38,10 @@ def linear_solver_options(depends_on_x: bool, num_unknowns: int, rtol: float):
     """(name, PETSc options) of the linear solver for a problem of this kind and size.
 
     With the exact Newton Jacobian (targets that depend on X) the default is MUMPS LU at any
-    size: on a 40,000-cell grid GMRES with GAMG or ILU(1) had not converged after 300 (GAMG)
-    and 1,000 (ILU, and also LU of the Picard matrix as preconditioner) iterations,
-    against one LU solve; the chain-rule term changes the operator too much for an elliptic
-    preconditioner (``benchmarks/bench_linear.py``).
+    size. On a 40,000-cell grid (``benchmarks/bench_linear.py``) one LU solve took 1.6 s, while
+    GMRES with GAMG, with ILU(1), the paper's FGMRES + ASM/ILU(1), and GMRES preconditioned
+    by the Picard matrix (LU or GAMG) all stalled or broke down within 500 iterations: the
+    chain-rule term (dF/dT) M is not a small perturbation of the elliptic part.
     """
     if not depends_on_x and num_unknowns > KRYLOV_THRESHOLD:
         return "cg-gamg", {"ksp_type": "cg", "pc_type": "gamg",

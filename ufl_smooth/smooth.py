@@ -252,10 +252,10 @@ def smooth(
 
     problem.solver.setMonitor(record)
     reason = problem.solve()
-    inverted_after = inverted()
     timings = dict(problem.timings)
     # Quality checks run inside SNES (monitor, policy): take them out of the solve's share.
     timings["linear_solve"] -= quality_time[0]
+    inverted_after = inverted()
     timings["quality"] = quality_time[0]
     converged = reason > 0 and inverted_after == 0
     result = SmoothResult(
