@@ -93,12 +93,18 @@ for name in GRIDS:
     mesh = build(name)
     fem = ufl_smooth.smooth(mesh)
     assert fem.converged and fem.inverted_cells_after == 0, name
+    # The paper's own settings: ghosts at distance delta normal to the boundary (quads),
+    # Eq. 31's neighbour rule (triangles).
+    paper_settings = ({"target": "paper-eq31"} if mesh.basix_cell().name == "triangle"
+                      else {"boundary": "spacing"})
+    as_paper = ufl_smooth.smooth(mesh, max_it=100, **paper_settings)
     laplace = laplace_smooth(mesh)
     optimisers = {}
     for method in METHODS:
         result = gmsh_optimize(mesh, method)
         optimisers[method] = (result.optimize_time_s, *nsf_and_inverted(result.mesh, mesh))
-    rows[name] = {"mesh": mesh, "fem": fem, "laplace": laplace, "gmsh": optimisers,
+    rows[name] = {"mesh": mesh, "fem": fem, "as_paper": as_paper, "laplace": laplace,
+                  "gmsh": optimisers,
                   "quality": summary(coordinate_function(fem.mesh),
                                      mesh_orientation(coordinate_function(mesh)))}
     write_new_msh(fem.mesh, out / f"{name}_smoothed.msh")
@@ -112,21 +118,32 @@ for name in GRIDS:
 # ## Table 1: NSF after each iteration
 #
 # Column k is the NSF after k - 1 iterations, as in the paper (column 1 is the input).
-# Our swan starts folded, so its first iterations are Picard steps (marked p); the
-# triangle grids use the `equilateral` target, which does not depend on X: one linear solve.
+# Our swan starts folded, so its first iterations are Picard steps (marked p; r is a
+# rejected Newton step); the triangle grids use the `equilateral` target by default, which
+# does not depend on X: one linear solve. A second row per grid uses the paper's settings:
+# ghost cells at distance delta normal to the boundary (`boundary="spacing"`) for the quads,
+# Eq. 31's rule (`target="paper-eq31"`) for the triangles.
 
 # +
+def _table1_row(label, result, cells=""):
+    ours = ([1.0] + result.nsf_history[1:])[:6]
+    if not result.converged:
+        return f"| | | {label} | not converged ({result.inverted_cells_after} inverted) |"
+    steps = "".join(s[0] for s in result.steps)
+    return (f"| | {cells} | {label} | " + " | ".join(f"{v:.4f}" for v in ours)
+            + " |" * (7 - len(ours)) + f" {result.nsf_history[-1]:.4f} | "
+            f"{result.iterations} {steps} |")
+
+
 def table1():
     lines = ["| grid | cells | source | " + " | ".join(str(k) for k in range(1, 7))
              + " | final | iterations |", "|---" * 11 + "|"]
     for name, row in rows.items():
-        fem = row["fem"]
-        ours = ([1.0] + fem.nsf_history[1:])[:6]
-        steps = "".join(s[0] for s in fem.steps)
+        fem, paper_like = row["fem"], row["as_paper"]
         cells = row["mesh"].topology.index_map(2).size_global
-        lines.append(f"| {name} | {cells} | ours ({fem.target}) | "
-                     + " | ".join(f"{v:.4f}" for v in ours) + " |" * (7 - len(ours))
-                     + f" {fem.nsf_history[-1]:.4f} | {fem.iterations} {steps} |")
+        setting = "paper-eq31" if fem.target == "equilateral" else "spacing ghosts"
+        lines.append(f"| {name} " + _table1_row(f"ours, default ({fem.target})", fem, cells)[2:])
+        lines.append(_table1_row(f"ours, paper's settings ({setting})", paper_like))
         lines.append("| | | paper | " + " | ".join(f"{v:.4f}" for v in PAPER_TABLE1[name])
                      + f" | {PAPER_TABLE1[name][-1]:.4f} | |")
     return "\n".join(lines) + "\n"
