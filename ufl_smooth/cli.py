@@ -24,7 +24,7 @@ class CliError(Exception):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
-        raise CliError(f"{self.prog}: {message}")
+        raise CliError(message if self.prog == "ufl-smooth" else f"{self.prog}: {message}")
 
 
 def smooth_parser() -> argparse.ArgumentParser:
@@ -84,7 +84,7 @@ def _output_path(args) -> pathlib.Path:
             raise CliError("--in-place writes to the input: do not give another -o")
         return args.input
     if args.output is None:
-        raise CliError("ufl-smooth: the following arguments are required: -o/--output "
+        raise CliError("the following arguments are required: -o/--output "
                        "(or --in-place)")
     if args.output.suffix not in SUFFIXES:
         raise CliError(f"{args.output}: unknown output format (use {', '.join(SUFFIXES)})")
