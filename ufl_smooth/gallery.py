@@ -8,6 +8,7 @@ triangles are straight-sided, and gmsh places the engine's mid-edge nodes on its
 """
 
 import importlib.resources
+from collections.abc import Callable
 
 import numpy as np
 from mpi4py import MPI
@@ -64,7 +65,7 @@ def chevron(n: int = 20, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
     return _tfi_mesh(lambda mx, my: chevron_nodes(mx), n, n, order, comm)
 
 
-def _polyline(points) -> callable:
+def _polyline(points) -> Callable:
     """The path through ``points`` parametrised by arc length on [0, 1]."""
     points = np.asarray(points, dtype=float)
     length = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
