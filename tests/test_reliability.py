@@ -202,3 +202,16 @@ def test_quality_command(folder):
     assert run.returncode == 0, run.stderr
     assert "inverted cells: 6" in run.stdout  # the swan TFI at 11 x 11 (test_gallery)
     assert run.stdout.count("inverted at") == 5 and "worst cells" in run.stdout
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("case", ["missing", "not a mesh", "3D mesh", "NaN", "zero-area cell",
+                                  "bad XDMF"])
+def test_bad_file_every_rank(folder, case, capsys):
+    """Under mpiexec every rank exits 1 and nothing is written (no rank hangs)."""
+    out = folder / f"every-rank{MPI.COMM_WORLD.size}.msh"
+    assert main([str(folder / BAD_FILES[case][0]), "-o", str(out)]) == 1
+    MPI.COMM_WORLD.barrier()
+    assert not out.exists()
+    if MPI.COMM_WORLD.rank == 0:
+        assert BAD_FILES[case][1] in capsys.readouterr().err
