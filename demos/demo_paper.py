@@ -10,7 +10,8 @@
 # - `table1.md`: NSF after each iteration, ours beside the paper's;
 # - `table2.md`: time and NSF of Laplace, FEM and gmsh's optimisers;
 # - `figNN-MM_<grid>.png`: each grid before and after (Figures 4-15), `fig17_laplace.png`
-#   (Laplace on the horseshoe), `fig16_convergence.png` (residual histories);
+#   (Laplace on the horseshoe, FEM beside it) and `laplace_<grid>.png` for the other grids
+#   where Laplace folds, `fig16_convergence.png` (residual histories);
 # - the smoothed meshes as `.msh`.
 #
 # Our grids are not the paper's (its dimensions are not given), so the numbers differ; the
@@ -194,10 +195,15 @@ if serial:
         first, second = GRIDS[name][2]
         before_after(row["mesh"], row["fem"].mesh, out / f"fig{first:02d}-{second:02d}_{name}.png",
                      titles=(f"{name}: input", f"FEM, NSF {row['fem'].nsf_history[-1]:.4f}"))
-    lap = rows["horseshoe"]["laplace"]
-    before_after(rows["horseshoe"]["fem"].mesh, lap.mesh, out / "fig17_laplace.png",
-                 titles=("horseshoe: FEM", f"Laplace ({lap.iterations} sweeps)"),
-                 orientation=mesh_orientation(coordinate_function(rows["horseshoe"]["mesh"])))
+    # Figure 17 is Laplace on the horseshoe; the other grids where Laplace folds get theirs.
+    for name, row in rows.items():
+        lap = row["laplace"]
+        if name != "horseshoe" and lap.inverted_cells == 0:
+            continue
+        path = out / ("fig17_laplace.png" if name == "horseshoe" else f"laplace_{name}.png")
+        before_after(row["fem"].mesh, lap.mesh, path,
+                     titles=(f"{name}: FEM", f"Laplace ({lap.iterations} sweeps)"),
+                     orientation=mesh_orientation(coordinate_function(row["mesh"])))
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for name, row in rows.items():
         history = row["fem"].residual_history
