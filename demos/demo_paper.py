@@ -22,6 +22,7 @@ import os
 import pathlib
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -210,6 +211,7 @@ if serial:
         ax.semilogy([h / history[0] for h in history], marker="o", label=name)
     ax.set_xlabel("iteration")
     ax.set_ylabel("||F|| / ||F0||")
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
