@@ -41,7 +41,8 @@ def jacobian_determinants(X: dolfinx.fem.Function) -> np.ndarray:
     """det(grad_xi X) of each owned cell at its nodes and quadrature points, (cells, pts)."""
     mesh = X.function_space.mesh
     tables = _jacobian_tables(mesh.basix_cell(), mesh.geometry.cmaps[0].degree)
-    J = np.einsum("cji,apj->cpia", _owned_cell_nodes(X), tables)
+    # J[c, p, i, a] = sum_j x[c, j, i] dphi_j/dxi_a(p), as one BLAS product
+    J = np.tensordot(_owned_cell_nodes(X), tables, axes=([1], [2])).transpose(0, 3, 1, 2)
     return J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
 
 

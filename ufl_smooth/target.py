@@ -101,9 +101,8 @@ def _csr(rows, cols, vals, num_rows):
     starts = np.flatnonzero(keep)
     vals = np.add.reduceat(vals, starts) if len(vals) else vals
     rows, cols = rows[starts], cols[starts]
-    indptr = np.zeros(num_rows + 1, dtype=PETSc.IntType)
-    np.add.at(indptr, rows + 1, 1)
-    return np.cumsum(indptr).astype(PETSc.IntType), cols.astype(PETSc.IntType), vals
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=num_rows))])
+    return indptr.astype(PETSc.IntType), cols.astype(PETSc.IntType), vals
 
 
 def build_target(
