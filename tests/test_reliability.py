@@ -215,3 +215,32 @@ def test_bad_file_every_rank(folder, case, capsys):
     assert not out.exists()
     if MPI.COMM_WORLD.rank == 0:
         assert BAD_FILES[case][1] in capsys.readouterr().err
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize(("version", "binary"), [(2.2, 0), (2.2, 1), (4.1, 0), (4.1, 1)])
+def test_msh_versions_and_binary(folder, version, binary):
+    """Format 2 and 4, ASCII and binary, in and out: the output keeps the input's format and
+    all four give the same nodes."""
+    source = folder / f"swan-{version}-{binary}.msh"
+    with gmsh_session() as gmsh:
+        gmsh.open(str(folder / "swan.msh"))
+        gmsh.option.setNumber("Mesh.MshFileVersion", version)
+        gmsh.option.setNumber("Mesh.Binary", binary)
+        gmsh.write(str(source))
+    out = source.with_name(f"{source.stem}-out.msh")
+    assert main([str(source), "-o", str(out), "-q"]) == 0
+    header = out.read_bytes().split(b"\n")[1].split()
+    assert float(header[0]) == version and int(header[1]) == binary
+    with gmsh_session() as gmsh:
+        gmsh.open(str(out))
+        tags, x, _ = gmsh.model.mesh.getNodes()
+    reference = folder / "swan-reference-out.msh"
+    if not reference.exists():
+        assert main([str(folder / "swan.msh"), "-o", str(reference), "-q"]) == 0
+    with gmsh_session() as gmsh:
+        gmsh.open(str(reference))
+        ref_tags, ref_x, _ = gmsh.model.mesh.getNodes()
+    assert np.array_equal(np.sort(tags), np.sort(ref_tags))
+    moved = x.reshape(-1, 3)[np.argsort(tags)] - ref_x.reshape(-1, 3)[np.argsort(ref_tags)]
+    assert np.abs(moved).max() <= 1e-12
