@@ -16,7 +16,7 @@ import dolfinx
 import numpy as np
 from mpi4py import MPI
 
-from ufl_smooth.meshes import create_mesh
+from ufl_smooth.meshes import create_mesh, with_planar_geometry
 
 # gmsh element type -> (dolfinx cell, degree)
 GMSH_CELLS = {2: ("triangle", 1), 3: ("quadrilateral", 1), 9: ("triangle", 2),
@@ -237,27 +237,8 @@ def read_mesh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMe
         raise MeshFileError(f"{path}: nodes are not in the plane z = 0; a 2D mesh is needed")
     if mesh.topology.dim != 2:
         raise MeshFileError(f"{path}: a {mesh.topology.dim}D mesh; ufl-smooth smooths 2D meshes")
-    return MshMesh(_planar(mesh), None, path)
-
-
-def _planar(mesh: dolfinx.mesh.Mesh) -> dolfinx.mesh.Mesh:
-    """The mesh with 2D coordinates (XDMF stores z = 0 as a third coordinate)."""
-    if mesh.geometry.dim == 2:
-        return mesh
-    import basix.ufl
-    import ufl
-
-    geometry = mesh.geometry
-    cmap = geometry.cmaps[0]
-    element = basix.ufl.element("Lagrange", mesh.basix_cell().name, cmap.degree,
-                                cmap.variant, shape=(2,))
-    planar = dolfinx.mesh.create_geometry(
-        geometry.index_map(), geometry.dofmaps[0],
-        dolfinx.fem.coordinate_element(mesh.basix_cell(), cmap.degree, cmap.variant),
-        np.ascontiguousarray(geometry.x[:, :2]), geometry.input_global_indices,
-    )
-    cpp = type(mesh._cpp_object)(mesh.comm, mesh.topology._cpp_object, planar._cpp_object)
-    return dolfinx.mesh.Mesh(cpp, ufl.Mesh(element))
+    # XDMF stores z = 0 as a third coordinate; the smoother works on 2D geometry.
+    return MshMesh(with_planar_geometry(mesh, mesh.geometry.x), None, path)
 
 
 @contextlib.contextmanager

@@ -28,6 +28,23 @@ def create_mesh(
     )
 
 
+def with_planar_geometry(mesh: dolfinx.mesh.Mesh, x: np.ndarray) -> dolfinx.mesh.Mesh:
+    """A mesh with ``mesh``'s topology and node numbering and 2D node positions ``x``.
+
+    ``x`` has a row per geometry node, in ``mesh.geometry.x``'s order.
+    """
+    geometry = mesh.geometry
+    cmap = geometry.cmaps[0]
+    element = basix.ufl.element("Lagrange", mesh.basix_cell().name, cmap.degree, cmap.variant,
+                                shape=(2,))
+    planar = dolfinx.mesh.create_geometry(
+        geometry.index_map(), geometry.dofmaps[0], cmap, np.ascontiguousarray(x[:, :2]),
+        geometry.input_global_indices,
+    )
+    cpp = type(mesh._cpp_object)(mesh.comm, mesh.topology._cpp_object, planar._cpp_object)
+    return dolfinx.mesh.Mesh(cpp, ufl.Mesh(element))
+
+
 def _reference_points(cell: str, degree: int) -> np.ndarray:
     """The equispaced Lagrange nodes of the basix reference cell, in dolfinx's order."""
     element = basix.create_element(

@@ -8,10 +8,10 @@ import basix
 import dolfinx
 import dolfinx.fem.petsc
 import numpy as np
-import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from ufl_smooth.meshes import with_planar_geometry
 from ufl_smooth.problem import SmoothingProblem, linear_solver_options
 from ufl_smooth.quality import (
     SmoothnessFunctional,
@@ -114,16 +114,9 @@ def mesh_with_coordinates(X: dolfinx.fem.Function) -> dolfinx.mesh.Mesh:
     """A new mesh with X's topology and node positions X (node numbering kept)."""
     mesh = X.function_space.mesh
     geometry = mesh.geometry
-    x = np.zeros((geometry.x.shape[0], 2))  # (nodes, gdim): a 2D geometry, like the input's
+    x = np.zeros((geometry.x.shape[0], 2))
     x[geometry.dofmaps[0]] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
-    new_geometry = dolfinx.mesh.create_geometry(
-        geometry.index_map(), geometry.dofmaps[0], geometry.cmaps[0], x,
-        geometry.input_global_indices,
-    )
-    cpp_mesh = type(mesh._cpp_object)(
-        mesh.comm, mesh.topology._cpp_object, new_geometry._cpp_object
-    )
-    return dolfinx.mesh.Mesh(cpp_mesh, ufl.Mesh(mesh.ufl_domain().ufl_coordinate_element()))
+    return with_planar_geometry(mesh, x)
 
 
 def boundary_condition(X: dolfinx.fem.Function) -> dolfinx.fem.DirichletBC:
