@@ -236,22 +236,54 @@ def _engine_blocks(gmsh, n: int) -> None:
     below = [point(2.0, -1.5), point(4.0, -1.5)]
     block([line(below[0], below[1], n), line(below[1], point(4.0, 0.0), n),
            line(point(4.0, 0.0), point(2.0, 0.0), n), line(point(2.0, 0.0), below[0], n)])
-    geo.synchronize()
 
 
-def engine(n: int = 40, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
-    """The engine-like multi-block TFI mesh; n nodes per block side (14.5 n^2 nodes in all)."""
+def _gmsh_mesh(name: str, geometry, cell: str, order: int, comm: MPI.Comm):
+    """Mesh of the gmsh model that ``geometry(gmsh)`` builds (geo kernel) on rank 0."""
     x = cells = None
     if comm.rank == 0:
         from ufl_smooth.io import gmsh_session, model_arrays
 
         with gmsh_session() as gmsh:
-            gmsh.model.add("engine")
-            _engine_blocks(gmsh, n)
+            gmsh.model.add(name)
+            geometry(gmsh)
+            gmsh.model.geo.synchronize()
             gmsh.model.mesh.generate(2)
             gmsh.model.mesh.setOrder(order)
             _, x, cells, _, _ = model_arrays(gmsh)
-    return create_mesh(comm, cells, x, "quadrilateral", order)
+    return create_mesh(comm, cells, x, cell, order)
+
+
+def engine(n: int = 40, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The engine-like multi-block TFI mesh; n nodes per block side (14.5 n^2 nodes in all)."""
+    return _gmsh_mesh("engine", lambda gmsh: _engine_blocks(gmsh, n), "quadrilateral", order,
+                      comm)
+
+
+def _annulus_geometry(gmsh, n: int, cell: str, inner: float) -> None:
+    """Two circles, radii ``inner`` and 1; quads as a 4-block transfinite O-grid."""
+    geo = gmsh.model.geo
+    centre = geo.addPoint(0.0, 0.0, 0.0)
+    angles = np.pi / 2 * np.arange(4)
+    rings = [[geo.addPoint(r * np.cos(a), r * np.sin(a), 0.0) for a in angles]
+             for r in (inner, 1.0)]
+    arcs = [[geo.addCircleArc(p[k], centre, p[(k + 1) % 4]) for k in range(4)] for p in rings]
+    around = int(np.ceil(np.pi / 2 * (1 + inner) / 2 / ((1 - inner) / n)))
+    if cell == "quadrilateral":
+        spokes = [geo.addLine(rings[0][k], rings[1][k]) for k in range(4)]
+        for k in range(4):
+            loop = [arcs[0][k], spokes[(k + 1) % 4], -arcs[1][k], -spokes[k]]
+            surface = geo.addPlaneSurface([geo.addCurveLoop(loop)])
+            geo.mesh.setTransfiniteSurface(surface)
+            geo.mesh.setRecombine(2, surface)
+        for spoke in spokes:
+            geo.mesh.setTransfiniteCurve(spoke, n + 1)
+    else:
+        geo.addPlaneSurface([geo.addCurveLoop(arcs[1]), geo.addCurveLoop(arcs[0])])
+    for arc in arcs[0] + arcs[1]:
+        geo.mesh.setTransfiniteCurve(arc, around + 1)
+    gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeMax", (1 - inner) / n)
 
 
 def annulus(
@@ -263,40 +295,8 @@ def annulus(
     Quadrilaterals are a structured O-grid (transfinite, 4 blocks); triangles are gmsh's
     unstructured mesh. gmsh places the degree-2 nodes of boundary edges on the circles.
     """
-    x = cells = None
-    if comm.rank == 0:
-        from ufl_smooth.io import gmsh_session, model_arrays
-
-        with gmsh_session() as gmsh:
-            gmsh.model.add("annulus")
-            geo = gmsh.model.geo
-            centre = geo.addPoint(0.0, 0.0, 0.0)
-            angles = np.pi / 2 * np.arange(4)
-            rings = [[geo.addPoint(r * np.cos(a), r * np.sin(a), 0.0) for a in angles]
-                     for r in (inner, 1.0)]
-            arcs = [[geo.addCircleArc(p[k], centre, p[(k + 1) % 4]) for k in range(4)]
-                    for p in rings]
-            around = int(np.ceil(np.pi / 2 * (1 + inner) / 2 / ((1 - inner) / n)))
-            if cell == "quadrilateral":
-                spokes = [geo.addLine(rings[0][k], rings[1][k]) for k in range(4)]
-                for k in range(4):
-                    loop = [arcs[0][k], spokes[(k + 1) % 4], -arcs[1][k], -spokes[k]]
-                    surface = geo.addPlaneSurface([geo.addCurveLoop(loop)])
-                    geo.mesh.setTransfiniteSurface(surface)
-                    geo.mesh.setRecombine(2, surface)
-                for spoke in spokes:
-                    geo.mesh.setTransfiniteCurve(spoke, n + 1)
-            else:
-                geo.addPlaneSurface([geo.addCurveLoop(arcs[1]), geo.addCurveLoop(arcs[0])])
-            for arc in arcs[0] + arcs[1]:
-                geo.mesh.setTransfiniteCurve(arc, around + 1)
-            geo.synchronize()
-            gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
-            gmsh.option.setNumber("Mesh.MeshSizeMax", (1 - inner) / n)
-            gmsh.model.mesh.generate(2)
-            gmsh.model.mesh.setOrder(order)
-            _, x, cells, _, _ = model_arrays(gmsh)
-    return create_mesh(comm, cells, x, cell, order)
+    return _gmsh_mesh("annulus", lambda gmsh: _annulus_geometry(gmsh, n, cell, inner), cell,
+                      order, comm)
 
 
 def _delaunay_mesh(triangulation: dict | None, order: int, comm: MPI.Comm):
