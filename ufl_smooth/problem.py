@@ -60,7 +60,8 @@ class SmoothingProblem:
         petsc_options: options set on the SNES (and its KSP/PC) under that prefix.
         jacobian: ``"newton"``, ``"picard"``, or a policy such as
             :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step for
-            the Jacobian and the line search type (its ``linesearch`` dict) of that step.
+            the Jacobian of that step, and for its line search type if the policy has a
+            ``linesearch`` dict.
     """
 
     def __init__(
@@ -167,7 +168,8 @@ class SmoothingProblem:
         """Ask the policy for this step's Jacobian; it may first send x back to a checkpoint."""
         x = snes.getSolution()
         self._mode, restore = self.jacobian(snes, x)
-        snes.getLineSearch().setType(self.jacobian.linesearch[self._mode])
+        if linesearch := getattr(self.jacobian, "linesearch", None):
+            snes.getLineSearch().setType(linesearch[self._mode])
         if restore:
             self.jacobian.restore(x)
             self._residual(snes, x, snes.getFunction()[0])
