@@ -92,19 +92,6 @@ def _outward_normals(x_facets: np.ndarray, cell: basix.CellType, orientation: np
     return normal / np.linalg.norm(normal, axis=-1, keepdims=True)
 
 
-def _csr(rows, cols, vals, num_rows):
-    """Sum duplicate triplets and return CSR arrays."""
-    order = np.lexsort((cols, rows))
-    rows, cols, vals = rows[order], cols[order], vals[order]
-    keep = np.ones(len(rows), dtype=bool)
-    keep[1:] = (rows[1:] != rows[:-1]) | (cols[1:] != cols[:-1])
-    starts = np.flatnonzero(keep)
-    vals = np.add.reduceat(vals, starts) if len(vals) else vals
-    rows, cols = rows[starts], cols[starts]
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=num_rows))])
-    return indptr.astype(PETSc.IntType), cols.astype(PETSc.IntType), vals
-
-
 def build_target(
     X: dolfinx.fem.Function,
     name: str,
@@ -137,8 +124,7 @@ def build_target(
         # Ideal shape (equilateral triangle, unit square): X-independent, so M = 0.
         ideal = np.array(EQUILATERAL) if cell == basix.CellType.triangle else np.eye(2)
         b.array_w[:] = _by_dof(np.broadcast_to(ideal, (num_owned, 2, 2)), tdofs)
-        M = _matrix(Q, V, *_csr(np.empty(0, np.int64), np.empty(0, np.int64),
-                               np.empty(0), 4 * num_owned))
+        M = _matrix(Q, V, np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0))
         return TargetMap(Q, M, b, "gram", name)
 
     if boundary not in BOUNDARY_RULES:
@@ -206,8 +192,7 @@ def build_target(
             rows.append(np.broadcast_to(row, value.shape).ravel())
             cols.append(np.broadcast_to(col, value.shape).ravel())
             vals.append(value.ravel())
-    M = _matrix(Q, V, *_csr(np.concatenate(rows), np.concatenate(cols),
-                            np.concatenate(vals), 4 * num_owned))
+    M = _matrix(Q, V, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
 
     if boundary == "spacing":
         shift = 0.5 * delta * n  # (boundary entries, 2)
@@ -225,12 +210,18 @@ def _by_dof(values: np.ndarray, tdofs: np.ndarray) -> np.ndarray:
     return out.ravel()
 
 
-def _matrix(Q, V, indptr, indices, data) -> PETSc.Mat:
-    """The PETSc matrix M with rows in Q's owned layout and columns in V's."""
+def _matrix(Q, V, rows, cols, values) -> PETSc.Mat:
+    """The PETSc matrix M from triplets (owned local rows of Q, global columns of V).
+
+    PETSc's COO assembly sums repeated (row, column) pairs.
+    """
     qmap, vmap = Q.dofmap.index_map, V.dofmap.index_map
-    rows = (4 * qmap.size_local, 4 * qmap.size_global)
-    cols = (2 * vmap.size_local, 2 * vmap.size_global)
-    M = PETSc.Mat().createAIJ((rows, cols), csr=(indptr, indices, data), comm=Q.mesh.comm)
+    sizes = ((4 * qmap.size_local, 4 * qmap.size_global),
+             (2 * vmap.size_local, 2 * vmap.size_global))
+    M = PETSc.Mat().createAIJ(sizes, comm=Q.mesh.comm)
+    first_row = 4 * qmap.local_range[0]
+    M.setPreallocationCOO((rows + first_row).astype(PETSc.IntType), cols.astype(PETSc.IntType))
+    M.setValuesCOO(np.asarray(values, dtype=PETSc.ScalarType))
     M.assemble()
     return M
 
