@@ -274,12 +274,10 @@ def write_mesh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike
     if path.suffix not in SUFFIXES:
         raise ValueError(f"{path}: unknown output format (use {', '.join(SUFFIXES)})")
     targets = [path, path.with_suffix(".h5")] if path.suffix == ".xdmf" else [path]
-    folder = mesh.comm.bcast(None, root=0) if mesh.comm.rank else None
     with contextlib.ExitStack() as stack:
-        if mesh.comm.rank == 0:
-            folder = stack.enter_context(_atomic_folder(targets))
-            mesh.comm.bcast(folder, root=0)
-        out = pathlib.Path(folder) / path.name
+        # Rank 0 owns the temporary folder (renamed into place when the block ends).
+        folder = stack.enter_context(_atomic_folder(targets)) if mesh.comm.rank == 0 else None
+        out = pathlib.Path(mesh.comm.bcast(folder, root=0)) / path.name
         if path.suffix == ".xdmf":
             with dolfinx.io.XDMFFile(mesh.comm, str(out), "w") as xdmf:
                 xdmf.write_mesh(mesh)

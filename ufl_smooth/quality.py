@@ -143,8 +143,13 @@ def worst_cells(X: dolfinx.fem.Function, orientation: np.ndarray, count: int = 5
     return sorted(sum(everyone, []))[:count]
 
 
+def gather_points(comm: MPI.Comm, points: np.ndarray, count: int) -> list:
+    """Up to ``count`` points (x, y) from all ranks, lower ranks first, on every rank."""
+    everyone = comm.allgather([tuple(map(float, p)) for p in points[:count]])
+    return sum(everyone, [])[:count]
+
+
 def inverted_locations(X: dolfinx.fem.Function, orientation: np.ndarray, count: int = 5) -> list:
     """Centres (x, y) of up to ``count`` inverted cells, gathered from all ranks."""
     centres = cell_centres(X, inverted_cells(X, orientation)[:count])
-    everyone = X.function_space.mesh.comm.allgather([tuple(map(float, c)) for c in centres])
-    return sum(everyone, [])[:count]
+    return gather_points(X.function_space.mesh.comm, centres, count)

@@ -17,6 +17,7 @@ from ufl_smooth.quality import (
     SmoothnessFunctional,
     collapsed_cells,
     count_inverted,
+    gather_points,
     inverted_locations,
 )
 from ufl_smooth.strategy import PicardNewtonSwitch
@@ -184,9 +185,12 @@ def smooth(
         raise ValueError("node coordinates contain NaN or infinity")
     collapsed = collapsed_cells(X)
     if count := mesh.comm.allreduce(len(collapsed)):
-        where = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list[collapsed[:1], 0]]
-        first = f", one at ({where[0, 0]:.6g}, {where[0, 1]:.6g})" if len(where) else ""
-        raise ValueError(f"{count} cells of zero area (coincident nodes){first}")
+        # The first node of one such cell, from whichever rank owns it.
+        first_nodes = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list[collapsed[:1], 0]]
+        ((x, y),) = gather_points(mesh.comm, first_nodes, 1)
+        raise ValueError(
+            f"{count} cells of zero area (coincident nodes), one at ({x:.6g}, {y:.6g})"
+        )
     orientation = mesh_orientation(X)
     bc = boundary_condition(X)
 
