@@ -1,17 +1,20 @@
 """Time and memory against size, by phase, with a vector Poisson solve as the floor.
 
 Run: ``python benchmarks/bench_scaling.py [--cells ...] [--max-n N] [--json FILE] [--mpi]
-[--plot FILE]``. Each (cell type, size) runs in a fresh process (``--one``), so its peak
-memory (maxrss) is its own; the floor runs first, and the peak after it (mesh + Poisson) is
-reported too. A size n is an n x n-node perturbed unit square: (n - 1)^2 quadrilaterals or
-twice as many triangles; ``engine`` is the paper-sized engine grid, with the Laplace and gmsh
-baselines. Quadrilaterals use the default ``neighbour`` target (nonlinear: Newton with the
-exact Jacobian, MUMPS LU); triangles the default ``equilateral`` one (a linear problem: one
-CG + GAMG solve above 50,000 unknowns). The floor is one vector Poisson solve (P1/Q1,
-CG + GAMG, rtol 1e-8) on the same mesh: assembly plus solve.
+[--plot FILE] [--linear-solver auto lu krylov]``. Each (cell type, size, linear solver)
+runs in a fresh process (``--one``), so its peak memory (maxrss) is its own; the floor runs
+first, and the peak after it (mesh + Poisson) is reported too. A size n is an n x n-node
+perturbed unit square: (n - 1)^2 quadrilaterals or twice as many triangles; ``engine`` is
+the paper-sized engine grid, with the Laplace and gmsh baselines. Quadrilaterals use the
+default ``neighbour`` target (nonlinear: Newton with the exact Jacobian; by default MUMPS
+LU up to 20,000 unknowns, GMRES + PicardSquared above); triangles the default
+``equilateral`` one (a linear problem: one CG + GAMG solve above 50,000 unknowns). The floor
+is one vector Poisson solve (P1/Q1, CG + GAMG, rtol 1e-8) on the same mesh: assembly plus
+solve.
 """
 
 import argparse
+import itertools
 import json
 import pathlib
 import resource
@@ -19,7 +22,7 @@ import subprocess
 import sys
 import time
 
-SIZES = {"quadrilateral": [33, 101, 201, 317, 448], "triangle": [23, 71, 224, 501, 708],
+SIZES = {"quadrilateral": [33, 101, 201, 317, 448, 708, 1001], "triangle": [23, 71, 224, 501, 708],
          "engine": [40]}  # the engine: n nodes per block side, 22,560 nodes at n = 40
 
 
@@ -49,7 +52,7 @@ def poisson_floor(mesh) -> float:
     return mesh.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
 
 
-def one(cell: str, n: int) -> dict:
+def one(cell: str, n: int, linear_solver: str = "auto") -> dict:
     """Smooth one perturbed square and measure it (run in its own process)."""
     from mpi4py import MPI
 
@@ -62,7 +65,7 @@ def one(cell: str, n: int) -> dict:
     floor = poisson_floor(mesh)
     floor_memory = MPI.COMM_WORLD.allreduce(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, op=MPI.SUM)
-    result = ufl_smooth.smooth(mesh)
+    result = ufl_smooth.smooth(mesh, linear_solver=linear_solver)
     baselines = engine_baselines(mesh) if cell == "engine" else {}
     memory = MPI.COMM_WORLD.allreduce(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, op=MPI.SUM)
@@ -89,9 +92,9 @@ def engine_baselines(mesh) -> dict:
             "gmsh_laplace2d_s": gmsh_optimize(mesh, "Laplace2D").optimize_time_s}
 
 
-def run(cell: str, n: int, ranks: int = 1) -> dict:
+def run(cell: str, n: int, ranks: int = 1, linear_solver: str = "auto") -> dict:
     """``one`` in a fresh process (under mpiexec for ranks > 1)."""
-    command = [sys.executable, __file__, "--one", cell, str(n)]
+    command = [sys.executable, __file__, "--one", cell, str(n), linear_solver]
     if ranks > 1:
         command = [str(pathlib.Path(sys.executable).parent / "mpiexec"), "-n", str(ranks),
                    *command]
@@ -106,26 +109,31 @@ def main() -> None:
     parser.add_argument("--max-n", type=int, default=10_000, help="skip larger sizes")
     parser.add_argument("--mpi", action="store_true", help="also 2 ranks on the largest size")
     parser.add_argument("--plot", type=pathlib.Path, help="time against size (PNG)")
-    parser.add_argument("--one", nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--linear-solver", nargs="+", default=["auto"],
+                        choices=["auto", "lu", "krylov"], help="one row per choice")
+    parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
         from mpi4py import MPI
 
-        record = one(args.one[0], int(args.one[1]))
+        record = one(args.one[0], int(args.one[1]), args.one[2])
         if MPI.COMM_WORLD.rank == 0:
             print(json.dumps(record))
         return
     rows = []
-    print(f"{'cell':13s} {'ranks':>5s} {'cells':>9s} {'its':>4s} {'time[s]':>8s} "
+    print(f"{'cell':13s} {'ranks':>5s} {'cells':>9s} {'linear solver':>20s} {'its':>4s} "
+          f"{'time[s]':>8s} "
           f"{'floor[s]':>8s} {'ratio':>6s} {'mem[MB]':>8s}  phases [s]")
     for cell in args.cells:
         sizes = [n for n in SIZES[cell] if n <= args.max_n]
         mpi = args.mpi and cell != "engine"
-        for n, ranks in [(n, 1) for n in sizes] + ([(sizes[-1], 2)] if mpi else []):
-            row = run(cell, n, ranks)
+        runs = [(n, 1) for n in sizes] + ([(sizes[-1], 2)] if mpi else [])
+        for (n, ranks), linear in itertools.product(runs, args.linear_solver):
+            row = run(cell, n, ranks, linear)
             rows.append(row)
             phases = " ".join(f"{k}={v:.2f}" for k, v in row["phases_s"].items())
-            print(f"{cell:13s} {ranks:5d} {row['cells']:9d} {row['iterations']:4d} "
+            print(f"{cell:13s} {ranks:5d} {row['cells']:9d} {row['linear_solver']:>20s} "
+                  f"{row['iterations']:4d} "
                   f"{row['time_s']:8.2f} {row['poisson_floor_s']:8.2f} "
                   f"{row['ratio_to_floor']:6.1f} {row['peak_memory_mb']:8.0f}  {phases}",
                   flush=True)

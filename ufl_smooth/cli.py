@@ -29,6 +29,7 @@ class _Parser(argparse.ArgumentParser):
 
 def smooth_parser() -> argparse.ArgumentParser:
     """Options of ``ufl-smooth INPUT -o OUTPUT``."""
+    from ufl_smooth.problem import LINEAR_SOLVERS
     from ufl_smooth.smooth import SOLVERS
     from ufl_smooth.target import BOUNDARY_RULES, TARGETS
 
@@ -47,6 +48,8 @@ def smooth_parser() -> argparse.ArgumentParser:
     parser.add_argument("--delta", type=float, default=None,
                         help="ghost spacing for --boundary spacing")
     parser.add_argument("--solver", choices=SOLVERS, default="auto")
+    parser.add_argument("--linear-solver", choices=LINEAR_SOLVERS, default="auto",
+                        help="auto: MUMPS LU for small meshes, Krylov for large ones")
     parser.add_argument("--rtol", type=float, default=1e-6)
     parser.add_argument("--max-it", type=int, default=50)
     parser.add_argument("--report", type=pathlib.Path, help="write a JSON report here")
@@ -109,7 +112,7 @@ def run_smooth(argv: list[str]) -> int:
     source = read_mesh(args.input)
     result = ufl_smooth.smooth(
         source.mesh, target=args.target, boundary=args.boundary, delta=args.delta,
-        solver=args.solver, rtol=args.rtol, max_it=args.max_it,
+        solver=args.solver, linear_solver=args.linear_solver, rtol=args.rtol, max_it=args.max_it,
         monitor=None if args.quiet else _progress,
     )
     if args.report is not None and MPI.COMM_WORLD.rank == 0:

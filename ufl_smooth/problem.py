@@ -16,6 +16,7 @@ import ufl
 from petsc4py import PETSc
 
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
+from ufl_smooth.preconditioner import PicardSquared
 from ufl_smooth.target import TargetMap, current_metric
 
 DEFAULT_PETSC_OPTIONS = {
@@ -32,21 +33,39 @@ DEFAULT_PETSC_OPTIONS = {
 # Above this many unknowns a linear problem (a target that does not depend on X) is solved by
 # CG + GAMG. Its matrix is the SPD stiffness of Eq. 33 at a fixed target, which AMG handles.
 KRYLOV_THRESHOLD = 50_000
+# Above this many unknowns the exact Newton Jacobian is solved by GMRES + PicardSquared
+# instead of LU, whose time grows like N^1.4 and whose factors outgrow memory.
+NEWTON_KRYLOV_THRESHOLD = 20_000
+LINEAR_SOLVERS = ("auto", "lu", "krylov")
+
+NEWTON_KRYLOV_OPTIONS = {
+    "ksp_type": "gmres",
+    "ksp_pc_side": "right",  # GMRES then minimises the true residual
+    "ksp_gmres_restart": 100,
+    "ksp_max_it": 500,
+    "pc_type": "python",
+    "pc_python_type": "ufl_smooth.preconditioner.PicardSquared",
+    "snes_ksp_ew": True,  # inexact Newton: loose solves far from the solution
+}
 
 
-def linear_solver_options(depends_on_x: bool, num_unknowns: int, rtol: float):
+def linear_solver_options(depends_on_x: bool, num_unknowns: int, rtol: float,
+                          choice: str = "auto"):
     """(name, PETSc options) of the linear solver for a problem of this kind and size.
 
-    With the exact Newton Jacobian (targets that depend on X) the default is MUMPS LU at any
-    size. On a 40,000-cell grid (``benchmarks/bench_linear.py``) one LU solve took 1.6 s, while
-    GMRES with GAMG, with ILU(1), the paper's FGMRES + ASM/ILU(1), and GMRES preconditioned
-    by the Picard matrix (LU or GAMG) all stalled or broke down within 500 iterations: the
-    chain-rule term (dF/dT) M is not a small perturbation of the elliptic part.
+    ``choice`` is ``auto``, ``lu`` or ``krylov``. With the exact Newton Jacobian (targets that
+    depend on X), ``auto`` takes MUMPS LU up to ``NEWTON_KRYLOV_THRESHOLD`` unknowns and
+    GMRES preconditioned by two Picard solves (:class:`PicardSquared`) above it. GAMG, ILU(1)
+    and the paper's FGMRES + ASM/ILU(1) applied to J itself all stall
+    (``benchmarks/bench_linear.py``). A linear problem takes CG + GAMG above
+    ``KRYLOV_THRESHOLD`` unknowns (``krylov``) and LU below.
     """
-    if not depends_on_x and num_unknowns > KRYLOV_THRESHOLD:
-        return "cg-gamg", {"ksp_type": "cg", "pc_type": "gamg",
-                           "ksp_rtol": min(1e-8, 1e-2 * rtol)}
-    return "lu-mumps", {}
+    threshold = NEWTON_KRYLOV_THRESHOLD if depends_on_x else KRYLOV_THRESHOLD
+    if choice == "lu" or (choice == "auto" and num_unknowns <= threshold):
+        return "lu-mumps", {}
+    if depends_on_x:
+        return "gmres-picard-squared", dict(NEWTON_KRYLOV_OPTIONS)
+    return "cg-gamg", {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": min(1e-8, 1e-2 * rtol)}
 
 
 class SmoothingProblem:
@@ -126,8 +145,8 @@ class SmoothingProblem:
         self._A.setOptionsPrefix(f"{petsc_options_prefix}A_")
         self._b.setOptionsPrefix(f"{petsc_options_prefix}b_")
         self._x.setOptionsPrefix(f"{petsc_options_prefix}x_")
-        options = PETSc.Options()
-        options.prefixPush(petsc_options_prefix)
+        # Set under the prefix for setFromOptions, then removed: nothing leaks into later runs.
+        options = PETSc.Options(petsc_options_prefix)
         merged = DEFAULT_PETSC_OPTIONS | (petsc_options or {})
         if merged["pc_type"] != "lu" and "pc_factor_mat_solver_type" not in (petsc_options or {}):
             del merged["pc_factor_mat_solver_type"]  # only LU uses the default MUMPS
@@ -136,7 +155,12 @@ class SmoothingProblem:
         self._snes.setFromOptions()
         for key in merged:
             del options[key]
-        options.prefixPop()
+        # A PicardSquared PC works on the Picard matrix K: hand it K as the PC's matrix.
+        pc = self._snes.getKSP().getPC()
+        self._picard_pc = None
+        if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
+            self._picard_pc = pc.getPythonContext()
+            self._snes.setJacobian(self._jacobian, self._A, self._A_X)
 
     @property
     def solver(self) -> PETSc.SNES:
@@ -178,6 +202,8 @@ class SmoothingProblem:
         """Exact Jacobian dF/dX|_T + (dF/dT) M, or its Picard part alone."""
         self._assign(x)
         self.linear_solves += 1
+        if self._picard_pc is not None:
+            self._picard_pc.squared = self._chain and self._mode == "newton"
         start = time.perf_counter()
         self._A_X.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(self._A_X, self._J_X, bcs=self.bcs)

@@ -12,7 +12,7 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from ufl_smooth.meshes import with_planar_geometry
-from ufl_smooth.problem import SmoothingProblem, linear_solver_options
+from ufl_smooth.problem import LINEAR_SOLVERS, SmoothingProblem, linear_solver_options
 from ufl_smooth.quality import (
     SmoothnessFunctional,
     collapsed_cells,
@@ -151,6 +151,7 @@ def smooth(
     target: str | dolfinx.fem.Function | Callable = "auto",
     boundary: str = "continuous",
     solver: str = "auto",
+    linear_solver: str = "auto",
     rtol: float = 1e-6,
     max_it: int = 50,
     delta: float | None = None,
@@ -167,6 +168,9 @@ def smooth(
             ``current``, a DG0 2x2 tensor Function, or a callable ``f(X) -> Function``.
         boundary: ghost rule for boundary cells: ``continuous``, ``orthogonal``, ``spacing``.
         solver: ``auto`` (Picard/Newton switch), ``newton`` or ``picard``.
+        linear_solver: ``auto`` (by problem size), ``lu`` (MUMPS) or ``krylov`` (GMRES with
+            :class:`~ufl_smooth.preconditioner.PicardSquared` for Newton, CG + GAMG for a
+            linear problem); see :func:`~ufl_smooth.problem.linear_solver_options`.
         rtol: stop when ||F|| / ||F0|| <= rtol.
         max_it: iteration limit.
         delta: ghost spacing for ``boundary="spacing"`` (default: mean boundary cell width).
@@ -178,6 +182,9 @@ def smooth(
     check_mesh(mesh)
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; choose from {', '.join(SOLVERS)}")
+    if linear_solver not in LINEAR_SOLVERS:
+        raise ValueError(f"unknown linear solver {linear_solver!r}; choose from "
+                         f"{', '.join(LINEAR_SOLVERS)}")
     if boundary not in BOUNDARY_RULES:
         raise ValueError(f"unknown boundary rule {boundary!r}; choose from {BOUNDARY_RULES}")
     X = coordinate_function(mesh)
@@ -221,10 +228,13 @@ def smooth(
     # as solved as it gets (the identity case starts there, with ||F0|| ~ 0).
     atol = 1e-12 * X.x.petsc_vec.norm()
     depends_on_x = target_map is not None and target_map.M.getInfo()["nz_used"] > 0
-    linear, options = linear_solver_options(depends_on_x, X.x.petsc_vec.getSize(), rtol)
+    linear, options = linear_solver_options(
+        depends_on_x, X.x.petsc_vec.getSize(), rtol, linear_solver)
     options |= {"snes_rtol": rtol, "snes_atol": atol, "snes_max_it": max_it}
     if solver == "auto":  # a failed Newton line search is the policy's to reject, not fatal
         options["snes_max_fail"] = max_it
+    if linear == "gmres-picard-squared":  # an unconverged GMRES still gives a usable step
+        options["snes_max_linear_solve_fail"] = max_it
     if petsc_options:
         linear, options = "user", options | petsc_options
     problem = SmoothingProblem(
@@ -281,4 +291,13 @@ def smooth(
     if target_map is not None:
         target_map.destroy()
     result.wall_time_s = mesh.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
+    if not converged and linear_solver == "auto" and linear == "gmres-picard-squared":
+        # Inexact Newton steps globalise worse on strongly folded input: start again with
+        # LU, whose steps are exact.
+        retry = smooth(mesh, target=target, boundary=boundary, solver=solver,
+                       linear_solver="lu", rtol=rtol, max_it=max_it, delta=delta,
+                       petsc_options_prefix=petsc_options_prefix, monitor=monitor)
+        retry.wall_time_s += result.wall_time_s
+        retry.linear_solver = f"{linear}, then {retry.linear_solver}"
+        return retry
     return result

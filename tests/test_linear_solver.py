@@ -1,0 +1,134 @@
+"""The linear solvers of the Newton steps: MUMPS LU, and GMRES with the PicardSquared PC."""
+
+import numpy as np
+import pytest
+from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem
+from petsc4py import PETSc
+
+import ufl_smooth
+from ufl_smooth import gallery, problem
+from ufl_smooth.problem import linear_solver_options
+
+Q2_ANNULUS = {"order": 2, "cell": "quadrilateral"}
+
+
+def newton_system(mesh):
+    """(problem, F, J, K) at the input mesh, neighbour target."""
+    smoothing, X, _ = smoothing_problem(mesh)
+    F = X.x.petsc_vec.duplicate()
+    smoothing._residual(smoothing.solver, X.x.petsc_vec, F)
+    smoothing._jacobian(smoothing.solver, X.x.petsc_vec, smoothing._A, smoothing._A)
+    return smoothing, F, smoothing._A, smoothing._A_X
+
+
+def solve(J, K, F, options: dict) -> tuple[PETSc.Vec, int]:
+    """Solve J dx = F with the PicardSquared PC built on K; returns (dx, iterations)."""
+    prefix = "test_krylov_"
+    database = PETSc.Options(prefix)
+    options = {"ksp_type": "gmres", "ksp_pc_side": "right", "ksp_gmres_restart": 200,
+               "ksp_rtol": 1e-10, "ksp_max_it": 200, "pc_type": "python",
+               "pc_python_type": "ufl_smooth.preconditioner.PicardSquared"} | options
+    for key, value in options.items():
+        database[key] = value
+    ksp = PETSc.KSP().create(F.comm)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(J, K)
+    ksp.setFromOptions()
+    dx = F.duplicate()
+    ksp.solve(F, dx)
+    assert ksp.getConvergedReason() > 0
+    iterations = ksp.getIterationNumber()
+    ksp.destroy()
+    for key in options:
+        del database[key]
+    return dx, iterations
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("build", [lambda: gallery.perturbed_square(13),
+                                   lambda: gallery.annulus(3, **Q2_ANNULUS)], ids=["Q1", "Q2"])
+def test_picard_matrix_is_one_block_per_component(build):
+    """PicardSquared relies on K = K_s (x) I: equal x-x and y-y blocks, no x-y coupling."""
+    smoothing, _, _, K = newton_system(build())
+    start, end = K.getOwnershipRange()
+    xs, ys = (PETSc.IS().createStride((end - start) // 2, start + c, 2, comm=K.comm)
+              for c in (0, 1))
+    K_xx, K_yy, K_xy = (K.createSubMatrix(a, b) for a, b in [(xs, xs), (ys, ys), (xs, ys)])
+    assert K_xx.norm() > 0
+    K_yy.axpy(-1.0, K_xx)
+    assert K_yy.norm() <= 1e-13 * K_xx.norm()
+    assert K_xy.norm() == 0.0
+    smoothing.destroy()
+
+
+@pytest.mark.mpi
+def test_picard_squared_solves_the_exact_newton_system():
+    """GMRES + PicardSquared gives LU's Newton step, where GMRES + GAMG on J does not."""
+    smoothing, F, J, K = newton_system(gallery.perturbed_square(41))
+    dx, _ = solve(J, K, F, {})
+    lu = PETSc.KSP().create(F.comm)
+    lu.setOperators(J)
+    lu.setType("preonly")
+    lu.getPC().setType("lu")
+    lu.getPC().setFactorSolverType("mumps")
+    dx_lu = F.duplicate()
+    lu.solve(F, dx_lu)
+    dx.axpy(-1.0, dx_lu)
+    assert dx.norm() <= 1e-7 * dx_lu.norm()
+    lu.destroy()
+    smoothing.destroy()
+
+
+@pytest.mark.mpi
+def test_picard_squared_iterations_barely_grow_with_the_mesh():
+    """With exact inner solves, halving h adds few GMRES iterations (J ~ K D^-1 K)."""
+    counts = []
+    for n in (21, 41):
+        smoothing, F, J, K = newton_system(gallery.perturbed_square(n))
+        counts.append(solve(J, K, F, {"picard_ksp_type": "preonly", "picard_pc_type": "lu",
+                                      "picard_pc_factor_mat_solver_type": "mumps"})[1])
+        smoothing.destroy()
+    assert counts[1] <= 1.5 * counts[0], counts
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("build", [lambda: gallery.perturbed_square(41),
+                                   lambda: gallery.annulus(4, **Q2_ANNULUS)], ids=["Q1", "Q2"])
+def test_krylov_smoothing_matches_lu(build):
+    """Both linear solvers reach the same mesh; in parallel this is also serial == 2 ranks."""
+    mesh = build()
+    results = [ufl_smooth.smooth(mesh, linear_solver=choice, rtol=1e-10)
+               for choice in ("lu", "krylov")]
+    assert [r.linear_solver for r in results] == ["lu-mumps", "gmres-picard-squared"]
+    for result in results:
+        assert result.converged and result.inverted_cells_after == 0
+    lu, krylov = (nodes_by_input_index(r.mesh) for r in results)
+    assert max_over_ranks(np.abs(krylov - lu).max()) < 1e-8
+
+
+def test_linear_solver_by_size():
+    """LU for small Newton systems, Krylov above the threshold; CG + GAMG for linear ones."""
+    limit = problem.NEWTON_KRYLOV_THRESHOLD
+    assert linear_solver_options(True, limit, 1e-6)[0] == "lu-mumps"
+    assert linear_solver_options(True, limit + 1, 1e-6)[0] == "gmres-picard-squared"
+    assert linear_solver_options(True, 10**7, 1e-6, "lu")[0] == "lu-mumps"
+    assert linear_solver_options(True, 10, 1e-6, "krylov")[0] == "gmres-picard-squared"
+    assert linear_solver_options(False, 10**6, 1e-6)[0] == "cg-gamg"
+    with pytest.raises(ValueError, match="unknown linear solver"):
+        ufl_smooth.smooth(gallery.uniform_square(3), linear_solver="qr")
+
+
+def test_auto_falls_back_to_lu(monkeypatch):
+    """When the Krylov path does not converge, ``auto`` starts again with LU."""
+    monkeypatch.setattr(problem, "NEWTON_KRYLOV_THRESHOLD", 0)
+    monkeypatch.setitem(problem.NEWTON_KRYLOV_OPTIONS, "ksp_max_it", 1)
+    result = ufl_smooth.smooth(gallery.perturbed_square(21), max_it=6)
+    assert result.converged
+    assert result.linear_solver == "gmres-picard-squared, then lu-mumps"
+
+
+@pytest.mark.mpi
+def test_petsc_options_are_removed_after_a_run():
+    """Options set for one run (Krylov included) do not leak into the next."""
+    ufl_smooth.smooth(gallery.perturbed_square(11), linear_solver="krylov")
+    assert not [key for key in PETSc.Options().getAll() if key.startswith("ufl_smooth_")]
