@@ -36,8 +36,9 @@ demo: setup
 bench: setup
 	$(BIN)/python benchmarks/bench_strategies.py --json out/bench_strategies.json
 	$(BIN)/python benchmarks/bench_linear.py --json out/bench_linear.json
-	$(BIN)/python benchmarks/bench_scaling.py --mpi --json out/bench_scaling.json --plot out/bench_scaling.png
-	$(BIN)/python benchmarks/bench_scaling.py --cells engine --json out/bench_engine.json
+	$(BIN)/python benchmarks/bench_scaling.py --cells quadrilateral triangle --mpi --json out/bench_scaling.json --plot out/bench_scaling.png
+	$(BIN)/python benchmarks/bench_scaling.py --cells engine --linear-solver lu krylov --json out/bench_engine.json
+	$(BIN)/python benchmarks/bench_scaling.py --cells quadrilateral --max-n 448 --linear-solver lu --json out/bench_scaling_lu.json
 
 clean:
 	rm -rf $(VENV) out

@@ -2,9 +2,10 @@
 
 Run: ``python benchmarks/bench_linear.py [--n 201] [--json FILE]``. Assembles the exact
 Jacobian J = dF/dX + (dF/dT) M and the Picard matrix K = dF/dX at a perturbed n x n-node
-Q1 grid and solves J dx = F with each candidate: MUMPS LU (the default), GMRES with GAMG or
-ILU(1), and GMRES preconditioned by K (LU, GAMG), the paper's FGMRES + ASM/ILU(1) among
-them. Prints time, iterations, reason and the true relative residual.
+Q1 grid and solves J dx = F to rtol 1e-8 with each candidate: MUMPS LU (the default up to
+20,000 unknowns), GMRES with GAMG or ILU(1), the paper's FGMRES + ASM/ILU(1), and GMRES
+preconditioned by K (LU, GAMG) or by K^-1 K^-1 (PicardSquared, the default above 20,000
+unknowns). Prints time, iterations, reason and the true relative residual.
 """
 
 import argparse
@@ -23,7 +24,7 @@ from ufl_smooth.target import build_target
 
 KRYLOV = {"ksp_rtol": 1e-8, "ksp_gmres_restart": 100, "ksp_max_it": 500}
 CANDIDATES = {  # name: (preconditioner built from J or K, options)
-    "mumps-lu": ("J", {"ksp_type": "preonly", "pc_type": "lu",
+    "lu-mumps": ("J", {"ksp_type": "preonly", "pc_type": "lu",
                        "pc_factor_mat_solver_type": "mumps"}),
     "gmres-gamg": ("J", {"ksp_type": "gmres", "pc_type": "gamg", **KRYLOV}),
     "gmres-ilu1": ("J", {"ksp_type": "gmres", "pc_type": "ilu", "pc_factor_levels": 1,
@@ -33,6 +34,9 @@ CANDIDATES = {  # name: (preconditioner built from J or K, options)
     "gmres-picard-lu": ("K", {"ksp_type": "gmres", "pc_type": "lu",
                               "pc_factor_mat_solver_type": "mumps", **KRYLOV}),
     "gmres-picard-gamg": ("K", {"ksp_type": "gmres", "pc_type": "gamg", **KRYLOV}),
+    "gmres-picard-squared": ("K", {"ksp_type": "gmres", "ksp_pc_side": "right", "pc_type": "python",
+                                   "pc_python_type": "ufl_smooth.preconditioner.PicardSquared",
+                                   **KRYLOV}),
 }
 
 

@@ -41,7 +41,7 @@ def test_smoothness_functional_p1_closed_form():
 
 
 def test_inverted_cells_of_the_swan():
-    """Counted by quadrature points and nodes; corners alone (shoelace) can miss some."""
+    """Counted by det J at the corners, its minimum on a Q1 cell; the shoelace area misses some."""
     X = coordinate_function(gallery.swan(21))
     orientation = mesh_orientation(X)
     assert np.all(orientation == 1.0)

@@ -88,6 +88,7 @@ BAD_FILES = {
 BAD_OPTIONS = {
     "unknown target": (["--target", "nonsense"], "invalid choice"),
     "unknown solver": (["--solver", "magic"], "invalid choice"),
+    "unknown linear solver": (["--linear-solver", "qr"], "invalid choice"),
     "negative rtol": (["--rtol", "-1"], "--rtol"),
     "not a number": (["--max-it", "many"], "invalid int"),
     "missing folder": (["-o", "/no/such/folder/x.msh"], "does not exist"),

@@ -57,8 +57,8 @@ def linear_solver_options(depends_on_x: bool, num_unknowns: int, rtol: float,
     depend on X), ``auto`` takes MUMPS LU up to ``NEWTON_KRYLOV_THRESHOLD`` unknowns and
     GMRES preconditioned by two Picard solves (:class:`PicardSquared`) above it. GAMG, ILU(1)
     and the paper's FGMRES + ASM/ILU(1) applied to J itself all stall
-    (``benchmarks/bench_linear.py``). A linear problem takes CG + GAMG above
-    ``KRYLOV_THRESHOLD`` unknowns (``krylov``) and LU below.
+    (``benchmarks/bench_linear.py``). A linear problem takes CG + GAMG (the ``krylov``
+    choice) above ``KRYLOV_THRESHOLD`` unknowns and LU below.
     """
     threshold = NEWTON_KRYLOV_THRESHOLD if depends_on_x else KRYLOV_THRESHOLD
     if choice == "lu" or (choice == "auto" and num_unknowns <= threshold):
@@ -133,6 +133,10 @@ class SmoothingProblem:
             dolfinx.fem.petsc.assemble_matrix(self._A_X, self._J_X, bcs=bcs)
             self._A_X.assemble()
             self._A.axpy(1.0, self._A_X, PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+            if self._A.getInfo()["nz_used"] == self._C.getInfo()["nz_used"]:
+                # K's pattern lies inside C's (the usual case): C itself holds J, one copy less.
+                self._A.destroy()
+                self._A = self._C
         else:
             self._A = self._A_X
 
@@ -208,20 +212,23 @@ class SmoothingProblem:
         self._A_X.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(self._A_X, self._J_X, bcs=self.bcs)
         self._A_X.assemble()
-        if self._chain:
-            A.zeroEntries()
-            A.axpy(1.0, self._A_X, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
         self.timings["jacobian_assembly"] += time.perf_counter() - start
-        if self._chain and self._mode == "newton":
-            start = time.perf_counter()
+        if not self._chain:
+            return
+        start = time.perf_counter()
+        if self._mode == "newton":
             self._B.zeroEntries()
             dolfinx.fem.petsc.assemble_matrix(self._B, self._J_T, bcs=self.bcs)
             self._B.assemble()
-            self._B.matMult(self.target.M, result=self._C)
-            A.axpy(1.0, self._C, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-            self.timings["chain_rule"] += time.perf_counter() - start
-        if self._chain:
-            A.assemble()
+            self._B.matMult(self.target.M, result=self._C)  # overwrites A if A is C
+            if A.handle != self._C.handle:
+                A.zeroEntries()
+                A.axpy(1.0, self._C, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        else:
+            A.zeroEntries()
+        A.axpy(1.0, self._A_X, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        A.assemble()
+        self.timings["chain_rule"] += time.perf_counter() - start
 
     def solve(self) -> int:
         """Run SNES from the current X; X holds the last iterate. Returns the SNES reason."""
@@ -244,6 +251,6 @@ class SmoothingProblem:
         """Free the PETSc objects."""
         objects = [self._snes, self._b, self._x, self._A_X]
         if self._chain:
-            objects += [self._A, self._B, self._C]
+            objects += [self._B, self._C] + ([self._A] if self._A is not self._C else [])
         for obj in objects:
             obj.destroy()

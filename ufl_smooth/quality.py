@@ -28,12 +28,18 @@ def signed_corner_areas(X: dolfinx.fem.Function) -> np.ndarray:
 
 @functools.cache
 def _jacobian_tables(cell: basix.CellType, degree: int) -> np.ndarray:
-    """Reference derivatives of the basis at the nodes and quadrature points, (2, pts, dofs)."""
+    """Reference derivatives of the basis at the nodes and quadrature points, (2, pts, dofs).
+
+    For degree 1 the nodes alone: det J is constant on a P1 cell and affine on a Q1 cell (its
+    xi*eta terms cancel), so its minimum is at a corner.
+    """
     element = basix.create_element(
         basix.ElementFamily.P, cell, degree, basix.LagrangeVariant.equispaced
     )
-    gauss, _ = basix.make_quadrature(cell, quadrature_degree(cell.name, degree) + 2)
-    points = np.vstack([element.points, gauss])
+    points = element.points
+    if degree > 1:
+        gauss, _ = basix.make_quadrature(cell, quadrature_degree(cell.name, degree) + 2)
+        points = np.vstack([points, gauss])
     return element.tabulate(1, points)[1:, :, :, 0]
 
 

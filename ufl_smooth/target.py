@@ -189,9 +189,10 @@ def build_target(
             i, l_ = np.meshgrid([0, 1], [0, 1], indexing="ij")
             row = tdofs[e[use]][:, None, None, None] * 4 + 2 * i + a
             col = global_dofs[dofs[use]][:, :, None, None] * 2 + l_
-            rows.append(np.broadcast_to(row, value.shape).ravel())
-            cols.append(np.broadcast_to(col, value.shape).ravel())
-            vals.append(value.ravel())
+            nonzero = value != 0.0  # drops the identity blocks' off-diagonal half early
+            rows.append(np.broadcast_to(row, value.shape)[nonzero])
+            cols.append(np.broadcast_to(col, value.shape)[nonzero])
+            vals.append(value[nonzero])
     M = _matrix(Q, V, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
 
     if boundary == "spacing":
