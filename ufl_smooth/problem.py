@@ -126,17 +126,11 @@ class SmoothingProblem:
             self._J_T = dolfinx.fem.form(ufl.derivative(F, self.T, dT))
             self._B = dolfinx.fem.petsc.assemble_matrix(self._J_T, bcs=bcs)
             self._B.assemble()
+            # M couples every cell to its own nodes (explicit zeros where the rule does not),
+            # so C = B M has K's pattern inside its own: J is assembled in C, no union copy.
             self._C = self._B.matMult(target.M)
-            # The Jacobian's pattern is the union of both terms, built once.
-            self._A = self._C.copy()
-            self._A_X.zeroEntries()
-            dolfinx.fem.petsc.assemble_matrix(self._A_X, self._J_X, bcs=bcs)
-            self._A_X.assemble()
-            self._A.axpy(1.0, self._A_X, PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
-            if self._A.getInfo()["nz_used"] == self._C.getInfo()["nz_used"]:
-                # K's pattern lies inside C's (the usual case): C itself holds J, one copy less.
-                self._A.destroy()
-                self._A = self._C
+            self._C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+            self._A = self._C
         else:
             self._A = self._A_X
 
@@ -220,10 +214,7 @@ class SmoothingProblem:
             self._B.zeroEntries()
             dolfinx.fem.petsc.assemble_matrix(self._B, self._J_T, bcs=self.bcs)
             self._B.assemble()
-            self._B.matMult(self.target.M, result=self._C)  # overwrites A if A is C
-            if A.handle != self._C.handle:
-                A.zeroEntries()
-                A.axpy(1.0, self._C, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+            self._B.matMult(self.target.M, result=A)  # A is C = (dF/dT) M
         else:
             A.zeroEntries()
         A.axpy(1.0, self._A_X, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
@@ -251,6 +242,6 @@ class SmoothingProblem:
         """Free the PETSc objects."""
         objects = [self._snes, self._b, self._x, self._A_X]
         if self._chain:
-            objects += [self._B, self._C] + ([self._A] if self._A is not self._C else [])
+            objects += [self._B, self._C]
         for obj in objects:
             obj.destroy()

@@ -193,6 +193,12 @@ def build_target(
             rows.append(np.broadcast_to(row, value.shape)[nonzero])
             cols.append(np.broadcast_to(col, value.shape)[nonzero])
             vals.append(value[nonzero])
+    # Explicit zeros coupling each cell's T to its own nodes: then the pattern of the chain-rule
+    # product (dF/dT) M contains that of the Picard matrix, and the Jacobian fits in it.
+    own_cols = global_dofs[own][:, :, None] * 2 + np.arange(2)
+    rows.append(np.repeat(tdofs * 4, 2 * nd))
+    cols.append(own_cols.ravel())
+    vals.append(np.zeros(2 * nd * num_owned))
     M = _matrix(Q, V, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
 
     if boundary == "spacing":
