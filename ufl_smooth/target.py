@@ -84,11 +84,13 @@ def tensor_space(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.FunctionSpace:
     return dolfinx.fem.functionspace(mesh, ("DG", 0, (2, 2)))
 
 
-def _outward_normals(x_facets: np.ndarray, cell: basix.CellType, orientation: np.ndarray):
-    """Unit outward normals of the facets with vertex positions ``x_facets[cell, k, 2, 2]``."""
-    tangent = x_facets[..., 1, :] - x_facets[..., 0, :]
-    sign = orientation[:, None] * counterclockwise_facets(cell)[None, :]
-    normal = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1) * sign[..., None]
+def _outward_normals(x_facets: np.ndarray, sign: np.ndarray):
+    """Unit outward normals of facets with vertex positions ``x_facets[f, 2, 2]``.
+
+    ``sign`` is +1 where the facet's vertex order runs counter-clockwise round its cell.
+    """
+    tangent = x_facets[:, 1, :] - x_facets[:, 0, :]
+    normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=-1) * sign[:, None]
     return normal / np.linalg.norm(normal, axis=-1, keepdims=True)
 
 
@@ -144,22 +146,23 @@ def build_target(
 
     neighbour = facet_neighbours(mesh, num_owned)
     inside = neighbour >= 0
-    centres = np.einsum("j,cjd->cd", w_c, x[own])
-    facet_nodes = own[:, f_dofs]  # (cells, nf, nfd)
-    means = np.einsum("j,cfjd->cfd", w_f, x[facet_nodes])
-    normals = _outward_normals(x[facet_nodes[:, :, :2]], cell, orientation)
-    distance = np.abs(np.einsum("cfd,cfd->cf", centres[:, None, :] - means, normals))
+    # Boundary facets (cell e_bd, local facet k_bd): their nodes and outward normals.
+    e_bd, k_bd = np.nonzero(~inside)
+    bd_nodes = own[e_bd[:, None], f_dofs[k_bd]]  # (boundary facets, nfd)
+    n = _outward_normals(x[bd_nodes[:, :2]],
+                         orientation[e_bd] * counterclockwise_facets(cell)[k_bd])
     if boundary == "spacing" and delta is None:
-        total = mesh.comm.allreduce(np.array([2 * distance[~inside].sum(), (~inside).sum()]))
+        centres = np.einsum("j,cjd->cd", w_c, x[own[e_bd]])
+        means = np.einsum("j,cjd->cd", w_f, x[bd_nodes])
+        distance = np.abs(np.einsum("cd,cd->c", centres - means, n))
+        total = mesh.comm.allreduce(np.array([2 * distance.sum(), len(e_bd)]))
         delta = total[0] / max(total[1], 1)
 
     # Entries (cell, point k, dof, 2x2 coefficient) of P_k = sum coefficient @ X[dof].
     blocks = []
     e_in, k_in = np.nonzero(inside)
     blocks.append((e_in, k_in, cell_dofs[neighbour[e_in, k_in]], np.tile(w_c, (len(e_in), 1)),
-                   np.broadcast_to(eye, (len(e_in), nd, 2, 2))))
-    e_bd, k_bd = np.nonzero(~inside)
-    n = normals[e_bd, k_bd]
+                   None))  # None: the identity coefficient
     nn = np.einsum("ci,cj->cij", n, n)
     if boundary == "continuous":  # point reflection of the own centre through the facet
         facet_coeff, own_coeff = np.broadcast_to(2 * eye, nn.shape), np.broadcast_to(-eye, nn.shape)
@@ -168,13 +171,12 @@ def build_target(
     else:  # spacing: m_f + delta/2 n (the normal part goes into b)
         facet_coeff, own_coeff = np.broadcast_to(eye, nn.shape), np.zeros_like(nn)
     nfd = f_dofs.shape[1]
-    blocks.append((e_bd, k_bd, facet_nodes[e_bd, k_bd], np.tile(w_f, (len(e_bd), 1)),
+    blocks.append((e_bd, k_bd, bd_nodes, np.tile(w_f, (len(e_bd), 1)),
                    np.broadcast_to(facet_coeff[:, None], (len(e_bd), nfd, 2, 2))))
     blocks.append((e_bd, k_bd, own[e_bd], np.tile(w_c, (len(e_bd), 1)),
                    np.broadcast_to(own_coeff[:, None], (len(e_bd), nd, 2, 2))))
     cells = np.arange(num_owned)
-    blocks.append((cells, np.full(num_owned, nf), own, np.tile(w_c, (num_owned, 1)),
-                   np.broadcast_to(eye, (num_owned, nd, 2, 2))))
+    blocks.append((cells, np.full(num_owned, nf), own, np.tile(w_c, (num_owned, 1)), None))
 
     global_dofs = V.dofmap.index_map.local_to_global(np.arange(len(x), dtype=np.int32))
     rows, cols, vals = [], [], []
@@ -184,14 +186,21 @@ def build_target(
             use = scale != 0
             if not np.any(use):
                 continue
-            # value[c, j, i, l] = beta[a, k] * w_j * coeff[j, i, l]
-            value = (scale[use, None] * weights[use])[:, :, None, None] * coeff[use]
+            weight = scale[use, None] * weights[use]  # (entries, dofs)
+            row = tdofs[e[use]][:, None] * 4 + a  # T row of component (i, a) is row + 2 i
+            col = global_dofs[dofs[use]] * 2  # X column of component l is col + l
+            if coeff is None:  # identity: only i == l
+                for i in range(2):
+                    rows.append(np.broadcast_to(row + 2 * i, col.shape).ravel())
+                    cols.append((col + i).ravel())
+                    vals.append(weight.ravel())
+                continue
+            # value[c, j, i, l] = beta[a, k] * w_j * coeff[c, j, i, l]
+            value = weight[:, :, None, None] * coeff[use]
             i, l_ = np.meshgrid([0, 1], [0, 1], indexing="ij")
-            row = tdofs[e[use]][:, None, None, None] * 4 + 2 * i + a
-            col = global_dofs[dofs[use]][:, :, None, None] * 2 + l_
-            nonzero = value != 0.0  # drops the identity blocks' off-diagonal half early
-            rows.append(np.broadcast_to(row, value.shape)[nonzero])
-            cols.append(np.broadcast_to(col, value.shape)[nonzero])
+            nonzero = value != 0.0
+            rows.append(np.broadcast_to(row[:, :, None, None] + 2 * i, value.shape)[nonzero])
+            cols.append(np.broadcast_to(col[:, :, None, None] + l_, value.shape)[nonzero])
             vals.append(value[nonzero])
     # Explicit zeros coupling each cell's T to its own nodes: then the pattern of the chain-rule
     # product (dF/dT) M contains that of the Picard matrix, and the Jacobian fits in it.
