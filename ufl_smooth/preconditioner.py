@@ -36,6 +36,7 @@ class PicardSquared:
         self._K_s = None
         self._inner = None
         self._work = None
+        self._options, self._defaults = None, []
 
     def setUp(self, pc: PETSc.PC) -> None:  # noqa: N802  (petsc4py's name)
         """Extract K_s from the current K and set the inner solver up on it."""
@@ -78,7 +79,7 @@ class PicardSquared:
 
     def destroy(self, pc: PETSc.PC) -> None:
         """Free the inner solver and its matrix, and remove the default options."""
-        for key in getattr(self, "_defaults", []):
+        for key in self._defaults:
             del self._options[key]
         for obj in [self._inner, self._K_s, self._work, *(self._components or [])]:
             if obj is not None:
