@@ -17,9 +17,9 @@ from mpi4py import MPI  # noqa: F401  (before petsc4py and dolfinx)
 from petsc4py import PETSc
 
 from ufl_smooth import gallery
+from ufl_smooth.coordinates import boundary_condition, coordinate_function
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.problem import SmoothingProblem
-from ufl_smooth.smooth import boundary_condition, coordinate_function
 from ufl_smooth.target import build_target
 
 KRYLOV = {"ksp_rtol": 1e-8, "ksp_gmres_restart": 100, "ksp_max_it": 500}

@@ -30,13 +30,13 @@ from mpi4py import MPI
 
 import ufl_smooth
 from ufl_smooth import gallery
+from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.gmsh_optimize import METHODS, gmsh_optimize
 from ufl_smooth.io import write_new_msh
 from ufl_smooth.laplace import laplace_smooth
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.plot import before_after
 from ufl_smooth.quality import SmoothnessFunctional, count_inverted, summary
-from ufl_smooth.smooth import coordinate_function
 
 out = pathlib.Path(os.environ.get("UFL_SMOOTH_OUT", "out"))
 out.mkdir(parents=True, exist_ok=True)

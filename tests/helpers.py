@@ -3,9 +3,9 @@
 import numpy as np
 from mpi4py import MPI
 
+from ufl_smooth.coordinates import boundary_condition, coordinate_function
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.problem import SmoothingProblem
-from ufl_smooth.smooth import boundary_condition, coordinate_function
 from ufl_smooth.target import build_target
 
 

@@ -8,7 +8,7 @@ from petsc4py import PETSc
 
 import ufl_smooth
 from ufl_smooth import gallery
-from ufl_smooth.smooth import boundary_condition, coordinate_function
+from ufl_smooth.coordinates import boundary_condition, coordinate_function
 
 pytestmark = pytest.mark.mpi
 

@@ -11,9 +11,9 @@ import pytest
 from mpi4py import MPI
 
 from ufl_smooth import gallery
+from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.problem import SmoothingProblem
-from ufl_smooth.smooth import coordinate_function
 from ufl_smooth.target import build_target
 
 FORMS = pathlib.Path(__file__).parents[1] / "forms" / "harmonic_map.py"

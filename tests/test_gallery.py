@@ -7,10 +7,10 @@ from mpi4py import MPI
 
 import ufl_smooth
 from ufl_smooth import gallery
+from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.laplace import laplace_smooth
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import count_inverted, signed_corner_areas
-from ufl_smooth.smooth import coordinate_function
 
 pytestmark = pytest.mark.mpi
 
@@ -77,8 +77,8 @@ def test_laplace_equals_fem_with_the_equilateral_target_on_triangles():
 @pytest.mark.serial
 @pytest.mark.parametrize("name", ["horseshoe", "lake-superior"])
 def test_gmsh_optimisers_keep_the_boundary(name):
+    from ufl_smooth.coordinates import boundary_condition
     from ufl_smooth.gmsh_optimize import METHODS, gmsh_optimize
-    from ufl_smooth.smooth import boundary_condition
 
     mesh = gallery.PAPER_GRIDS[name](SMALL[name])
     X = coordinate_function(mesh)

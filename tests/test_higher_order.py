@@ -8,8 +8,8 @@ from mpi4py import MPI
 
 import ufl_smooth
 from ufl_smooth import gallery
+from ufl_smooth.coordinates import boundary_condition, coordinate_function, mesh_with_coordinates
 from ufl_smooth.meshes import create_mesh
-from ufl_smooth.smooth import boundary_condition, coordinate_function, mesh_with_coordinates
 
 pytestmark = pytest.mark.mpi
 

@@ -5,6 +5,7 @@ import pytest
 from mpi4py import MPI
 
 from ufl_smooth import gallery
+from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import (
     SmoothnessFunctional,
@@ -12,7 +13,6 @@ from ufl_smooth.quality import (
     jacobian_determinants,
     scaled_jacobians,
 )
-from ufl_smooth.smooth import coordinate_function
 
 pytestmark = pytest.mark.mpi
 

@@ -145,10 +145,10 @@ def run_smooth(argv: list[str]) -> int:
 
 def run_quality(argv: list[str]) -> int:
     """Print the quality of a mesh file: NSF, inverted cells, angles, scaled Jacobian."""
+    from ufl_smooth.coordinates import check_mesh, coordinate_function
     from ufl_smooth.io import read_mesh
     from ufl_smooth.orientation import mesh_orientation
     from ufl_smooth.quality import SmoothnessFunctional, inverted_locations, summary, worst_cells
-    from ufl_smooth.smooth import check_mesh, coordinate_function
 
     parser = _Parser(prog="ufl-smooth quality", description="Mesh quality of a 2D mesh.")
     parser.add_argument("input", type=pathlib.Path)

@@ -14,9 +14,9 @@ import dolfinx
 import dolfinx.io.gmsh
 import numpy as np
 
+from ufl_smooth.coordinates import coordinate_function, mesh_with_coordinates
 from ufl_smooth.io import GMSH_CELLS, gather_coordinates, gmsh_session
 from ufl_smooth.reference import corner_cycle
-from ufl_smooth.smooth import coordinate_function, mesh_with_coordinates
 
 METHODS = ("Laplace2D", "Relocate2D", "UntangleMeshGeometry")
 

@@ -14,10 +14,10 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from ufl_smooth.coordinates import boundary_condition, coordinate_function, mesh_with_coordinates
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import SmoothnessFunctional, count_inverted
 from ufl_smooth.reference import corner_cycle
-from ufl_smooth.smooth import boundary_condition, coordinate_function, mesh_with_coordinates
 
 
 @dataclasses.dataclass

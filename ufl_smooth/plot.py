@@ -13,11 +13,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
+from ufl_smooth.coordinates import coordinate_function  # noqa: E402
 from ufl_smooth.io import atomic_path  # noqa: E402
 from ufl_smooth.orientation import mesh_orientation  # noqa: E402
 from ufl_smooth.quality import inverted_cells, scaled_jacobians  # noqa: E402
 from ufl_smooth.reference import corner_cycle  # noqa: E402
-from ufl_smooth.smooth import coordinate_function  # noqa: E402
 
 
 def _gathered_cells(mesh: dolfinx.mesh.Mesh, orientation) -> tuple | None:

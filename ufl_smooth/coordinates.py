@@ -1,0 +1,52 @@
+"""Node positions as a dolfinx Function, and back: the unknown of every smoother here.
+
+The coordinate field X lives on the mesh's own coordinate element, so a cell's dofs are its
+geometry nodes. A smoothed mesh keeps the input's topology (and so its cell and facet tags);
+only ``geometry.x`` differs.
+"""
+
+import basix
+import dolfinx
+import numpy as np
+
+from ufl_smooth.meshes import with_planar_geometry
+
+
+def check_mesh(mesh: dolfinx.mesh.Mesh) -> None:
+    """Raise ValueError unless the mesh is a 2D triangle or quadrilateral mesh."""
+    if mesh.topology.dim != 2 or mesh.geometry.dim != 2:
+        raise ValueError(
+            f"ufl-smooth needs a 2D mesh with 2D coordinates, got topological dimension "
+            f"{mesh.topology.dim} and geometric dimension {mesh.geometry.dim}"
+        )
+    if mesh.basix_cell() not in (basix.CellType.triangle, basix.CellType.quadrilateral):
+        raise ValueError(f"unsupported cell type {mesh.basix_cell().name}")
+
+
+def coordinate_function(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.Function:
+    """The node positions as a vector field on the coordinate element's space."""
+    V = dolfinx.fem.functionspace(mesh, mesh.ufl_domain().ufl_coordinate_element())
+    X = dolfinx.fem.Function(V, name="coordinates")
+    X.x.array.reshape(-1, 2)[V.dofmap.list] = mesh.geometry.x[mesh.geometry.dofmaps[0], :2]
+    return X
+
+
+def mesh_with_coordinates(X: dolfinx.fem.Function) -> dolfinx.mesh.Mesh:
+    """A new mesh with X's topology and node positions X (node numbering kept)."""
+    mesh = X.function_space.mesh
+    geometry = mesh.geometry
+    x = np.zeros((geometry.x.shape[0], 2))
+    x[geometry.dofmaps[0]] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
+    return with_planar_geometry(mesh, x)
+
+
+def boundary_condition(X: dolfinx.fem.Function) -> dolfinx.fem.DirichletBC:
+    """All nodes on the domain boundary fixed at their positions in X (Eq. 12)."""
+    V = X.function_space
+    mesh = V.mesh
+    mesh.topology.create_connectivity(1, 2)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    dofs = dolfinx.fem.locate_dofs_topological(V, 1, facets)
+    fixed = dolfinx.fem.Function(V)
+    fixed.x.array[:] = X.x.array
+    return dolfinx.fem.dirichletbc(fixed, dofs)
