@@ -1,0 +1,177 @@
+"""Cell energies of the quality layer: Garanzha's untangling barrier and a Winslow polish.
+
+Both are sums over cells of reference-cell integrals of a density of the *shape Jacobian*
+``F = grad_xi X W^-1`` (W maps the reference cell onto the ideal one: the identity for the unit
+square, ``EQUILATERAL`` for triangles) and of ``D = det(F) * orientation``, where
+``orientation`` is the DG0 field of +-1 that makes D positive on a valid cell. As in
+``forms/harmonic_map.py`` the unknown X lives on a fixed integration mesh that cancels out of
+every integrand (``grad_xi f = grad(f) J`` and ``d xi = dx / |det J|``).
+
+* :func:`untangling_density`: the regularised barrier of Garanzha, Kaporin, Kudryavtseva,
+  Protais, Ray and Sokolov, "Foldover-free maps in 50 lines of code" (ACM TOG 40, 2021),
+  Eqs. 2-4: ``((1 - theta) |F|^2 + theta (lam^2 + D^2) / lam) / chi(D, eps)`` written in the
+  units of the target value ``lam`` of D, so that it is invariant under scaling of the mesh.
+  ``chi(D, eps) = (D + sqrt(eps^2 + D^2)) / 2`` is positive for every D, so folded cells have
+  finite energy; as eps -> 0 it tends to max(D, 0) and the energy to a barrier.
+* :func:`polish_density`: ``w^p`` with ``w = |F|^2 / (2 D)``, the Winslow (TMOP mu_2) shape
+  measure, which is 1 on the ideal cell, larger on any other and infinite on a flat one. A
+  large p makes the sum of cell energies approach the worst cell's.
+
+The discrete energy uses :func:`quadrature_rule`, which evaluates the density at the same
+points where ``ufl_smooth.quality.jacobian_determinants`` certifies a cell as valid, so that
+the barrier acts exactly where validity is checked. The end of the file instantiates the forms
+on an abstract Q1 mesh so that ``ffcx forms/shape_energy.py`` compiles them.
+"""
+
+import basix.ufl
+import ufl
+
+# Same value as in forms/harmonic_map.py (form files import only ufl and basix.ufl): maps the
+# reference right triangle onto the unit equilateral triangle.
+EQUILATERAL = ((1.0, 0.5), (0.0, 3.0**0.5 / 2.0))
+
+# Share of the weight put on the Lagrange nodes in the degree-2 rule (the rest on Gauss points).
+NODE_SHARE = 0.5
+
+
+def reference_gradient(f):
+    """Gradient with respect to the reference coordinates xi (as in forms/harmonic_map.py)."""
+    return ufl.grad(f) * ufl.Jacobian(ufl.domain.extract_unique_domain(f))
+
+
+def quadrature_rule(cellname: str, degree: int, interior: bool = False) -> dict:
+    """Integral metadata of the energies: points where the validity check looks, weighted.
+
+    * P1 triangles: the centroid (F is constant on the cell, so one point is exact).
+    * Q1 quadrilaterals: the four corners, weight 1/4 each. det(grad_xi X) is affine on a Q1
+      cell (its xi*eta terms cancel), so it is positive everywhere iff at the corners; the
+      corner densities are the classical corner-Jacobian quad measures (Knupp).
+    * Degree 2: the Lagrange nodes (``NODE_SHARE`` of the weight, uniformly) and the Gauss
+      points of degree ``2 (p - 1) + 2`` (triangles) or ``2 p + 2`` (quadrilaterals), i.e.
+      the points of ``ufl_smooth.quality.jacobian_determinants``. The integrands are rational,
+      so no rule is exact; this one is a positive rule that sees every checked point.
+
+    ``interior`` drops the nodes, for integration meshes whose det J vanishes at a corner (a
+    180-degree corner makes 1 / |det J| infinite there): Gauss points of degree 2 p.
+    """
+    cell = basix.CellType[cellname]
+    # The array namespace (numpy) of basix's arrays: form files import only ufl and basix.ufl.
+    xp = basix.geometry(cell).__array_namespace__()
+    gauss_degree = (2 * (degree - 1) if cellname == "triangle" else 2 * degree) + 2
+    if interior:
+        points, weights = basix.make_quadrature(cell, max(2 * degree, 1))
+    elif degree == 1 and cellname == "triangle":
+        points, weights = basix.make_quadrature(cell, 1)
+    elif degree == 1:
+        points = basix.geometry(cell)
+        weights = xp.full(len(points), 0.25)
+    else:
+        nodes = basix.create_element(
+            basix.ElementFamily.P, cell, degree, basix.LagrangeVariant.equispaced
+        ).points
+        gauss, gauss_weights = basix.make_quadrature(cell, gauss_degree)
+        volume = gauss_weights.sum()
+        points = xp.vstack([nodes, gauss])
+        weights = xp.concatenate(
+            [xp.full(len(nodes), NODE_SHARE * volume / len(nodes)),
+             (1 - NODE_SHARE) * gauss_weights]
+        )
+    return {"quadrature_rule": "custom", "quadrature_points": points,
+            "quadrature_weights": weights}
+
+
+def shape_jacobian(X, orientation, cellname: str):
+    """``(F, D)``: F = grad_xi X W^-1 and its oriented determinant D = det(F) orientation."""
+    F = reference_gradient(X)
+    if cellname == "triangle":
+        F = F * ufl.inv(ufl.as_matrix(EQUILATERAL))
+    return F, ufl.det(F) * orientation
+
+
+def reference_measure(X, metadata: dict, cellname: str):
+    """``(weight, dx)``: their product integrates over the ideal reference cell."""
+    mesh = ufl.domain.extract_unique_domain(X)
+    weight = 1 / abs(ufl.JacobianDeterminant(mesh))
+    if cellname == "triangle":
+        weight = weight * abs(ufl.det(ufl.as_matrix(EQUILATERAL)))
+    return weight, ufl.dx(mesh, metadata=metadata)
+
+
+def chi(D, eps):
+    """Garanzha's regularised determinant (D + sqrt(eps^2 + D^2)) / 2, without cancellation.
+
+    For D <= 0 the equal form eps^2 / (2 (sqrt(eps^2 + D^2) - D)) avoids subtracting nearly
+    equal numbers; both branches are the same smooth function, so are their derivatives.
+    """
+    root = ufl.sqrt(eps**2 + D**2)
+    return ufl.conditional(ufl.gt(D, 0), (D + root) / 2, eps**2 / (2 * (root - D)))
+
+
+def untangling_density(F, D, lam, eps, theta):
+    """Garanzha's f_eps in units of the target determinant ``lam`` (dimensionless eps).
+
+    ``((1 - theta) |F|^2 / lam + theta (1 + (D / lam)^2)) / chi(D / lam, eps)``: the shape
+    term |F|^2 / D (Winslow) and the area term (1 + D^2) / D, both regularised.
+    """
+    d = D / lam
+    return ((1 - theta) * ufl.inner(F, F) / lam + theta * (1 + d**2)) / chi(d, eps)
+
+
+def polish_density(F, D, p):
+    """``w^p`` with the shape measure ``w = |F|^2 / (2 D)`` (>= 1, = 1 on the ideal cell)."""
+    return (ufl.inner(F, F) / (2 * D)) ** p
+
+
+def untangling_energy(X, orientation, lam, eps, theta, cellname: str, degree: int,
+                      interior: bool = False):
+    """Sum over cells of the reference integral of :func:`untangling_density`."""
+    F, D = shape_jacobian(X, orientation, cellname)
+    weight, dx = reference_measure(X, quadrature_rule(cellname, degree, interior), cellname)
+    return untangling_density(F, D, lam, eps, theta) * weight * dx
+
+
+def polish_energy(X, orientation, p, cellname: str, degree: int, interior: bool = False):
+    """Sum over cells of the reference integral of :func:`polish_density`."""
+    F, D = shape_jacobian(X, orientation, cellname)
+    weight, dx = reference_measure(X, quadrature_rule(cellname, degree, interior), cellname)
+    return polish_density(F, D, p) * weight * dx
+
+
+def oriented_area(X, orientation, cellname: str, degree: int):
+    """Sum over cells of the reference integral of D (exact Gauss rule: D is polynomial)."""
+    _, D = shape_jacobian(X, orientation, cellname)
+    exact = 2 * (degree - 1) if cellname == "triangle" else 2 * degree - 1
+    weight, dx = reference_measure(X, {"quadrature_degree": max(exact, 0)}, cellname)
+    return D * weight * dx
+
+
+def reference_volume(X, cellname: str, degree: int):
+    """Sum over cells of the ideal reference cell's area (the normaliser of mean D)."""
+    weight, dx = reference_measure(X, {"quadrature_degree": 0}, cellname)
+    return weight * dx
+
+
+# An abstract instance for ffcx: bilinear quadrilaterals.
+_cell = "quadrilateral"
+_coordinate_element = basix.ufl.element(
+    "Lagrange", _cell, 1, shape=(2,), lagrange_variant=basix.LagrangeVariant.equispaced
+)
+_mesh = ufl.Mesh(_coordinate_element)
+_V = ufl.FunctionSpace(_mesh, _coordinate_element)
+_S = ufl.FunctionSpace(_mesh, basix.ufl.element("DG", _cell, 0))
+_R = ufl.FunctionSpace(_mesh, basix.ufl.real_element(_cell, ()))
+
+X = ufl.Coefficient(_V)
+orientation = ufl.Coefficient(_S)
+lam, eps, theta, p = (ufl.Constant(_mesh) for _ in range(4))
+_w, _dX = ufl.TestFunction(_V), ufl.TrialFunction(_V)
+
+untangling = untangling_energy(X, orientation, lam, eps, theta, _cell, 1)
+untangling_residual = ufl.derivative(untangling, X, _w)
+untangling_hessian = ufl.derivative(untangling_residual, X, _dX)
+polish = polish_energy(X, orientation, p, _cell, 1)
+polish_residual = ufl.derivative(polish, X, _w)
+polish_hessian = ufl.derivative(polish_residual, X, _dX)
+
+forms = [untangling, untangling_residual, untangling_hessian,
+         polish, polish_residual, polish_hessian]

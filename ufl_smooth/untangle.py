@@ -1,0 +1,444 @@
+"""The quality layer: untangling and worst-cell polish as cell-energy minimisations.
+
+Both energies are written once in UFL (``forms/shape_energy.py``); the residual and Newton's
+matrix are UFL's exact first and second derivatives, solved by PETSc SNES through dolfinx's
+``NonlinearProblem`` with MUMPS LU. Boundary nodes are held by the Dirichlet conditions.
+
+* :func:`untangle`: Garanzha et al.'s regularised barrier (Foldover-free maps in 50 lines of
+  code, 2021) minimised for a decreasing sequence of eps until no cell is inverted.
+* :func:`improve`: from a valid mesh, the sum of w^p (w the Winslow shape measure) minimised
+  with every trial step that would fold a cell rejected (a SNES domain error). The energy is
+  infinite on folding, so the iterates stay valid; the best one is returned.
+"""
+
+import dataclasses
+import time
+
+import dolfinx
+import dolfinx.fem.petsc
+import numpy as np
+import ufl
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from ufl_smooth.coordinates import coordinate_function
+from ufl_smooth.forms.shape_energy import (
+    EQUILATERAL,
+    oriented_area,
+    polish_energy,
+    reference_volume,
+    untangling_energy,
+)
+from ufl_smooth.options import options_scope
+from ufl_smooth.quality import count_inverted, jacobian_determinants
+
+LU_OPTIONS = {
+    "snes_type": "newtonls",
+    "ksp_type": "preonly",
+    "pc_type": "lu",
+    "pc_factor_mat_solver_type": "mumps",
+}
+
+# Garanzha et al.: weight of the area term against the shape term.
+THETA = 1.0 / 128.0
+# The last eps of Garanzha's schedule (in units of the target determinant).
+EPS_FLOOR = 1e-9
+
+
+@dataclasses.dataclass
+class EnergyResult:
+    """What :func:`untangle` and :func:`improve` return (X itself is updated in place).
+
+    Attributes:
+        converged: untangle: no cell is inverted; improve: SNES reached its tolerance.
+        iterations: Newton iterations over all SNES solves.
+        solves: SNES solves (one per eps for untangle; 1 for improve).
+        inverted_cells_before: inverted cells of the input.
+        inverted_cells: inverted cells of the result.
+        energy_history: untangle: the energy after each solve (each at its own eps);
+            improve: the energy of every accepted Newton iterate, the input's first.
+        wall_time_s: wall time of the call.
+        min_det_history: untangle: min D / lam over all checked points before each solve
+            and after the last one.
+        eps_history: untangle: the eps of each solve (in units of lam).
+        reasons: SNES converged reasons of the solves.
+        quadrature: ``"checked points"`` or ``"interior"`` (see
+            ``forms.shape_energy.quadrature_rule``).
+    """
+
+    converged: bool
+    iterations: int
+    solves: int
+    inverted_cells_before: int
+    inverted_cells: int
+    energy_history: list[float]
+    wall_time_s: float
+    min_det_history: list[float] = dataclasses.field(default_factory=list)
+    eps_history: list[float] = dataclasses.field(default_factory=list)
+    reasons: list[int] = dataclasses.field(default_factory=list)
+    quadrature: str = "checked points"
+
+
+class _Energy:
+    """Shared set-up: the DG0 orientation, the cell data and the quadrature choice."""
+
+    def __init__(self, X: dolfinx.fem.Function, orientation: np.ndarray):
+        V = X.function_space
+        self.mesh = mesh = V.mesh
+        self.comm = mesh.comm
+        self.cellname = mesh.basix_cell().name
+        self.degree = mesh.geometry.cmaps[0].degree
+        self.orientation = np.asarray(orientation, dtype=float)
+        self.o = dolfinx.fem.Function(dolfinx.fem.functionspace(mesh, ("DG", 0)))
+        num_owned = mesh.topology.index_map(2).size_local
+        self.o.x.array[:num_owned] = self.orientation
+        self.o.x.scatter_forward()
+        self.interior = _degenerate_integration_mesh(mesh)
+        # det(W) for the equilateral ideal triangle, 1 for the unit square
+        self.det_w = float(np.linalg.det(EQUILATERAL)) if self.cellname == "triangle" else 1.0
+
+    def min_det(self, X: dolfinx.fem.Function) -> float:
+        """Global minimum of D = det(F) orientation over the checked points."""
+        det = jacobian_determinants(X) * self.orientation[:, None] / self.det_w
+        return self.comm.allreduce(float(det.min(initial=np.inf)), op=MPI.MIN)
+
+    def mean_det(self, X: dolfinx.fem.Function) -> float:
+        """Mean D over the reference cells: the domain's area per (ideal) cell."""
+        area = _assemble(oriented_area(X, self.o, self.cellname, self.degree), self.comm)
+        volume = _assemble(reference_volume(X, self.cellname, self.degree), self.comm)
+        return area / volume
+
+
+def _assemble(form, comm: MPI.Comm) -> float:
+    """A scalar form summed over all ranks."""
+    compiled = form if isinstance(form, dolfinx.fem.Form) else dolfinx.fem.form(form)
+    return comm.allreduce(dolfinx.fem.assemble_scalar(compiled), op=MPI.SUM)
+
+
+def _degenerate_integration_mesh(mesh: dolfinx.mesh.Mesh) -> bool:
+    """Whether the integration mesh's det J vanishes at a node or checked point (collective).
+
+    There 1 / |det J| is infinite, so the energies must use interior quadrature points only.
+    """
+    det = np.abs(jacobian_determinants(coordinate_function(mesh)))
+    scale = mesh.comm.allreduce(float(det.max(initial=0.0)), op=MPI.MAX)
+    return mesh.comm.allreduce(bool(np.any(det <= 1e-12 * scale)), op=MPI.LOR)
+
+
+def _assign(x: PETSc.Vec, X: dolfinx.fem.Function) -> None:
+    """Copy the SNES vector (ghosts updated) into X."""
+    x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+    dolfinx.fem.petsc.assign(x, X)
+
+
+def _objective(X: dolfinx.fem.Function, energy: dolfinx.fem.Form, valid=None):
+    """The SNES objective: the energy at x (+inf where ``valid`` says no), for the line search."""
+    comm = X.function_space.mesh.comm
+
+    def objective(snes: PETSc.SNES, x: PETSc.Vec) -> float:
+        _assign(x, X)
+        if valid is not None and not valid():
+            return np.inf
+        return _assemble(energy, comm)
+
+    return objective
+
+
+def _solver(problem, prefix: str, options: dict) -> PETSc.SNES:
+    """The problem's SNES with ``options`` read under ``prefix`` (none left behind)."""
+    snes = problem.solver
+    with options_scope(prefix, options):
+        snes.setFromOptions()
+    return snes
+
+
+def untangle(
+    X: dolfinx.fem.Function,
+    bcs: list,
+    orientation: np.ndarray,
+    *,
+    max_solves: int = 30,
+    max_it: int = 10,
+    theta: float = THETA,
+    petsc_options_prefix: str = "ufl_smooth_untangle_",
+) -> EnergyResult:
+    """Remove inverted cells by minimising Garanzha's regularised barrier (X updated in place).
+
+    The energy is ``forms.shape_energy.untangling_energy`` with the target determinant lam the
+    mean D over cells (the domain's area per ideal cell) and eps in units of lam. Each solve is
+    at most ``max_it`` Newton steps (MUMPS LU, backtracking on the energy); between solves eps
+    follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, 1/10) and
+    mu = (1 - sigma) chi(min D, eps), eps = 2 sqrt(mu (mu - min D)) if min D < mu, else
+    ``EPS_FLOOR``. The loop ends when ``quality.count_inverted`` finds no inverted cell (at
+    the nodes and quadrature points), or after ``max_solves`` solves.
+
+    Args:
+        X: node positions (``coordinates.coordinate_function`` of the integration mesh).
+        bcs: Dirichlet conditions holding the boundary nodes.
+        orientation: +-1 per owned cell (``orientation.mesh_orientation``).
+        max_solves: at most this many SNES solves (values of eps).
+        max_it: Newton iterations per solve.
+        theta: weight of the area term (Garanzha et al.'s 1/128).
+        petsc_options_prefix: options prefix of the SNES.
+
+    Returns:
+        The record of the run; ``converged`` is True iff no cell is left inverted.
+    """
+    start = time.perf_counter()
+    setup = _Energy(X, orientation)
+    inverted_before = inverted = count_inverted(X, orientation)
+    detmin = setup.min_det(X)
+    record = EnergyResult(False, 0, 0, inverted_before, inverted, [], 0.0,
+                          quadrature="interior" if setup.interior else "checked points",
+                          min_det_history=[])
+    if inverted == 0:
+        record.converged = True
+        record.min_det_history.append(detmin)
+        record.wall_time_s = time.perf_counter() - start
+        return record
+
+    mesh = setup.mesh
+    lam_value = setup.mean_det(X)
+    if not lam_value > 0:
+        raise ValueError("the boundary encloses no positive area: nothing to untangle into")
+    lam = dolfinx.fem.Constant(mesh, lam_value)
+    eps = dolfinx.fem.Constant(mesh, 1.0)
+    th = dolfinx.fem.Constant(mesh, float(theta))
+    V = X.function_space
+    E = untangling_energy(X, setup.o, lam, eps, th, setup.cellname, setup.degree, setup.interior)
+    residual = ufl.derivative(E, X, ufl.TestFunction(V))
+    hessian = ufl.derivative(residual, X, ufl.TrialFunction(V))
+    energy = dolfinx.fem.form(E)
+    d = detmin / lam_value
+    # Garanzha's rule from eps = 1 (the target determinant): eps ends near |min D| at folds.
+    eps.value = _next_eps(1.0, d, 0.0)
+    options = LU_OPTIONS | {
+        "snes_linesearch_type": "bt",
+        "snes_max_it": max_it,
+        "snes_rtol": 1e-6,
+        "snes_atol": 0.0,
+        "snes_stol": 0.0,
+        "snes_max_funcs": 100 * max_it,
+    }
+    problem = dolfinx.fem.petsc.NonlinearProblem(
+        residual, X, bcs=bcs, J=hessian, petsc_options_prefix=petsc_options_prefix)
+    try:
+        snes = _solver(problem, petsc_options_prefix, options)
+        snes.setObjective(_objective(X, energy))
+        record.min_det_history.append(d)
+        for _ in range(max_solves):
+            E_prev = _assemble(energy, setup.comm)
+            record.eps_history.append(float(eps.value))
+            problem.solve()
+            record.solves += 1
+            record.iterations += snes.getIterationNumber()
+            record.reasons.append(int(snes.getConvergedReason()))
+            E_now = _assemble(energy, setup.comm)
+            record.energy_history.append(E_now)
+            d = setup.min_det(X) / lam_value
+            record.min_det_history.append(d)
+            inverted = count_inverted(X, orientation)
+            if inverted == 0:
+                break
+            sigma = max(1.0 - E_now / E_prev, 0.1) if E_prev > 0 else 0.1
+            eps.value = _next_eps(float(eps.value), d, sigma)
+    finally:
+        del problem
+    record.inverted_cells = inverted
+    record.converged = inverted == 0
+    record.wall_time_s = time.perf_counter() - start
+    return record
+
+
+def _chi(eps: float, d: float) -> float:
+    """Garanzha's regularised determinant (scalar version of ``forms.shape_energy.chi``)."""
+    root = np.hypot(eps, d)
+    return 0.5 * (d + root) if d > 0 else 0.5 * eps**2 / (root - d)
+
+
+def _next_eps(eps: float, d: float, sigma: float) -> float:
+    """Garanzha et al.'s eps update from the minimum determinant d (units of lam)."""
+    mu = (1.0 - sigma) * _chi(eps, d)
+    return max(EPS_FLOOR, 2.0 * np.sqrt(mu * (mu - d))) if d < mu else EPS_FLOOR
+
+
+def _exponents(p: float) -> list[float]:
+    """The continuation in p of :func:`improve`: 1, 2, 4, ... up to p (or p alone if p <= 1)."""
+    stages = [1.0]
+    while stages[-1] < p:
+        stages.append(min(2.0 * stages[-1], p))
+    return stages if p >= 1.0 else [p]
+
+
+def improve(
+    X: dolfinx.fem.Function,
+    bcs: list,
+    orientation: np.ndarray,
+    *,
+    p: float = 8.0,
+    max_it: int = 30,
+    rtol: float = 1e-8,
+    petsc_options_prefix: str = "ufl_smooth_improve_",
+) -> EnergyResult:
+    """Polish the worst cells of a valid mesh: minimise sum of w^p (X updated in place).
+
+    ``w = |F|^2 / (2 D)`` (``forms.shape_energy.polish_density``) is 1 on the ideal cell and
+    infinite on a flat one; a large p weights the worst cells. Newton's method (exact UFL
+    Hessian, MUMPS LU) with a backtracking line search on the energy; a trial point with a
+    cell inverted anywhere it is checked is a SNES domain error (and infinite energy), so the
+    line search shortens the step.
+
+    Straight from a poor mesh, Newton on w^8 is dominated by the worst cell and its Hessian
+    is indefinite there: steps fold at once and the line search creeps (a perturbed 21 x 21
+    grid with worst scaled Jacobian 0.04 stays at 0.04 after 30 steps). So p is reached by
+    continuation, 1, 2, 4, ..., p, each stage started from the previous one's best iterate.
+    Whatever SNES does, X holds on return the valid iterate of least sum of w^p (at the
+    requested p) seen in any stage, the input included: never folded, never worse in energy.
+
+    Args:
+        X: node positions of a valid mesh (no inverted cell, else ValueError).
+        bcs: Dirichlet conditions holding the boundary nodes.
+        orientation: +-1 per owned cell (``orientation.mesh_orientation``).
+        p: the exponent (p = 1 is the Winslow functional, which can worsen the worst cell).
+        max_it: Newton iterations per stage of the continuation.
+        rtol: relative tolerance on the residual norm of each stage; a stage also ends when
+            a step no longer lowers the energy by a relative 1e-14 (round-off).
+        petsc_options_prefix: options prefix of the SNES.
+
+    Returns:
+        The record of the run: ``solves`` is the number of stages, ``energy_history`` the
+        energy at the requested p of the input and of every accepted Newton iterate.
+    """
+    start = time.perf_counter()
+    setup = _Energy(X, orientation)
+    inverted = count_inverted(X, orientation)
+    if inverted:
+        raise ValueError(f"improve needs a valid mesh; {inverted} cells are inverted "
+                         "(untangle first)")
+    record = EnergyResult(False, 0, 0, 0, 0, [], 0.0,
+                          quadrature="interior" if setup.interior else "checked points")
+    V = X.function_space
+    mesh = setup.mesh
+    stage_p = dolfinx.fem.Constant(mesh, 1.0)
+    target_p = dolfinx.fem.Constant(mesh, float(p))
+    E = polish_energy(X, setup.o, stage_p, setup.cellname, setup.degree, setup.interior)
+    residual = ufl.derivative(E, X, ufl.TestFunction(V))
+    hessian = ufl.derivative(residual, X, ufl.TrialFunction(V))
+    stage_energy = dolfinx.fem.form(E)
+    target_energy = dolfinx.fem.form(
+        polish_energy(X, setup.o, target_p, setup.cellname, setup.degree, setup.interior))
+
+    def valid() -> bool:
+        # collective: every rank reaches this in the same callback
+        return count_inverted(X, orientation) == 0
+
+    track = _Tracker(X, stage_energy, target_energy, valid, rtol, max_it)
+    record.energy_history.append(track.best_value)
+    options = LU_OPTIONS | {
+        "snes_linesearch_type": "bt",
+        "snes_max_it": max_it,
+        "snes_max_funcs": 100 * max_it,
+    }
+    problem = dolfinx.fem.petsc.NonlinearProblem(
+        residual, X, bcs=bcs, J=hessian, petsc_options_prefix=petsc_options_prefix)
+    try:
+        snes = _solver(problem, petsc_options_prefix, options)
+        snes.setObjective(_objective(X, stage_energy, valid))
+        snes.setFunction(_guarded_residual(X, valid), problem.b, kargs={
+            "u": X, "residual": problem.F, "jacobian": problem.J, "bcs": bcs})
+        snes.setConvergenceTest(track.converged)
+        for q in _exponents(p):
+            stage_p.value = q
+            track.start_stage()
+            problem.solve()
+            track.finish_stage()  # X <- the stage's best iterate
+            record.solves += 1
+            record.iterations += snes.getIterationNumber()
+            record.reasons.append(int(snes.getConvergedReason()))
+        record.converged = record.reasons[-1] > 0
+    finally:
+        del problem
+        record.energy_history.extend(track.history)
+        track.restore_best()
+    record.inverted_cells = count_inverted(X, orientation)
+    record.wall_time_s = time.perf_counter() - start
+    return record
+
+
+class _Tracker:
+    """Convergence test of :func:`improve`'s stages; keeps the best valid iterates.
+
+    Holds no SNES: it is handed to one as a plain callback.
+    """
+
+    def __init__(self, X, stage_energy, target_energy, valid, rtol: float, max_it: int):
+        self.X, self.valid, self.rtol, self.max_it = X, valid, rtol, max_it
+        self.comm = X.function_space.mesh.comm
+        self.stage_energy, self.target_energy = stage_energy, target_energy
+        self.best_x = X.x.petsc_vec.copy()
+        self.stage_x = X.x.petsc_vec.copy()
+        self.best_value = _assemble(target_energy, self.comm)
+        self.history: list[float] = []
+
+    def start_stage(self) -> None:
+        """Reset the stage's records to X (the previous stage's best)."""
+        self.X.x.petsc_vec.copy(self.stage_x)
+        self.stage_value = _assemble(self.stage_energy, self.comm)
+        self.previous = self.stage_value
+        self.fnorm0 = None
+
+    def converged(self, snes: PETSc.SNES, it: int, norms) -> int:
+        """Relative residual test, round-off stagnation test; records the iterate."""
+        _, _, fnorm = norms
+        reason = PETSc.SNES.ConvergedReason
+        if it == 0:
+            self.fnorm0 = fnorm
+            return reason.ITERATING
+        x = snes.getSolution()
+        _assign(x, self.X)
+        if not self.valid():  # not an accepted point (a failed line search ends here)
+            return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
+        value = _assemble(self.stage_energy, self.comm)
+        target = _assemble(self.target_energy, self.comm)
+        self.history.append(target)
+        if value < self.stage_value:
+            self.stage_value = value
+            x.copy(self.stage_x)
+        if target < self.best_value:
+            self.best_value = target
+            x.copy(self.best_x)
+        stalled = abs(self.previous - value) <= 1e-14 * abs(value)
+        self.previous = value
+        if fnorm <= self.rtol * self.fnorm0:
+            return reason.CONVERGED_FNORM_RELATIVE
+        if stalled:
+            return reason.CONVERGED_SNORM_RELATIVE
+        return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
+
+    def finish_stage(self) -> None:
+        """Put the stage's best iterate into X."""
+        self.stage_x.copy(self.X.x.petsc_vec)
+        self.X.x.scatter_forward()
+
+    def restore_best(self) -> None:
+        """Put the best iterate at the requested p into X and free the copies."""
+        self.best_x.copy(self.X.x.petsc_vec)
+        self.X.x.scatter_forward()
+        self.best_x.destroy()
+        self.stage_x.destroy()
+
+
+def _guarded_residual(X: dolfinx.fem.Function, valid):
+    """The dolfinx residual assembly, or a SNES domain error where a cell is inverted."""
+
+    def residual(snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec, **kargs) -> None:
+        _assign(x, X)
+        if not valid():
+            snes.setFunctionDomainError()
+            return
+        dolfinx.fem.petsc.assemble_residual(snes, x, b, **kargs)
+
+    return residual
+
+
+__all__ = ["EnergyResult", "improve", "untangle"]
