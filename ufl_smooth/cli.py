@@ -1,17 +1,25 @@
 """The ``ufl-smooth`` command: smooth a mesh file, report its quality, or build a test grid.
 
-Errors end with one line on stderr and a non-zero exit: 1 for bad input or options, 2 for a
-run that did not converge (no output mesh is written then).
+``ufl-smooth INPUT -o OUTPUT`` smooths, ``ufl-smooth quality FILE`` reports, ``ufl-smooth
+gallery NAME -o FILE`` writes a test grid; ``python -m ufl_smooth`` is the same command.
+
+Exit status: 0 for success; 1 for bad input or options (one line on stderr, nothing written);
+2 for a smoothing run that did not converge (no output mesh is written then); 3 from
+``quality`` when the mesh has inverted cells (the report is printed as usual).
 """
 
 import argparse
+import difflib
 import json
 import pathlib
+import re
 import sys
 
 from mpi4py import MPI
 
-EXIT_INPUT, EXIT_UNCONVERGED = 1, 2
+EXIT_INPUT, EXIT_UNCONVERGED, EXIT_INVERTED = 1, 2, 3
+GALLERY_SUFFIXES = (".msh", ".xdmf", ".bp")
+MAX_PLOT_PIXELS = 2**15  # per side
 
 
 class CliError(Exception):
@@ -22,20 +30,52 @@ class CliError(Exception):
         self.code = code
 
 
+class _Exit(Exception):
+    """argparse is done (``--help``, ``--version``): leave ``main`` with ``status``."""
+
+    def __init__(self, status: int):
+        super().__init__(status)
+        self.status = status
+
+
 class _Parser(argparse.ArgumentParser):
+    """An argparse parser that raises instead of exiting and prints on rank 0 only."""
+
     def error(self, message):
         raise CliError(message if self.prog == "ufl-smooth" else f"{self.prog}: {message}")
+
+    def _print_message(self, message, file=None):
+        if MPI.COMM_WORLD.rank == 0:
+            super()._print_message(message, file)
+
+    def exit(self, status=0, message=None):
+        if message:
+            self._print_message(message, sys.stderr)
+        raise _Exit(status)
+
+
+def _plot_size(text: str) -> tuple[float, float]:
+    """``WIDTHxHEIGHT`` in inches, both positive."""
+    match = re.fullmatch(r"\s*(\d+(?:\.\d*)?|\.\d+)\s*[xX]\s*(\d+(?:\.\d*)?|\.\d+)\s*", text)
+    if match is None or min(float(match[1]), float(match[2])) <= 0:
+        raise argparse.ArgumentTypeError(f"'{text}': give WIDTHxHEIGHT in inches, e.g. 12x6")
+    return float(match[1]), float(match[2])
 
 
 def smooth_parser() -> argparse.ArgumentParser:
     """Options of ``ufl-smooth INPUT -o OUTPUT``."""
+    import ufl_smooth
     from ufl_smooth.problem import LINEAR_SOLVERS
     from ufl_smooth.smooth import SOLVERS
     from ufl_smooth.target import BOUNDARY_RULES, TARGETS
 
     parser = _Parser(prog="ufl-smooth", description="Smooth and untangle a 2D mesh "
                      "(Hansen et al.'s finite-element elliptic method). Subcommands: "
-                     "'ufl-smooth quality FILE', 'ufl-smooth gallery NAME -o FILE'.")
+                     "'ufl-smooth quality FILE', 'ufl-smooth gallery NAME -o FILE'.",
+                     epilog="Exit status: 0 smoothed and written; 1 bad input or options; "
+                     "2 not converged (no output written, see --keep-unconverged).")
+    parser.add_argument("--version", action="version",
+                        version=f"ufl-smooth {ufl_smooth.__version__}")
     parser.add_argument("input", type=pathlib.Path, help="input mesh (.msh or .xdmf)")
     parser.add_argument("-o", "--output", type=pathlib.Path,
                         help="output mesh (.msh, .xdmf or .bp, by suffix)")
@@ -54,7 +94,12 @@ def smooth_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-it", type=int, default=50)
     parser.add_argument("--report", type=pathlib.Path, help="write a JSON report here")
     parser.add_argument("--plot", type=pathlib.Path,
-                        help="draw the mesh before and after (PNG), coloured by quality")
+                        help="draw the mesh before and after (PNG), coloured by quality, "
+                        "with a close-up of the worst cells")
+    parser.add_argument("--plot-size", type=_plot_size, metavar="WIDTHxHEIGHT",
+                        help="size of the --plot picture in inches (default: by the domain's "
+                        "aspect ratio)")
+    parser.add_argument("--dpi", type=int, help="resolution of the --plot picture (default 120)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     return parser
 
@@ -63,9 +108,10 @@ def gallery_parser() -> argparse.ArgumentParser:
     """Options of ``ufl-smooth gallery NAME -o FILE.msh``."""
     from ufl_smooth.gallery import BUILDERS
 
-    parser = _Parser(prog="ufl-smooth gallery", description="Write a test grid as .msh.")
+    parser = _Parser(prog="ufl-smooth gallery", description="Write a test grid as a mesh file.")
     parser.add_argument("name", choices=sorted(BUILDERS))
-    parser.add_argument("-o", "--output", type=pathlib.Path, required=True)
+    parser.add_argument("-o", "--output", type=pathlib.Path, required=True,
+                        help=f"output mesh ({', '.join(GALLERY_SUFFIXES)}, by suffix)")
     parser.add_argument("--n", type=int, default=None,
                         help="resolution (nodes per side for TFI grids; see the builder)")
     parser.add_argument("--order", type=int, choices=(1, 2), default=1, help="element order")
@@ -98,6 +144,23 @@ def _output_path(args) -> pathlib.Path:
     return args.output
 
 
+def _check_plot_options(args) -> None:
+    """--plot in an existing folder; --plot-size and --dpi only with it, within limits."""
+    if args.plot is None:
+        if args.plot_size is not None or args.dpi is not None:
+            raise CliError("--plot-size and --dpi set the --plot picture: give --plot FILE.png")
+        return
+    if args.plot.suffix.lower() != ".png":
+        raise CliError(f"{args.plot}: --plot writes a PNG picture (use a .png name)")
+    if not args.plot.parent.is_dir():
+        raise CliError(f"{args.plot.parent}: output folder does not exist")
+    if args.dpi is not None and not 10 <= args.dpi <= 1200:
+        raise CliError(f"--dpi {args.dpi}: use 10 to 1200")
+    if args.plot_size is not None and max(args.plot_size) * (args.dpi or 120) > MAX_PLOT_PIXELS:
+        raise CliError(f"--plot-size {args.plot_size[0]:g}x{args.plot_size[1]:g} at "
+                       f"{args.dpi or 120} dpi is over {MAX_PLOT_PIXELS} pixels a side")
+
+
 def run_smooth(argv: list[str]) -> int:
     """Smooth INPUT into OUTPUT; return the exit status."""
     import ufl_smooth
@@ -107,8 +170,7 @@ def run_smooth(argv: list[str]) -> int:
     output = _output_path(args)
     if args.rtol <= 0 or args.max_it < 1:
         raise CliError("--rtol must be positive and --max-it at least 1")
-    if args.plot is not None and not args.plot.parent.is_dir():
-        raise CliError(f"{args.plot.parent}: output folder does not exist")
+    _check_plot_options(args)
     source = read_mesh(args.input)
     result = ufl_smooth.smooth(
         source.mesh, target=args.target, boundary=args.boundary, delta=args.delta,
@@ -122,7 +184,8 @@ def run_smooth(argv: list[str]) -> int:
         from ufl_smooth.plot import before_after
 
         before_after(source.mesh, result.mesh, args.plot, colour=True,
-                     titles=("input", f"smoothed, NSF {result.nsf_history[-1]:.4f}"))
+                     titles=("input", f"smoothed, NSF {result.nsf_history[-1]:.4f}"),
+                     size=args.plot_size, dpi=args.dpi or 120)
     if not result.converged:
         if args.keep_unconverged:
             kept = output.with_name(f"{output.stem}.unconverged{output.suffix}")
@@ -150,10 +213,15 @@ def run_quality(argv: list[str]) -> int:
     from ufl_smooth.orientation import mesh_orientation
     from ufl_smooth.quality import SmoothnessFunctional, inverted_locations, summary, worst_cells
 
-    parser = _Parser(prog="ufl-smooth quality", description="Mesh quality of a 2D mesh.")
+    parser = _Parser(prog="ufl-smooth quality", description="Mesh quality of a 2D mesh.",
+                     epilog=f"Exit status: 0 no inverted cells; {EXIT_INVERTED} the mesh has "
+                     f"inverted cells; {EXIT_INPUT} bad input or options.")
     parser.add_argument("input", type=pathlib.Path)
-    parser.add_argument("--worst", type=int, default=5, help="how many worst cells to list")
+    parser.add_argument("--worst", type=int, default=5,
+                        help="how many worst (and inverted) cells to list")
     args = parser.parse_args(argv)
+    if args.worst < 0:
+        raise CliError("ufl-smooth quality: --worst must be 0 or more")
     mesh = read_mesh(args.input).mesh
     check_mesh(mesh)
     X = coordinate_function(mesh)
@@ -169,36 +237,69 @@ def run_quality(argv: list[str]) -> int:
               f"{mesh.geometry.cmaps[0].degree}")
         print(f"smoothness functional (Eq. 45): {smoothness:.6g} "
               f"(equilateral reference: {equilateral:.6g})")
+        left_out = figures["inverted_cells"] - len(inverted)
         print(f"inverted cells: {figures['inverted_cells']}"
-              + "".join(f"\n  inverted at ({x:.6g}, {y:.6g})" for x, y in inverted))
+              + "".join(f"\n  inverted at ({x:.6g}, {y:.6g})" for x, y in inverted)
+              + (f"\n  ... and {left_out} more" if left_out > 0 else ""))
         print(f"angles: min {figures['min_angle_deg']:.2f} deg, "
               f"max {figures['max_angle_deg']:.2f} deg")
         print(f"scaled Jacobian: min {figures['min_scaled_jacobian']:.4f}; worst cells:")
         for value, x, y in worst:
             print(f"  {value:8.4f} at ({x:.6g}, {y:.6g})")
-    return 0
+    return EXIT_INVERTED if figures["inverted_cells"] > 0 else 0
 
 
 def run_gallery(argv: list[str]) -> int:
-    """Write a gallery grid as .msh."""
+    """Write a gallery grid as .msh (or .xdmf, .bp)."""
     from ufl_smooth.gallery import BUILDERS
-    from ufl_smooth.io import write_new_msh
+    from ufl_smooth.io import MshMesh, write_mesh, write_new_msh
 
     args = gallery_parser().parse_args(argv)
+    output = args.output
+    if output.suffix not in GALLERY_SUFFIXES:
+        raise CliError(f"ufl-smooth gallery: {output}: unknown mesh format (use "
+                       f"{', '.join(GALLERY_SUFFIXES)})")
+    if not output.parent.is_dir():
+        raise CliError(f"{output.parent}: output folder does not exist")
     kwargs = {"order": args.order} | ({} if args.n is None else {"n": args.n})
-    write_new_msh(BUILDERS[args.name](**kwargs), args.output)
+    mesh = BUILDERS[args.name](**kwargs)
+    if output.suffix == ".msh":
+        write_new_msh(mesh, output)
+    else:
+        write_mesh(MshMesh(mesh, None, output), mesh, output)
     return 0
+
+
+COMMANDS = {"quality": run_quality, "gallery": run_gallery}
+
+
+def _unknown_command(word: str) -> str | None:
+    """The error for a first argument that is a bare word but no subcommand nor existing file.
+
+    A bare word (no suffix, no folder) cannot be an input mesh: the suffix names the format.
+    """
+    if word in COMMANDS or not re.fullmatch(r"[A-Za-z][A-Za-z_-]*", word):
+        return None
+    if pathlib.Path(word).exists():
+        return None
+    close = difflib.get_close_matches(word, COMMANDS, n=1, cutoff=0.6)
+    if close:
+        return f"unknown command '{word}' (did you mean '{close[0]}'?)"
+    return (f"unknown command '{word}' (commands: {', '.join(COMMANDS)}; or give an input "
+            "mesh, .msh or .xdmf)")
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script."""
     argv = sys.argv[1:] if argv is None else argv
     try:
-        if argv and argv[0] == "gallery":
-            return run_gallery(argv[1:])
-        if argv and argv[0] == "quality":
-            return run_quality(argv[1:])
+        if argv and argv[0] in COMMANDS:
+            return COMMANDS[argv[0]](argv[1:])
+        if argv and (unknown := _unknown_command(argv[0])) is not None:
+            raise CliError(unknown)
         return run_smooth(argv)
+    except _Exit as done:
+        return done.status
     except CliError as error:
         status, message = error.code, str(error)
     except (ValueError, FileNotFoundError, PermissionError, OSError) as error:

@@ -64,12 +64,15 @@ def draw(ax, mesh: dolfinx.mesh.Mesh, title: str, orientation=None, colour=False
 
 
 def before_after(before: dolfinx.mesh.Mesh, after: dolfinx.mesh.Mesh, path, titles=None,
-                 orientation=None, colour=False) -> None:
-    """Save the two meshes side by side as a PNG (orientation: the input's, per cell)."""
+                 orientation=None, colour=False, size=None, dpi=120) -> None:
+    """Save the two meshes side by side as a PNG (orientation: the input's, per cell).
+
+    ``size`` is (width, height) in inches, ``dpi`` the resolution.
+    """
     titles = titles or ("input", "smoothed")
     if orientation is None:
         orientation = mesh_orientation(coordinate_function(before))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    fig, axes = plt.subplots(1, 2, figsize=size or (10, 5))
     for ax, mesh, title in zip(axes, (before, after), titles, strict=True):
         draw(ax, mesh, title, orientation, colour)
     if colour and before.comm.rank == 0:
@@ -78,5 +81,5 @@ def before_after(before: dolfinx.mesh.Mesh, after: dolfinx.mesh.Mesh, path, titl
         fig.tight_layout()
     if before.comm.rank == 0:
         with atomic_path(pathlib.Path(path)) as tmp:
-            fig.savefig(tmp, dpi=120, format="png")
+            fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
