@@ -18,6 +18,7 @@ from petsc4py import PETSc
 
 from ufl_smooth import gallery
 from ufl_smooth.coordinates import boundary_condition, coordinate_function
+from ufl_smooth.options import options_scope
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.problem import SmoothingProblem
 from ufl_smooth.target import build_target
@@ -51,9 +52,9 @@ def main() -> None:
     target = build_target(X, "neighbour", "continuous", orientation=mesh_orientation(X))
     problem = SmoothingProblem(X, target, [bc], petsc_options_prefix="bench_linear_")
     F = X.x.petsc_vec.duplicate()
-    problem._residual(problem.solver, X.x.petsc_vec, F)
-    problem._jacobian(problem.solver, X.x.petsc_vec, problem._A, problem._A)
-    J, K = problem._A, problem._A_X
+    problem.solver.computeFunction(X.x.petsc_vec, F)
+    problem.solver.computeJacobian(X.x.petsc_vec, problem.A)
+    J, K = problem.A, problem.K
     rows = []
     print(f"{mesh.topology.index_map(2).size_global} cells, {F.getSize()} unknowns; "
           f"nonzeros per row: J {J.getInfo()['nz_used'] / J.getSize()[0]:.1f}, "
@@ -61,16 +62,14 @@ def main() -> None:
     for name, (which, options) in CANDIDATES.items():
         ksp = PETSc.KSP().create(mesh.comm)
         prefix = f"bench_{name.replace('-', '_')}_"
-        database = PETSc.Options()
-        for key, value in options.items():
-            database[prefix + key] = value
         ksp.setOptionsPrefix(prefix)
         ksp.setOperators(J, J if which == "J" else K)
-        ksp.setFromOptions()
         dx, check = F.duplicate(), F.duplicate()
-        start = time.perf_counter()
-        ksp.solve(F, dx)
-        elapsed = time.perf_counter() - start
+        with options_scope(prefix, options):
+            ksp.setFromOptions()
+            start = time.perf_counter()
+            ksp.solve(F, dx)
+            elapsed = time.perf_counter() - start
         J.mult(dx, check)
         check.axpy(-1.0, F)
         row = {"solver": name, "time_s": elapsed, "iterations": ksp.getIterationNumber(),

@@ -4,6 +4,7 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.coordinates import boundary_condition, coordinate_function
+from ufl_smooth.options import LU_OPTIONS
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.problem import SmoothingProblem
 from ufl_smooth.target import build_target
@@ -25,13 +26,13 @@ def max_over_ranks(value: float) -> float:
     return MPI.COMM_WORLD.allreduce(value, op=MPI.MAX)
 
 
-def smoothing_problem(mesh, target="neighbour", boundary="continuous", jacobian="newton"):
+def smoothing_problem(mesh, target="neighbour", ghost="continuous", policy=None):
     X = coordinate_function(mesh)
     bc = boundary_condition(X)
     target_map = None if target == "current" else build_target(
-        X, target, boundary, orientation=mesh_orientation(X))
+        X, target, ghost, orientation=mesh_orientation(X))
     problem = SmoothingProblem(X, target_map, [bc], petsc_options_prefix="test_",
-                               jacobian=jacobian)
+                               petsc_options=LU_OPTIONS, policy=policy)
     return problem, X, bc
 
 
@@ -45,24 +46,24 @@ def interior_perturbation(X, bc):
     return dX
 
 
-def taylor_orders(mesh, target, boundary) -> np.ndarray:
+def taylor_orders(mesh, target, ghost) -> np.ndarray:
     """Observed orders of |F(X + h dX) - F(X) - h J dX| over h = 1e-2 / 2^k, k = 0..4."""
-    problem, X, bc = smoothing_problem(mesh, target, boundary)
+    problem, X, bc = smoothing_problem(mesh, target, ghost)
     snes = problem.solver
     x0 = X.x.petsc_vec.copy()
     F0 = x0.duplicate()
-    problem._residual(snes, x0, F0)
-    problem._jacobian(snes, x0, problem._A, problem._A)
+    snes.computeFunction(x0, F0)
+    snes.computeJacobian(x0, problem.A)
     dx = x0.duplicate()
     dx.array_w[:] = interior_perturbation(X, bc)[: len(dx.array_r)]
     Jdx = x0.duplicate()
-    problem._A.mult(dx, Jdx)
+    problem.A.mult(dx, Jdx)
     remainders = []
     for h in [1e-2 / 2**k for k in range(5)]:
         x = x0.copy()
         x.axpy(h, dx)
         F = x0.duplicate()
-        problem._residual(snes, x, F)
+        snes.computeFunction(x, F)
         F.axpy(-1.0, F0)
         F.axpy(-h, Jdx)
         remainders.append(F.norm())

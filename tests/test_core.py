@@ -18,9 +18,10 @@ def test_identity_property(cell):
     """With the input mesh's own metric, the input mesh solves the system (Section 6)."""
     mesh = gallery.perturbed_square(13, cell, amplitude=0.4)
     problem, X, _ = smoothing_problem(mesh, target="current")
-    F = problem.residual_norm()
-    problem.solver.computeJacobian(problem._x, problem._A)
-    scale = problem._A.norm() * X.x.petsc_vec.norm()
+    problem.solver.computeFunction(X.x.petsc_vec, problem.b)
+    F = problem.b.norm()
+    problem.solver.computeJacobian(X.x.petsc_vec, problem.A)
+    scale = problem.A.norm() * X.x.petsc_vec.norm()
     assert F <= 1e-12 * scale
     result = ufl_smooth.smooth(mesh, target="current")
     assert result.converged
@@ -42,17 +43,17 @@ def test_neighbour_fixed_points(build):
     assert max_over_ranks(moved) <= 1e-10
 
 
-@pytest.mark.parametrize("cell,target,boundary", [
+@pytest.mark.parametrize("cell,target,ghost", [
     ("quadrilateral", "neighbour", "continuous"),
-    ("quadrilateral", "orthogonal", "orthogonal"),
+    ("quadrilateral", "orthogonal", "normal"),
     ("quadrilateral", "neighbour", "spacing"),
     ("triangle", "neighbour", "continuous"),
-    ("triangle", "paper-eq31", "orthogonal"),
+    ("triangle", "paper-triangle", "normal"),
 ])
-def test_taylor_jacobian(cell, target, boundary):
+def test_taylor_jacobian(cell, target, ghost):
     """|F(X + h dX) - F(X) - h J dX| falls like h^2: the chain-rule Jacobian is exact."""
     mesh = gallery.perturbed_square(9, cell, amplitude=0.4, seed=3)
-    orders = taylor_orders(mesh, target, boundary)
+    orders = taylor_orders(mesh, target, ghost)
     assert orders.min() >= 1.9, orders
 
 

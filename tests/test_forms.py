@@ -38,8 +38,8 @@ def test_form_file_residual_matches_package():
     X = coordinate_function(mesh)
     target = build_target(X, "neighbour", orientation=mesh_orientation(X))
     problem = SmoothingProblem(X, target, [], petsc_options_prefix="forms_")
-    b = problem._b.duplicate()
-    problem._residual(problem.solver, X.x.petsc_vec, b)
+    b = problem.b.duplicate()
+    problem.solver.computeFunction(X.x.petsc_vec, b)
 
     compiled = dolfinx.fem.compile_form(MPI.COMM_WORLD, namespace["F"])
     form = dolfinx.fem.create_form(

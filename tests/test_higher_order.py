@@ -86,16 +86,16 @@ def test_curved_annulus_keeps_every_boundary_node(cell):
     assert np.abs(after[~on_circle] - before[~on_circle]).max() > 1e-3
 
 
-@pytest.mark.parametrize(("cell", "target", "boundary"), [
+@pytest.mark.parametrize(("cell", "target", "ghost"), [
     ("quadrilateral", "neighbour", "continuous"),
     ("quadrilateral", "orthogonal", "spacing"),
     ("triangle", "neighbour", "continuous"),
-    ("triangle", "paper-eq31", "orthogonal"),
+    ("triangle", "paper-triangle", "normal"),
 ])
-def test_taylor_jacobian_second_order(cell, target, boundary):
+def test_taylor_jacobian_second_order(cell, target, ghost):
     """The exact Jacobian holds for P2 and Q2: the Taylor remainder falls like h^2."""
     mesh = _perturbed(gallery.annulus(3, 2, cell), 0.01)
-    assert taylor_orders(mesh, target, boundary).min() >= 1.9
+    assert taylor_orders(mesh, target, ghost).min() >= 1.9
 
 
 @pytest.mark.parametrize("cell", ["triangle", "quadrilateral"])

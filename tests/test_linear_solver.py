@@ -6,8 +6,8 @@ from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem
 from petsc4py import PETSc
 
 import ufl_smooth
-from ufl_smooth import gallery, problem
-from ufl_smooth.problem import linear_solver_options
+from ufl_smooth import gallery, options
+from ufl_smooth.options import linear_solver_options
 
 Q2_ANNULUS = {"order": 2, "cell": "quadrilateral"}
 
@@ -16,9 +16,9 @@ def newton_system(mesh):
     """(problem, F, J, K) at the input mesh, neighbour target."""
     smoothing, X, _ = smoothing_problem(mesh)
     F = X.x.petsc_vec.duplicate()
-    smoothing._residual(smoothing.solver, X.x.petsc_vec, F)
-    smoothing._jacobian(smoothing.solver, X.x.petsc_vec, smoothing._A, smoothing._A)
-    return smoothing, F, smoothing._A, smoothing._A_X
+    smoothing.solver.computeFunction(X.x.petsc_vec, F)
+    smoothing.solver.computeJacobian(X.x.petsc_vec, smoothing.A)
+    return smoothing, F, smoothing.A, smoothing.K
 
 
 def solve(J, K, F, options: dict) -> tuple[PETSc.Vec, int]:
@@ -108,7 +108,7 @@ def test_krylov_smoothing_matches_lu(build):
 
 def test_linear_solver_by_size():
     """LU for small Newton systems, Krylov above the threshold; CG + GAMG for linear ones."""
-    limit = problem.NEWTON_KRYLOV_THRESHOLD
+    limit = options.NEWTON_KRYLOV_THRESHOLD
     assert linear_solver_options(True, limit, 1e-6)[0] == "lu-mumps"
     assert linear_solver_options(True, limit + 1, 1e-6)[0] == "gmres-picard-squared"
     assert linear_solver_options(True, 10**7, 1e-6, "lu")[0] == "lu-mumps"
@@ -120,8 +120,8 @@ def test_linear_solver_by_size():
 
 def test_auto_falls_back_to_lu(monkeypatch):
     """When the Krylov path does not converge, ``auto`` starts again with LU."""
-    monkeypatch.setattr(problem, "NEWTON_KRYLOV_THRESHOLD", 0)
-    monkeypatch.setitem(problem.NEWTON_KRYLOV_OPTIONS, "ksp_max_it", 1)
+    monkeypatch.setattr(options, "NEWTON_KRYLOV_THRESHOLD", 0)
+    monkeypatch.setitem(options.NEWTON_KRYLOV_OPTIONS, "ksp_max_it", 1)
     result = ufl_smooth.smooth(gallery.perturbed_square(21), max_it=6)
     assert result.converged
     assert result.linear_solver == "gmres-picard-squared, then lu-mumps"

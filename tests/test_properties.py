@@ -12,8 +12,8 @@ from mpi4py import MPI
 import ufl_smooth
 from ufl_smooth import gallery
 from ufl_smooth.meshes import create_mesh
-from ufl_smooth.smooth import SOLVERS
-from ufl_smooth.target import BOUNDARY_RULES, TARGETS
+from ufl_smooth.options import SOLVERS
+from ufl_smooth.target import GHOST_RULES, TARGETS
 
 pytestmark = pytest.mark.serial
 SETTINGS = settings(max_examples=12, deadline=None, derandomize=True,
@@ -76,15 +76,15 @@ def test_random_gmsh_domains(seed, quads, size):
 
 @SETTINGS
 @given(target=st.sampled_from([t for t in TARGETS if t != "current"]),
-       boundary=st.sampled_from(BOUNDARY_RULES), solver=st.sampled_from(SOLVERS),
+       ghost=st.sampled_from(GHOST_RULES), solver=st.sampled_from(SOLVERS),
        rtol=st.floats(1e-10, 1e-2), mesh_name=st.sampled_from(["swan", "triangles"]))
-def test_random_options(target, boundary, solver, rtol, mesh_name):
+def test_random_options(target, ghost, solver, rtol, mesh_name):
     mesh = (gallery.swan(11, comm=MPI.COMM_SELF) if mesh_name == "swan"
             else gallery.perturbed_square(9, "triangle", amplitude=0.3, comm=MPI.COMM_SELF))
     try:
-        result = ufl_smooth.smooth(mesh, target=target, boundary=boundary, solver=solver,
+        result = ufl_smooth.smooth(mesh, target=target, ghost=ghost, solver=solver,
                                    rtol=rtol, max_it=30)
-    except ValueError as error:  # a refusal must be one clear line (paper-eq31 on quads)
+    except ValueError as error:  # a refusal must be one clear line (paper-triangle on quads)
         assert str(error) and "\n" not in str(error)
         return
     _check(result)

@@ -12,6 +12,7 @@ import dolfinx
 import numpy as np
 from mpi4py import MPI
 
+from ufl_smooth.parallel import raise_if_any
 from ufl_smooth.reference import counterclockwise_facets
 
 
@@ -105,9 +106,8 @@ def facet_neighbours(mesh: dolfinx.mesh.Mesh, num_cells: int) -> np.ndarray:
     boundary = np.zeros(mesh.topology.index_map(tdim - 1).size_local
                         + mesh.topology.index_map(tdim - 1).num_ghosts, dtype=bool)
     boundary[dolfinx.mesh.exterior_facet_indices(mesh.topology)] = True
-    if np.any((neighbour < 0) & ~boundary[facets]):
-        raise ValueError(
-            "the mesh is not ghosted across process boundaries: create it with "
-            "ghost_mode=GhostMode.shared_facet (ufl_smooth.io readers do this)"
-        )
+    unghosted = np.any((neighbour < 0) & ~boundary[facets])
+    raise_if_any(mesh.comm, "the mesh is not ghosted across process boundaries: create it with "
+                 "the partitioner dolfinx.mesh.create_cell_partitioner(GhostMode.shared_facet, 2) "
+                 "(ufl_smooth.io readers do this)" if unghosted else None)
     return neighbour

@@ -15,6 +15,8 @@ Used as a PETSc python PC on the pair (J, K); the inner solver has the options p
 
 from petsc4py import PETSc
 
+from ufl_smooth.options import OptionsScope
+
 INNER_DEFAULTS = {
     "ksp_type": "preonly",
     "pc_type": "gamg",
@@ -36,12 +38,13 @@ class PicardSquared:
         self._K_s = None
         self._inner = None
         self._work = None
-        self._options, self._defaults = None, []
+        self._defaults = None
 
     def setUp(self, pc: PETSc.PC) -> None:  # noqa: N802  (petsc4py's name)
         """Extract K_s from the current K and set the inner solver up on it."""
         _, K = pc.getOperators()
-        if self._inner is None:
+        first = self._inner is None
+        if first:
             start, end = K.getOwnershipRange()
             self._components = [
                 PETSc.IS().createStride((end - start) // 2, start + c, 2, comm=K.comm)
@@ -50,17 +53,19 @@ class PicardSquared:
             self._inner = PETSc.KSP().create(K.comm)
             prefix = f"{pc.getOptionsPrefix() or ''}picard_"
             self._inner.setOptionsPrefix(prefix)
-            # GAMG reads its level options at every set-up: they stay until destroy().
-            self._options = PETSc.Options(prefix)
-            self._defaults = [key for key in INNER_DEFAULTS if not self._options.hasName(key)]
-            for key in self._defaults:
-                self._options[key] = INNER_DEFAULTS[key]
-            self._inner.setFromOptions()
+            given = PETSc.Options(prefix)
+            self._defaults = OptionsScope(prefix, {key: value for key, value in
+                                                   INNER_DEFAULTS.items()
+                                                   if not given.hasName(key)})
             self._work = K.createVecLeft()
-        x = self._components[0]
-        self._K_s = K.createSubMatrix(x, x, submat=self._K_s)
-        self._inner.setOperators(self._K_s)
-        self._inner.setUp()
+        # GAMG reads its level options at every set-up: the defaults are there while it does.
+        with self._defaults:
+            if first:
+                self._inner.setFromOptions()
+            x = self._components[0]
+            self._K_s = K.createSubMatrix(x, x, submat=self._K_s)
+            self._inner.setOperators(self._K_s)
+            self._inner.setUp()
 
     def _solve_components(self, b: PETSc.Vec, x: PETSc.Vec) -> None:
         for component in self._components:
@@ -78,9 +83,7 @@ class PicardSquared:
             self._solve_components(b, x)
 
     def destroy(self, pc: PETSc.PC) -> None:
-        """Free the inner solver and its matrix, and remove the default options."""
-        for key in self._defaults:
-            del self._options[key]
+        """Free the inner solver and its matrix."""
         for obj in [self._inner, self._K_s, self._work, *(self._components or [])]:
             if obj is not None:
                 obj.destroy()

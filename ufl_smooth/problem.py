@@ -1,14 +1,19 @@
-"""The nonlinear smoothing problem F(X) = 0 driven by PETSc SNES, with the exact Jacobian.
+"""The smoothing problem F(X) = 0 (Eq. 33) as a dolfinx NonlinearProblem with the exact Jacobian.
 
-Newton's Jacobian is the chain rule of DESIGN.md section 3,
-``dF/dX = (dF/dX at fixed T) + (dF/dT) M``, both partials being UFL derivatives and ``M`` the
-constant matrix of the affine target map T = M X + b. Picard (Eqs. 34-35) keeps only the first
-term: one "Newton" step at frozen T is exactly the solve K(T) X = f.
+dolfinx's ``NonlinearProblem`` owns the SNES, the residual vector ``b``, the iterate ``x`` and
+the Picard matrix ``K = dF/dX at fixed T``. What it cannot do alone is the target: T = M X + b
+is recomputed from every iterate, and Newton's Jacobian is the chain rule
+``dF/dX = K + (dF/dT) M`` (Section 6), both partials being UFL derivatives. So the residual and
+Jacobian callbacks are replaced by ones that update T first and add the chain-rule term. As in
+dolfinx they are plain functions with their data passed as ``kargs``: the SNES holds no
+reference to the problem, and the problem's ``__del__`` frees what it made.
+
+Picard (Eqs. 34-35) keeps only K: one "Newton" step at frozen T is exactly the solve
+K(T) X = f.
 """
 
 import collections
 import time
-from collections.abc import Callable
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -16,71 +21,31 @@ import ufl
 from petsc4py import PETSc
 
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
+from ufl_smooth.options import OptionsScope
 from ufl_smooth.preconditioner import PicardSquared
 from ufl_smooth.target import TargetMap, current_metric
 
-DEFAULT_PETSC_OPTIONS = {
-    "snes_type": "newtonls",
-    "snes_linesearch_type": "basic",
-    "snes_stol": 0.0,
-    "snes_atol": 0.0,
-    "ksp_type": "preonly",
-    "pc_type": "lu",
-    "pc_factor_mat_solver_type": "mumps",
-}
 
-
-# Above this many unknowns a linear problem (a target that does not depend on X) is solved by
-# CG + GAMG. Its matrix is the SPD stiffness of Eq. 33 at a fixed target, which AMG handles.
-KRYLOV_THRESHOLD = 50_000
-# Above this many unknowns the exact Newton Jacobian is solved by GMRES + PicardSquared
-# instead of LU, whose time grows like N^1.4 and whose factors outgrow memory.
-NEWTON_KRYLOV_THRESHOLD = 20_000
-LINEAR_SOLVERS = ("auto", "lu", "krylov")
-
-NEWTON_KRYLOV_OPTIONS = {
-    "ksp_type": "gmres",
-    "ksp_pc_side": "right",  # GMRES then minimises the true residual
-    "ksp_gmres_restart": 100,
-    "ksp_max_it": 500,
-    "pc_type": "python",
-    "pc_python_type": "ufl_smooth.preconditioner.PicardSquared",
-    "snes_ksp_ew": True,  # inexact Newton: loose solves far from the solution
-}
-
-
-def linear_solver_options(depends_on_x: bool, num_unknowns: int, rtol: float,
-                          choice: str = "auto"):
-    """(name, PETSc options) of the linear solver for a problem of this kind and size.
-
-    ``choice`` is ``auto``, ``lu`` or ``krylov``. With the exact Newton Jacobian (targets that
-    depend on X), ``auto`` takes MUMPS LU up to ``NEWTON_KRYLOV_THRESHOLD`` unknowns and
-    GMRES preconditioned by two Picard solves (:class:`PicardSquared`) above it. GAMG, ILU(1)
-    and the paper's FGMRES + ASM/ILU(1) applied to J itself all stall
-    (``benchmarks/bench_linear.py``). A linear problem takes CG + GAMG (the ``krylov``
-    choice) above ``KRYLOV_THRESHOLD`` unknowns and LU below.
-    """
-    threshold = NEWTON_KRYLOV_THRESHOLD if depends_on_x else KRYLOV_THRESHOLD
-    if choice == "lu" or (choice == "auto" and num_unknowns <= threshold):
-        return "lu-mumps", {}
-    if depends_on_x:
-        return "gmres-picard-squared", dict(NEWTON_KRYLOV_OPTIONS)
-    return "cg-gamg", {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": min(1e-8, 1e-2 * rtol)}
-
-
-class SmoothingProblem:
-    """Eq. 33 as a SNES problem on the vector field ``X`` of node positions.
+class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
+    """Eq. 33 on the vector field ``X`` of node positions, solved by PETSc SNES.
 
     Args:
         X: node positions (a vector Lagrange field matching the coordinate element).
         target: the affine target map, or ``None`` for the input mesh's own metric.
         bcs: Dirichlet conditions holding the boundary nodes.
         petsc_options_prefix: options prefix of the SNES and its objects (required).
-        petsc_options: options set on the SNES (and its KSP/PC) under that prefix.
-        jacobian: ``"newton"``, ``"picard"``, or a policy such as
-            :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step for
-            the Jacobian of that step, and for its line search type if the policy has a
-            ``linesearch`` dict.
+        petsc_options: the complete options of the SNES, its KSP and PC (see
+            :func:`ufl_smooth.options.smoothing_options`); they are in the options database
+            only while they are read (set-up and :meth:`solve`).
+        policy: ``"newton"`` (or ``None``) for Newton steps throughout, ``"picard"`` for
+            Picard steps, or a step policy such as :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before
+            every step which Jacobian to use.
+
+    Attributes:
+        A: the Jacobian operator (K + (dF/dT) M, or K when T does not depend on X).
+        K: the Picard matrix dF/dX at fixed T.
+        b, x: residual and iterate vectors; T: the DG0 target Jacobian (``None`` for
+            ``current``); timings: seconds per phase; linear_solves: Jacobians assembled.
     """
 
     def __init__(
@@ -91,157 +56,160 @@ class SmoothingProblem:
         *,
         petsc_options_prefix: str,
         petsc_options: dict | None = None,
-        jacobian: str | Callable = "newton",
+        policy=None,
     ):
-        if not petsc_options_prefix:
-            raise ValueError("petsc_options_prefix cannot be empty")
-        V = X.function_space
-        mesh = V.mesh
-        self.X, self.target, self.bcs = X, target, bcs
-        self.jacobian = jacobian
-        self._mode = jacobian if isinstance(jacobian, str) else "newton"
-        self.linear_solves = 0
-        # Seconds per phase (the linear solve is what SNES spends outside the callbacks).
-        self.timings: dict[str, float] = collections.defaultdict(float)
-
+        mesh = X.function_space.mesh
         if target is None:
-            self.T = None
-            G = current_metric(mesh)
+            T, G = None, current_metric(mesh)
         else:
-            self.T = dolfinx.fem.Function(target.space, name="target_jacobian")
-            target.update(X, self.T)
-            G = target_metric(self.T, target.metric_rule)
+            T = dolfinx.fem.Function(target.space, name="target_jacobian")
+            target.update(X, T)
+            G = target_metric(T, target.metric_rule)
         degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmaps[0].degree)
-        F = residual(X, ufl.TestFunction(V), conductivity(G), degree)
-        self._F = dolfinx.fem.form(F)
-        self._J_X = dolfinx.fem.form(ufl.derivative(F, X, ufl.TrialFunction(V)))
-        self._b = dolfinx.fem.petsc.create_vector(V)
-        self._x = dolfinx.fem.petsc.create_vector(V)
-        self._A_X = dolfinx.fem.petsc.create_matrix(self._J_X)
+        F = residual(X, ufl.TestFunction(X.function_space), conductivity(G), degree)
+        super().__init__(F, X, bcs=bcs, J=ufl.derivative(F, X),
+                         petsc_options_prefix=petsc_options_prefix)
+        self.K, self.T, self._B = self._A, T, None
+        self.timings: dict[str, float] = collections.defaultdict(float)
+        self._counts = {"linear_solves": 0}
 
-        # The chain-rule term only exists when T depends on X (M has entries).
-        self._chain = target is not None and target.M.getInfo()["nz_used"] > 0
-        if self._chain:
-            dT = ufl.TrialFunction(target.space)
-            self._J_T = dolfinx.fem.form(ufl.derivative(F, self.T, dT))
-            self._B = dolfinx.fem.petsc.assemble_matrix(self._J_T, bcs=bcs)
+        chain = target is not None and target.depends_on_x
+        if chain:
+            dF_dT = dolfinx.fem.form(ufl.derivative(F, T, ufl.TrialFunction(target.space)))
+            self._B = dolfinx.fem.petsc.assemble_matrix(dF_dT, bcs=bcs)
             self._B.assemble()
-            # M couples every cell to its own nodes (explicit zeros where the rule does not),
-            # so C = B M has K's pattern inside its own: J is assembled in C, no union copy.
-            self._C = self._B.matMult(target.M)
-            self._C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-            self._A = self._C
-        else:
-            self._A = self._A_X
-
-        self._snes = PETSc.SNES().create(mesh.comm)
-        self._snes.setFunction(self._residual, self._b)
-        self._snes.setJacobian(self._jacobian, self._A)
-        if callable(jacobian) and self._chain:
-            self._snes.setUpdate(self._update)
-        self._snes.setOptionsPrefix(petsc_options_prefix)
+            dolfinx.fem.petsc.assemble_matrix(self.K, self.J, bcs=bcs)  # its pattern, for the check
+            self._A = chain_rule_matrix(self._B, target.M, self.K)
+        step = {"mode": policy if policy in ("newton", "picard") else "newton", "pc": None}
+        context = {"X": X, "T": T, "target": target, "bcs": bcs, "timings": self.timings}
+        self.solver.setFunction(assemble_residual, self.b, kargs=context | {"F": self.F})
+        jacobian = context | {"K_form": self.J, "dF_dT": dF_dT if chain else None, "B": self._B,
+                              "K": self.K, "step": step, "counts": self._counts}
+        self.solver.setJacobian(assemble_jacobian, self.A, kargs=jacobian)
+        if callable(policy) and chain:
+            self.solver.setUpdate(choose_step, kargs={"policy": policy, "step": step,
+                                                      "residual": context | {"F": self.F}})
         self._A.setOptionsPrefix(f"{petsc_options_prefix}A_")
-        self._b.setOptionsPrefix(f"{petsc_options_prefix}b_")
-        self._x.setOptionsPrefix(f"{petsc_options_prefix}x_")
-        # Set under the prefix for setFromOptions, then removed: nothing leaks into later runs.
-        options = PETSc.Options(petsc_options_prefix)
-        merged = DEFAULT_PETSC_OPTIONS | (petsc_options or {})
-        if merged["pc_type"] != "lu" and "pc_factor_mat_solver_type" not in (petsc_options or {}):
-            del merged["pc_factor_mat_solver_type"]  # only LU uses the default MUMPS
-        for key, value in merged.items():
-            options[key] = value
-        self._snes.setFromOptions()
-        for key in merged:
-            del options[key]
+        self._options = OptionsScope(petsc_options_prefix, petsc_options or {})
+        with self._options:
+            self.solver.setFromOptions()
         # A PicardSquared PC works on the Picard matrix K: hand it K as the PC's matrix.
-        pc = self._snes.getKSP().getPC()
-        self._picard_pc = None
+        pc = self.solver.getKSP().getPC()
         if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
-            self._picard_pc = pc.getPythonContext()
-            self._snes.setJacobian(self._jacobian, self._A, self._A_X)
+            step["pc"] = pc.getPythonContext()
+            self.solver.setJacobian(assemble_jacobian, self.A, self.K, kargs=jacobian)
 
     @property
-    def solver(self) -> PETSc.SNES:
-        """The SNES solver."""
-        return self._snes
-
-    def _assign(self, x: PETSc.Vec) -> None:
-        """Copy the SNES iterate into X and recompute the target from it."""
-        x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
-        x.copy(self.X.x.petsc_vec)
-        self.X.x.scatter_forward()
-        if self.target is not None:
-            start = time.perf_counter()
-            self.target.update(self.X, self.T)
-            self.timings["target_update"] += time.perf_counter() - start
-
-    def _residual(self, snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec) -> None:
-        """F(x); boundary rows hold x - g (zero while the boundary is kept)."""
-        self._assign(x)
-        start = time.perf_counter()
-        with b.localForm() as b_local:
-            b_local.set(0.0)
-        dolfinx.fem.petsc.assemble_vector(b, self._F)
-        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-        dolfinx.fem.petsc.set_bc(b, self.bcs, x0=x, alpha=-1.0)
-        self.timings["residual_assembly"] += time.perf_counter() - start
-
-    def _update(self, snes: PETSc.SNES, iteration: int) -> None:
-        """Ask the policy for this step's Jacobian; it may first send x back to a checkpoint."""
-        x = snes.getSolution()
-        self._mode, restore = self.jacobian(snes, x)
-        if linesearch := getattr(self.jacobian, "linesearch", None):
-            snes.getLineSearch().setType(linesearch[self._mode])
-        if restore:
-            self.jacobian.restore(x)
-            self._residual(snes, x, snes.getFunction()[0])
-
-    def _jacobian(self, snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
-        """Exact Jacobian dF/dX|_T + (dF/dT) M, or its Picard part alone."""
-        self._assign(x)
-        self.linear_solves += 1
-        if self._picard_pc is not None:
-            self._picard_pc.squared = self._chain and self._mode == "newton"
-        start = time.perf_counter()
-        self._A_X.zeroEntries()
-        dolfinx.fem.petsc.assemble_matrix(self._A_X, self._J_X, bcs=self.bcs)
-        self._A_X.assemble()
-        self.timings["jacobian_assembly"] += time.perf_counter() - start
-        if not self._chain:
-            return
-        start = time.perf_counter()
-        if self._mode == "newton":
-            self._B.zeroEntries()
-            dolfinx.fem.petsc.assemble_matrix(self._B, self._J_T, bcs=self.bcs)
-            self._B.assemble()
-            self._B.matMult(self.target.M, result=A)  # A is C = (dF/dT) M
-        else:
-            A.zeroEntries()
-        A.axpy(1.0, self._A_X, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-        A.assemble()
-        self.timings["chain_rule"] += time.perf_counter() - start
+    def linear_solves(self) -> int:
+        """Number of Jacobians assembled (one linear solve each)."""
+        return self._counts["linear_solves"]
 
     def solve(self) -> int:
         """Run SNES from the current X; X holds the last iterate. Returns the SNES reason."""
-        self.X.x.petsc_vec.copy(self._x)
+        self.u.x.petsc_vec.copy(self.x)
         before = sum(self.timings.values())
         start = time.perf_counter()
-        self._snes.solve(None, self._x)
+        with self._options:  # inner solvers (PicardSquared's) read theirs at set-up
+            self.solver.solve(None, self.x)
         elapsed = time.perf_counter() - start
         self.timings["linear_solve"] += elapsed - (sum(self.timings.values()) - before)
-        self._assign(self._x)
-        return self._snes.getConvergedReason()
-
-    def residual_norm(self) -> float:
-        """||F(X)|| at the current X."""
-        self.X.x.petsc_vec.copy(self._x)
-        self._residual(self._snes, self._x, self._b)
-        return self._b.norm()
+        self.x.copy(self.u.x.petsc_vec)
+        self.u.x.scatter_forward()
+        return self.solver.getConvergedReason()
 
     def destroy(self) -> None:
-        """Free the PETSc objects."""
-        objects = [self._snes, self._b, self._x, self._A_X]
-        if self._chain:
-            objects += [self._B, self._C]
-        for obj in objects:
-            obj.destroy()
+        """Free the PETSc objects (also done when the problem is collected)."""
+        for obj in (self.K, self._B):
+            if obj is not None:
+                obj.destroy()
+        super().__del__()
+
+    def __del__(self):
+        self.destroy()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.destroy()
+
+
+def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
+    """C = B M, the storage of the Jacobian J = C + K.
+
+    The target map M couples every cell's T to the cell's own nodes (explicit zeros where the
+    rule does not), so C's pattern contains K's and J is assembled in C without a union copy.
+    Checked here: C refuses new nonzeros, so adding K fails if the invariant is broken.
+    """
+    C = B.matMult(M)
+    C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+    K.assemble()
+    try:
+        C.axpy(0.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+    except PETSc.Error:
+        C.destroy()
+        raise RuntimeError("the target map's pattern does not cover the Picard matrix's "
+                           "(target.py's own-cell entries are missing)") from None
+    return C
+
+
+def _assign(x: PETSc.Vec, X: dolfinx.fem.Function, T, target, timings) -> None:
+    """Copy the SNES iterate into X and recompute the target from it."""
+    x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+    x.copy(X.x.petsc_vec)
+    X.x.scatter_forward()
+    if target is not None:
+        start = time.perf_counter()
+        target.update(X, T)
+        timings["target_update"] += time.perf_counter() - start
+
+
+def assemble_residual(snes, x, b, X, T, target, bcs, timings, F) -> None:
+    """F(x); boundary rows hold x - g (zero while the boundary is kept)."""
+    _assign(x, X, T, target, timings)
+    start = time.perf_counter()
+    with b.localForm() as b_local:
+        b_local.set(0.0)
+    dolfinx.fem.petsc.assemble_vector(b, F)
+    b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+    dolfinx.fem.petsc.set_bc(b, bcs, x0=x, alpha=-1.0)
+    timings["residual_assembly"] += time.perf_counter() - start
+
+
+def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, B, K, step,
+                      counts) -> None:
+    """Exact Jacobian K + (dF/dT) M into A, or K alone in a Picard step."""
+    _assign(x, X, T, target, timings)
+    counts["linear_solves"] += 1
+    newton = dF_dT is not None and step["mode"] == "newton"
+    if step["pc"] is not None:
+        step["pc"].squared = newton
+    start = time.perf_counter()
+    K.zeroEntries()
+    dolfinx.fem.petsc.assemble_matrix(K, K_form, bcs=bcs)
+    K.assemble()
+    timings["jacobian_assembly"] += time.perf_counter() - start
+    if dF_dT is None:
+        return
+    start = time.perf_counter()
+    if newton:
+        B.zeroEntries()
+        dolfinx.fem.petsc.assemble_matrix(B, dF_dT, bcs=bcs)
+        B.assemble()
+        B.matMult(target.M, result=A)  # A is C = (dF/dT) M
+    else:
+        A.zeroEntries()
+    A.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+    A.assemble()
+    timings["chain_rule"] += time.perf_counter() - start
+
+
+def choose_step(snes, iteration, policy, step, residual) -> None:
+    """Ask the policy for this step's Jacobian; it may first send x back to a checkpoint."""
+    x = snes.getSolution()
+    step["mode"], restore = policy(snes, x)
+    if policy.linesearch:
+        snes.getLineSearch().setType(policy.linesearch[step["mode"]])
+    if restore:
+        policy.restore(x)
+        assemble_residual(snes, x, snes.getFunction()[0], **residual)

@@ -22,15 +22,17 @@ class PicardNewtonSwitch:
     Args:
         count_inverted: the number of inverted cells at the current iterate.
         factor: residual reduction Picard must reach before Newton is tried again.
-        newton_linesearch: SNES line search type of the Newton steps.
+        newton_linesearch: SNES line search type of the Newton steps; ``None`` leaves the
+            line search to the SNES options (a user's ``snes_linesearch_type``).
     """
 
     def __init__(
-        self, count_inverted: Callable[[], int], factor: float = 0.5, newton_linesearch="l2"
+        self, count_inverted: Callable[[], int], factor: float = 0.5,
+        newton_linesearch: str | None = "l2",
     ):
         self.count_inverted = count_inverted
         self.factor = factor
-        self.linesearch = {"newton": newton_linesearch, "picard": "basic"}
+        self.linesearch = newton_linesearch and {"newton": newton_linesearch, "picard": "basic"}
         self.modes: list[str] = []
         self.rejected = 0
         self._last = None  # (mode, fnorm, inverted) where the previous step started

@@ -1,13 +1,17 @@
 """Target metrics from neighbour centres (Section 5, Eqs. 28-31) as an affine map T = M X + b.
 
-The target Jacobian ``T = [t_xi | t_eta]`` is a DG0 2x2 tensor field. For every rule here it
-is an affine function of the node positions X, because boundary nodes are fixed: the outward
-normals and the default ghost spacing are computed once from the input. ``M`` is assembled
-once as a PETSc matrix from vectorised triplets (no Python loop over cells); neighbours across
-process boundaries come from ghost cells, so the mesh must be ghosted by shared facets.
+The target Jacobian ``T = [t_xi | t_eta]`` is a DG0 2x2 tensor field. Each column is a
+combination ``t_a = sum_k beta[a, k] P_k`` of points P_k: the centre of the cell across facet k
+(or a ghost centre where facet k is on the boundary) and, as the last point, the cell's own
+centre. Every point is a linear combination of node positions, and the boundary nodes are
+fixed (the outward normals and the default ghost spacing are computed once from the input),
+so T is affine in X: ``T = M X + b`` with M a constant sparse matrix, assembled once from
+vectorised triplets. Neighbours across process boundaries are ghost cells, so the mesh must be
+ghosted by shared facets. See docs/method.md for the rules in dolfinx's numbering.
 """
 
 import dataclasses
+import warnings
 
 import basix
 import dolfinx
@@ -18,17 +22,20 @@ from petsc4py import PETSc
 
 from ufl_smooth.forms.harmonic_map import EQUILATERAL
 from ufl_smooth.orientation import facet_neighbours, mesh_orientation
+from ufl_smooth.parallel import raise_if_any
 from ufl_smooth.reference import centre_weights, counterclockwise_facets, facet_dofs
 
-TARGETS = ("auto", "neighbour", "paper-eq31", "equilateral", "orthogonal", "current")
-BOUNDARY_RULES = ("continuous", "orthogonal", "spacing")
+TARGETS = ("auto", "neighbour", "paper-triangle", "equilateral", "orthogonal", "current")
+GHOST_RULES = ("continuous", "normal", "spacing")
+# Old names kept for one release.
+_RENAMED_TARGETS = {"paper-eq31": "paper-triangle"}
+_RENAMED_GHOSTS = {"orthogonal": "normal"}
 
-# Coefficients beta[a, k] of t_a = sum_k beta[a, k] P_k, with P_k the centre across facet k
-# (or its ghost) and P_nf the cell's own centre O.
+# beta[a, k] of t_a = sum_k beta[a, k] P_k; P_k is the centre across facet k, the last the own.
 _QUAD_NEIGHBOUR = np.array([[0, -0.5, 0.5, 0, 0], [-0.5, 0, 0, 0.5, 0]])  # Eqs. 28-30
 _TRIANGLE_DIFFERENCE = np.array([[1.0, -1, 0, 0], [1, 0, -1, 0]])  # c[f0]-c[f1], c[f0]-c[f2]
-# Eq. 31 with P1 = c[f0], P3 = c[f2]: P_k is the centre across the facet opposite the
-# paper's node k, the paper's nodes 1, 2, 3 being dolfinx's vertices 0, 1, 2.
+# Eq. 31's vectors OP1 and OP3 with P1 = c[f0], P3 = c[f2]: P_k is the centre across the facet
+# opposite the paper's node k, the paper's nodes 1, 2, 3 being dolfinx's vertices 0, 1, 2.
 _TRIANGLE_EQ31 = np.array([[1.0, 0, 0, -1], [0, 0, 1, -1]])
 
 
@@ -41,6 +48,7 @@ class TargetMap:
     b: PETSc.Vec
     metric_rule: str
     name: str
+    depends_on_x: bool
 
     def update(self, X: dolfinx.fem.Function, T: dolfinx.fem.Function) -> None:
         """Recompute T from X (owned cells by the matrix, ghost cells by a scatter)."""
@@ -54,27 +62,47 @@ class TargetMap:
         self.b.destroy()
 
 
+def canonical_name(name, renamed: dict, kind: str):
+    """The current name of a renamed option value, with a deprecation warning."""
+    if isinstance(name, str) and name in renamed:
+        warnings.warn(f"{kind} {name!r} is now called {renamed[name]!r}", DeprecationWarning,
+                      stacklevel=3)
+        return renamed[name]
+    return name
+
+
 def resolve_target(name: str, cell: basix.CellType) -> str:
     """The rule ``auto`` stands for: ``neighbour`` on quadrilaterals, ``equilateral`` on triangles.
 
     On triangles the neighbour rules can fold raw Delaunay meshes of random points, while the
     equilateral target is X-independent, so its problem is linear and always solvable.
     """
+    name = canonical_name(name, _RENAMED_TARGETS, "target")
+    if name not in TARGETS:
+        raise ValueError(f"unknown target {name!r}; choose from {', '.join(TARGETS)}")
     if name == "auto":
         return "neighbour" if cell == basix.CellType.quadrilateral else "equilateral"
-    if name == "paper-eq31" and cell != basix.CellType.triangle:
-        raise ValueError("target 'paper-eq31' is defined for triangles only")
+    if name == "paper-triangle" and cell != basix.CellType.triangle:
+        raise ValueError("target 'paper-triangle' is defined for triangles only")
+    return name
+
+
+def resolve_ghost(name: str) -> str:
+    """The ghost rule's current name; ValueError for an unknown one."""
+    name = canonical_name(name, _RENAMED_GHOSTS, "ghost rule")
+    if name not in GHOST_RULES:
+        raise ValueError(f"unknown ghost rule {name!r}; choose from {', '.join(GHOST_RULES)}")
     return name
 
 
 def _rule(name: str, cell: basix.CellType) -> tuple[np.ndarray, str]:
-    """Neighbour coefficients beta and metric rule for a target name."""
+    """Neighbour coefficients beta and metric rule (forms/harmonic_map.py) of a target."""
     quad = cell == basix.CellType.quadrilateral
     if name == "neighbour":
         return (_QUAD_NEIGHBOUR if quad else _TRIANGLE_DIFFERENCE), "gram"
     if name == "orthogonal":
         return (_QUAD_NEIGHBOUR if quad else _TRIANGLE_DIFFERENCE), "orthogonal"
-    if name == "paper-eq31":
+    if name == "paper-triangle":
         return _TRIANGLE_EQ31, "sixty"
     raise ValueError(f"unknown target {name!r}; choose from {', '.join(TARGETS)}")
 
@@ -84,145 +112,224 @@ def tensor_space(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.FunctionSpace:
     return dolfinx.fem.functionspace(mesh, ("DG", 0, (2, 2)))
 
 
-def _outward_normals(x_facets: np.ndarray, sign: np.ndarray):
-    """Unit outward normals of facets with vertex positions ``x_facets[f, 2, 2]``.
+@dataclasses.dataclass
+class PointTerms:
+    """Points P_k of some cells, each ``sum_j coefficient_j @ X[dofs_j]``.
 
-    ``sign`` is +1 where the facet's vertex order runs counter-clockwise round its cell.
+    ``cells`` and ``points`` (k) have one entry per term row; ``dofs`` and ``weights`` are
+    (rows, m); ``coefficients`` is (rows, m, 2, 2), or ``None`` for the identity.
     """
-    tangent = x_facets[:, 1, :] - x_facets[:, 0, :]
+
+    cells: np.ndarray
+    points: np.ndarray
+    dofs: np.ndarray
+    weights: np.ndarray
+    coefficients: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class _Context:
+    """What every piece of the target map needs to know about the mesh."""
+
+    X: dolfinx.fem.Function
+    own: np.ndarray  # dofs of the owned cells, (cells, nd)
+    x: np.ndarray  # node positions, (nodes, 2)
+    w_c: np.ndarray  # centre weights
+    f_dofs: np.ndarray  # cell-local dofs of each facet, (nf, nfd)
+    w_f: np.ndarray  # facet-mean weights
+    neighbour: np.ndarray  # cell across each facet, -1 on the boundary
+
+
+def interior_points(ctx: _Context) -> PointTerms:
+    """P_k = centre of the cell across facet k, where there is one."""
+    e, k = np.nonzero(ctx.neighbour >= 0)
+    dofs = ctx.X.function_space.dofmap.list[ctx.neighbour[e, k]]
+    return PointTerms(e, k, dofs, np.tile(ctx.w_c, (len(e), 1)))
+
+
+def own_centres(ctx: _Context) -> PointTerms:
+    """The last point of every cell: its own centre O."""
+    cells = np.arange(len(ctx.own))
+    return PointTerms(cells, np.full(len(cells), ctx.f_dofs.shape[0]), ctx.own,
+                      np.tile(ctx.w_c, (len(cells), 1)))
+
+
+def boundary_facets(ctx: _Context, orientation: np.ndarray):
+    """(cells, local facets, facet dofs, unit outward normals) of the boundary facets.
+
+    The normal's sign comes from the reference facet's orientation and the cell's orientation,
+    so an inverted boundary cell does not flip it.
+    """
+    cell = ctx.X.function_space.mesh.basix_cell()
+    e, k = np.nonzero(ctx.neighbour < 0)
+    nodes = ctx.own[e[:, None], ctx.f_dofs[k]]
+    tangent = ctx.x[nodes[:, 1]] - ctx.x[nodes[:, 0]]
+    sign = orientation[e] * counterclockwise_facets(cell)[k]
     normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=-1) * sign[:, None]
-    return normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+    return e, k, nodes, normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+
+
+def ghost_points(ctx: _Context, rule: str, e, k, nodes, n) -> list[PointTerms]:
+    """Ghost centres of boundary facets (Section 5's three behaviours), as facet and own terms.
+
+    ``continuous``: 2 m_f - c_e, the own centre reflected through the facet mean m_f.
+    ``normal``: m_f - ((c_e - m_f).n) n, on the facet normal at the cell's own distance.
+    ``spacing``: m_f + delta/2 n; the constant part is :func:`spacing_shift`'s, in b.
+    """
+    eye = np.eye(2)
+    nn = np.einsum("ci,cj->cij", n, n)
+    if rule == "continuous":
+        facet, own = np.broadcast_to(2 * eye, nn.shape), np.broadcast_to(-eye, nn.shape)
+    elif rule == "normal":
+        facet, own = eye + nn, -nn
+    else:
+        facet, own = np.broadcast_to(eye, nn.shape), np.zeros_like(nn)
+    nfd, nd = nodes.shape[1], ctx.own.shape[1]
+    return [
+        PointTerms(e, k, nodes, np.tile(ctx.w_f, (len(e), 1)),
+                   np.broadcast_to(facet[:, None], (len(e), nfd, 2, 2))),
+        PointTerms(e, k, ctx.own[e], np.tile(ctx.w_c, (len(e), 1)),
+                   np.broadcast_to(own[:, None], (len(e), nd, 2, 2))),
+    ]
+
+
+def mean_boundary_width(ctx: _Context, e, nodes, n) -> float:
+    """The spacing rule's default delta: twice the mean centre-to-facet distance (all ranks)."""
+    centres = np.einsum("j,cjd->cd", ctx.w_c, ctx.x[ctx.own[e]])
+    means = np.einsum("j,cjd->cd", ctx.w_f, ctx.x[nodes])
+    distance = np.abs(np.einsum("cd,cd->c", centres - means, n))
+    total = ctx.X.function_space.mesh.comm.allreduce(np.array([2 * distance.sum(), len(e)]))
+    return total[0] / max(total[1], 1)
+
+
+def spacing_shift(beta: np.ndarray, num_cells: int, e, k, n, delta: float) -> np.ndarray:
+    """The constant part b of T under the spacing rule: beta[a, k] delta/2 n, per cell (c, 2, 2)."""
+    b = np.zeros((num_cells, 2, 2))
+    for a in range(2):
+        np.add.at(b[:, :, a], e, beta[a, k][:, None] * 0.5 * delta * n)
+    return b
+
+
+def triplets(terms: PointTerms, beta: np.ndarray, tdofs: np.ndarray, global_dofs: np.ndarray):
+    """(rows, cols, values) of M for ``terms``: T[(i, a)] += beta[a, k] w_j coeff[i, l] X_l[j].
+
+    The T row of component (i, a) of a cell is 4 tdof + 2 i + a; the X column of component l
+    of a node is 2 global dof + l (both interleaved, as dolfinx blocks them).
+    """
+    rows, cols, vals = [], [], []
+    for a in range(2):
+        scale = beta[a, terms.points]
+        use = scale != 0
+        if not np.any(use):
+            continue
+        weight = scale[use, None] * terms.weights[use]  # (rows, m)
+        row = tdofs[terms.cells[use]][:, None] * 4 + a
+        col = global_dofs[terms.dofs[use]] * 2
+        if terms.coefficients is None:  # identity: only i == l
+            for i in range(2):
+                rows.append(np.broadcast_to(row + 2 * i, col.shape).ravel())
+                cols.append((col + i).ravel())
+                vals.append(weight.ravel())
+            continue
+        value = weight[:, :, None, None] * terms.coefficients[use]
+        i, l_ = np.meshgrid([0, 1], [0, 1], indexing="ij")
+        nonzero = value != 0.0
+        rows.append(np.broadcast_to(row[:, :, None, None] + 2 * i, value.shape)[nonzero])
+        cols.append(np.broadcast_to(col[:, :, None, None] + l_, value.shape)[nonzero])
+        vals.append(value[nonzero])
+    return rows, cols, vals
+
+
+def own_cell_pattern(own: np.ndarray, tdofs: np.ndarray, global_dofs: np.ndarray):
+    """Explicit zeros coupling each cell's T to its own nodes.
+
+    Relied on by :func:`ufl_smooth.problem.chain_rule_matrix`: with them the pattern of
+    (dF/dT) M contains the Picard matrix's, and the Jacobian is assembled in it.
+    """
+    nd = own.shape[1]
+    cols = global_dofs[own][:, :, None] * 2 + np.arange(2)
+    return [np.repeat(tdofs * 4, 2 * nd)], [cols.ravel()], [np.zeros(2 * nd * len(own))]
+
+
+def ideal_target(X: dolfinx.fem.Function) -> TargetMap:
+    """The ideal shape (equilateral triangle, unit square): X-independent, so M = 0."""
+    mesh = X.function_space.mesh
+    Q = tensor_space(mesh)
+    num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
+    ideal = np.array(EQUILATERAL) if mesh.basix_cell() == basix.CellType.triangle else np.eye(2)
+    b = dolfinx.fem.petsc.create_vector(Q)
+    b.array_w[:] = _by_dof(np.broadcast_to(ideal, (num_owned, 2, 2)), Q)
+    M = _matrix(Q, X.function_space, np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0))
+    return TargetMap(Q, M, b, "gram", "equilateral", False)
 
 
 def build_target(
     X: dolfinx.fem.Function,
     name: str,
-    boundary: str = "continuous",
+    ghost: str = "continuous",
     delta: float | None = None,
     orientation: np.ndarray | None = None,
 ) -> TargetMap:
-    """Build T = M X + b for a neighbour-centre rule (DESIGN.md section 2).
+    """Build T = M X + b for a target rule.
 
     Args:
         X: node positions; the boundary nodes in it are the fixed ones.
-        name: ``neighbour``, ``orthogonal``, ``paper-eq31`` or ``equilateral``.
-        boundary: ghost centre for boundary facets, ``continuous`` (2 m_f - c_e),
-            ``orthogonal`` (m_f + d n_f, d the cell's own distance) or ``spacing``
-            (m_f + delta/2 n_f).
+        name: ``neighbour``, ``orthogonal``, ``paper-triangle`` or ``equilateral``.
+        ghost: ghost centre rule for boundary facets (:data:`GHOST_RULES`).
         delta: ghost spacing for ``spacing``; default the mean boundary cell width.
         orientation: +-1 orientation of each owned cell; computed when not given.
     """
+    if name == "equilateral":
+        return ideal_target(X)
     V = X.function_space
     mesh = V.mesh
-    cell = mesh.basix_cell()
-    degree = mesh.geometry.cmaps[0].degree
-    Q = tensor_space(mesh)
+    cell, degree = mesh.basix_cell(), mesh.geometry.cmaps[0].degree
+    beta, metric_rule = _rule(name, cell)
+    ghost = resolve_ghost(ghost)
+    orientation = mesh_orientation(X) if orientation is None else orientation
     num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
+    f_dofs, w_f = facet_dofs(cell, degree)
+    ctx = _Context(X, V.dofmap.list[:num_owned], X.x.array.reshape(-1, 2),
+                   centre_weights(cell, degree), f_dofs, w_f, facet_neighbours(mesh, num_owned))
+
+    e, k, nodes, n = boundary_facets(ctx, orientation)
+    terms = [interior_points(ctx), own_centres(ctx), *ghost_points(ctx, ghost, e, k, nodes, n)]
+    Q = tensor_space(mesh)
     tdofs = Q.dofmap.list[:num_owned, 0]
+    global_dofs = V.dofmap.index_map.local_to_global(np.arange(len(ctx.x), dtype=np.int32))
+    rows, cols, vals = own_cell_pattern(ctx.own, tdofs, global_dofs)
+    for term in terms:
+        for pieces, more in zip((rows, cols, vals), triplets(term, beta, tdofs, global_dofs),
+                                strict=True):
+            pieces.extend(more)
+    M = _matrix(Q, V, *(np.concatenate(p) for p in (rows, cols, vals)))
+
     b = dolfinx.fem.petsc.create_vector(Q)
     b.set(0.0)
-
-    if name == "equilateral":
-        # Ideal shape (equilateral triangle, unit square): X-independent, so M = 0.
-        ideal = np.array(EQUILATERAL) if cell == basix.CellType.triangle else np.eye(2)
-        b.array_w[:] = _by_dof(np.broadcast_to(ideal, (num_owned, 2, 2)), tdofs)
-        M = _matrix(Q, V, np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0))
-        return TargetMap(Q, M, b, "gram", name)
-
-    if boundary not in BOUNDARY_RULES:
-        raise ValueError(f"unknown boundary rule {boundary!r}; choose from {BOUNDARY_RULES}")
-    beta, metric_rule = _rule(name, cell)
-    if orientation is None:
-        orientation = mesh_orientation(X)
-
-    cell_dofs = V.dofmap.list
-    own = cell_dofs[:num_owned]
-    nd = own.shape[1]
-    w_c = centre_weights(cell, degree)
-    f_dofs, w_f = facet_dofs(cell, degree)
-    nf = f_dofs.shape[0]
-    x = X.x.array.reshape(-1, 2)
-    eye = np.eye(2)
-
-    neighbour = facet_neighbours(mesh, num_owned)
-    inside = neighbour >= 0
-    # Boundary facets (cell e_bd, local facet k_bd): their nodes and outward normals.
-    e_bd, k_bd = np.nonzero(~inside)
-    bd_nodes = own[e_bd[:, None], f_dofs[k_bd]]  # (boundary facets, nfd)
-    n = _outward_normals(x[bd_nodes[:, :2]],
-                         orientation[e_bd] * counterclockwise_facets(cell)[k_bd])
-    if boundary == "spacing" and delta is None:
-        centres = np.einsum("j,cjd->cd", w_c, x[own[e_bd]])
-        means = np.einsum("j,cjd->cd", w_f, x[bd_nodes])
-        distance = np.abs(np.einsum("cd,cd->c", centres - means, n))
-        total = mesh.comm.allreduce(np.array([2 * distance.sum(), len(e_bd)]))
-        delta = total[0] / max(total[1], 1)
-
-    # Entries (cell, point k, dof, 2x2 coefficient) of P_k = sum coefficient @ X[dof].
-    blocks = []
-    e_in, k_in = np.nonzero(inside)
-    blocks.append((e_in, k_in, cell_dofs[neighbour[e_in, k_in]], np.tile(w_c, (len(e_in), 1)),
-                   None))  # None: the identity coefficient
-    nn = np.einsum("ci,cj->cij", n, n)
-    if boundary == "continuous":  # point reflection of the own centre through the facet
-        facet_coeff, own_coeff = np.broadcast_to(2 * eye, nn.shape), np.broadcast_to(-eye, nn.shape)
-    elif boundary == "orthogonal":  # m_f - ((c_e - m_f).n) n: on the normal line through m_f
-        facet_coeff, own_coeff = eye + nn, -nn
-    else:  # spacing: m_f + delta/2 n (the normal part goes into b)
-        facet_coeff, own_coeff = np.broadcast_to(eye, nn.shape), np.zeros_like(nn)
-    nfd = f_dofs.shape[1]
-    blocks.append((e_bd, k_bd, bd_nodes, np.tile(w_f, (len(e_bd), 1)),
-                   np.broadcast_to(facet_coeff[:, None], (len(e_bd), nfd, 2, 2))))
-    blocks.append((e_bd, k_bd, own[e_bd], np.tile(w_c, (len(e_bd), 1)),
-                   np.broadcast_to(own_coeff[:, None], (len(e_bd), nd, 2, 2))))
-    cells = np.arange(num_owned)
-    blocks.append((cells, np.full(num_owned, nf), own, np.tile(w_c, (num_owned, 1)), None))
-
-    global_dofs = V.dofmap.index_map.local_to_global(np.arange(len(x), dtype=np.int32))
-    rows, cols, vals = [], [], []
-    for e, k, dofs, weights, coeff in blocks:
-        for a in range(2):
-            scale = beta[a, k]
-            use = scale != 0
-            if not np.any(use):
-                continue
-            weight = scale[use, None] * weights[use]  # (entries, dofs)
-            row = tdofs[e[use]][:, None] * 4 + a  # T row of component (i, a) is row + 2 i
-            col = global_dofs[dofs[use]] * 2  # X column of component l is col + l
-            if coeff is None:  # identity: only i == l
-                for i in range(2):
-                    rows.append(np.broadcast_to(row + 2 * i, col.shape).ravel())
-                    cols.append((col + i).ravel())
-                    vals.append(weight.ravel())
-                continue
-            # value[c, j, i, l] = beta[a, k] * w_j * coeff[c, j, i, l]
-            value = weight[:, :, None, None] * coeff[use]
-            i, l_ = np.meshgrid([0, 1], [0, 1], indexing="ij")
-            nonzero = value != 0.0
-            rows.append(np.broadcast_to(row[:, :, None, None] + 2 * i, value.shape)[nonzero])
-            cols.append(np.broadcast_to(col[:, :, None, None] + l_, value.shape)[nonzero])
-            vals.append(value[nonzero])
-    # Explicit zeros coupling each cell's T to its own nodes: then the pattern of the chain-rule
-    # product (dF/dT) M contains that of the Picard matrix, and the Jacobian fits in it.
-    own_cols = global_dofs[own][:, :, None] * 2 + np.arange(2)
-    rows.append(np.repeat(tdofs * 4, 2 * nd))
-    cols.append(own_cols.ravel())
-    vals.append(np.zeros(2 * nd * num_owned))
-    M = _matrix(Q, V, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals))
-
-    if boundary == "spacing":
-        shift = 0.5 * delta * n  # (boundary entries, 2)
-        b_local = np.zeros((num_owned, 2, 2))
-        for a in range(2):
-            np.add.at(b_local[:, :, a], e_bd, beta[a, k_bd][:, None] * shift)
-        b.array_w[:] = _by_dof(b_local, tdofs)
-    return TargetMap(Q, M, b, metric_rule, name)
+    if ghost == "spacing":
+        delta = mean_boundary_width(ctx, e, nodes, n) if delta is None else delta
+        b.array_w[:] = _by_dof(spacing_shift(beta, num_owned, e, k, n, delta), Q)
+    return TargetMap(Q, M, b, metric_rule, name, True)
 
 
-def _by_dof(values: np.ndarray, tdofs: np.ndarray) -> np.ndarray:
-    """Reorder per-cell tensors into the DG0 dof order."""
+def given_target(X: dolfinx.fem.Function, T: dolfinx.fem.Function) -> TargetMap:
+    """A user-supplied DG0 target: constant, so M = 0 and b = T (checked on every rank)."""
+    Q = tensor_space(X.function_space.mesh)
+    wrong = (not isinstance(T, dolfinx.fem.Function)
+             or T.function_space.dofmap.index_map.size_local != Q.dofmap.index_map.size_local
+             or T.function_space.dofmap.index_map_bs != 4)
+    raise_if_any(X.function_space.mesh.comm,
+                 "a user target must be a DG0 2x2 tensor Function on the mesh" if wrong else None)
+    target = ideal_target(X)
+    target.b.array_w[:] = T.x.petsc_vec.array_r
+    target.name = "user"
+    return target
+
+
+def _by_dof(values: np.ndarray, Q: dolfinx.fem.FunctionSpace) -> np.ndarray:
+    """Per owned cell tensors (cells, 2, 2) in the DG0 dof order, flattened."""
     out = np.empty_like(values)
-    out[tdofs] = values
+    out[Q.dofmap.list[: len(values), 0]] = values
     return out.ravel()
 
 
