@@ -749,19 +749,50 @@ def _move_hole(gmsh, kind: str, value: float, centre) -> list[int]:
 # Building
 
 
-def _build_rank0(name: str, folder: pathlib.Path, folded: bool, size: dict) -> CorpusMesh:
-    """Mesh the case in a fresh gmsh session, fold or move it if asked, write and describe."""
+def _record(gmsh, name: str, path: pathlib.Path, folded: bool, notes: str, moved, meta: dict
+            ) -> CorpusMesh:
+    """Write the current model to ``path`` (msh 4.1) and describe it."""
+    blocks = _elements(gmsh)
+    kinds = sorted({kind for kind, *_ in blocks})
+    cell_types = tuple(sorted({_ELEMENTS[k][0] for k in kinds}))
+    order = max(_ELEMENTS[k][1] for k in kinds)
+    inverted = count_inverted_gmsh(gmsh)
+    if order == 2 and not folded:
+        notes += (f" gmsh's own order-2 mesh has {inverted} invalid cells." if inverted else
+                  " gmsh's own order-2 mesh is valid.")
+    _options(gmsh, MshFileVersion=4.1, Binary=0)
+    gmsh.write(str(path))
+    return CorpusMesh(
+        name=name, path=path, cell_types=cell_types, order=order, mixed=len(cell_types) > 1,
+        folded=folded, notes=notes, cells=sum(len(tags) for _, tags, _, _ in blocks),
+        nodes=len(np.unique(np.concatenate([nodes.ravel() for *_, nodes, _ in blocks]))),
+        inverted=inverted, moved=tuple(int(t) for t in moved), meta=dict(meta),
+    )
+
+
+def _build_rank0(name: str, folder: pathlib.Path, folded: bool, size: dict
+                 ) -> list[CorpusMesh]:
+    """Mesh a case in a fresh gmsh session and write it; then its fold or motion, if asked.
+
+    A folded variant is written in the same session as its clean mesh, so the two share
+    node tags: gmsh's boundary-layer meshes number their nodes differently from run to run.
+    A boundary motion writes only the moved mesh (its base cases are reproducible).
+    """
     motion = MOTIONS.get(name)
     base = motion[0] if motion else name
     if base not in CASES:
         raise KeyError(f"unknown corpus case {name!r}; choose from "
                        f"{', '.join([*CASES, *MOTIONS])}")
     builder = CASES[base]
+    records = []
     with gmsh_session() as gmsh:
         gmsh.model.add(base)
         meta = builder(gmsh, **size) or {}
-        moved: list[int] = []
         notes = builder.__doc__.strip().splitlines()[0]
+        if base in DEGENERATE:
+            notes += f" Degenerate input: {DEGENERATE[base]}."
+        if not motion:
+            records.append(_record(gmsh, base, folder / f"{base}.msh", False, notes, (), meta))
         if motion:
             _, kind, value = motion
             centre = ELLIPSE["centre"] if base.startswith("ellipse") else DFG["centre"]
@@ -769,29 +800,27 @@ def _build_rank0(name: str, folder: pathlib.Path, folded: bool, size: dict) -> C
             meta["motion"] = (kind, tuple(centre), value)
             what = f"rotated by {value:g} degrees" if kind == "rotate" else f"shifted by {value:g}"
             notes += f" Hole nodes {what}, interior nodes kept."
-            folded = True
+            records.append(_record(gmsh, name, folder / f"{name}.msh", True, notes, moved, meta))
         elif folded:
             moved = _fold(gmsh)
             notes += f" Folded: {len(moved)} nodes moved (seed {_FOLD_SEED})."
-        if base in DEGENERATE:
-            notes += f" Degenerate input: {DEGENERATE[base]}."
-        kinds = sorted({kind for kind, *_ in _elements(gmsh)})
-        cell_types = tuple(sorted({_ELEMENTS[k][0] for k in kinds}))
-        order = max(_ELEMENTS[k][1] for k in kinds)
-        cells = sum(len(tags) for _, tags, _, _ in _elements(gmsh))
-        nodes = len(np.unique(np.concatenate([n.ravel() for *_, n, _ in _elements(gmsh)])))
-        inverted = count_inverted_gmsh(gmsh)
-        if order == 2 and not folded and inverted:
-            notes += f" gmsh's own order-2 mesh has {inverted} invalid cells."
-        suffix = "-folded" if folded and not motion else ""
-        path = folder / f"{name}{suffix}.msh"
-        _options(gmsh, MshFileVersion=4.1, Binary=0)
-        gmsh.write(str(path))
-    return CorpusMesh(
-        name=name + suffix, path=path, cell_types=cell_types, order=order,
-        mixed=len(cell_types) > 1, folded=folded, notes=notes, cells=cells, nodes=nodes,
-        inverted=inverted, moved=tuple(int(t) for t in moved), meta=meta,
-    )
+            records.append(_record(gmsh, f"{name}-folded", folder / f"{name}-folded.msh", True,
+                                   notes, moved, meta))
+    return records
+
+
+def _on_rank0(comm: MPI.Comm, function: Callable, *args):
+    """``function(*args)`` on rank 0, its result (or exception) broadcast to every rank."""
+    result, error = None, None
+    if comm.rank == 0:
+        try:
+            result = function(*args)
+        except Exception as exc:  # the other ranks must not wait for a crashed build
+            error = exc
+    result, error = comm.bcast((result, error), root=0)
+    if error is not None:
+        raise error
+    return result
 
 
 def build(name: str, folder: str | pathlib.Path, *, folded: bool = False,
@@ -802,28 +831,22 @@ def build(name: str, folder: str | pathlib.Path, *, folded: bool = False,
         name: a key of ``CASES`` or ``MOTIONS`` (boundary motions are folded by nature:
             ``folded`` is ignored for them).
         folder: an existing folder, the same path on every rank.
-        folded: write the folded variant ``<name>-folded.msh`` instead of the clean mesh.
+        folded: return the folded variant ``<name>-folded.msh`` (its clean mesh
+            ``<name>.msh`` is written beside it, from the same gmsh run).
         comm: the ranks that receive the record.
         **size: the builder's size parameters (``h`` or ``n``; see each builder).
     """
-    record, error = None, None
-    if comm.rank == 0:
-        try:
-            record = _build_rank0(name, pathlib.Path(folder), folded, size)
-        except Exception as exc:  # the other ranks must not wait for a crashed build
-            error = exc
-    record, error = comm.bcast((record, error), root=0)
-    if error is not None:
-        raise error
-    return record
+    return _on_rank0(comm, _build_rank0, name, pathlib.Path(folder), folded, size)[-1]
+
+
+def build_pair(name: str, folder: str | pathlib.Path, comm: MPI.Comm = MPI.COMM_WORLD,
+               **size) -> tuple[CorpusMesh, CorpusMesh]:
+    """The clean mesh of a case and its folded variant, from one gmsh run."""
+    clean, folded = _on_rank0(comm, _build_rank0, name, pathlib.Path(folder), True, size)
+    return clean, folded
 
 
 def build_all(folder: str | pathlib.Path, comm: MPI.Comm = MPI.COMM_WORLD) -> list[CorpusMesh]:
     """Every case clean and folded, then every boundary motion, at default sizes."""
-    records = []
-    for name in CASES:
-        records.append(build(name, folder, comm=comm))
-        records.append(build(name, folder, folded=True, comm=comm))
-    for name in MOTIONS:
-        records.append(build(name, folder, comm=comm))
-    return records
+    records = [m for name in CASES for m in build_pair(name, folder, comm)]
+    return records + [build(name, folder, comm=comm) for name in MOTIONS]
