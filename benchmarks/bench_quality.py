@@ -1,0 +1,237 @@
+"""Mesh quality on the corpus of real gmsh meshes: ours (default and paper mode) and gmsh's.
+
+Run: ``python benchmarks/bench_quality.py [--quick] [--json FILE] [--cases NAME ...]``. For
+every corpus mesh (clean, folded, boundary motion; see ``ufl_smooth.corpus``) it runs
+``smooth(mesh)`` (default), ``smooth(mesh, target="neighbour", max_it=100)`` (paper mode)
+and gmsh's ``Laplace2D``, ``Relocate2D`` and ``UntangleMeshGeometry`` (boundary fixed), and
+reports: converged (ours only), inverted cells, worst and mean shape (minimum corner scaled
+Jacobian for quadrilaterals, mean ratio for triangles; negative when inverted), minimum
+corner angle, the smoothness functional relative to the input's, time, and how far boundary
+nodes moved. Mixed triangle/quadrilateral meshes are listed as refused: the project's reader
+does not read them yet. ``--quick`` uses coarser meshes.
+"""
+
+import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
+import json
+import math
+import pathlib
+import tempfile
+import time
+
+import ufl_smooth
+import basix
+import dolfinx
+import numpy as np
+from mpi4py import MPI
+
+from ufl_smooth import corpus
+from ufl_smooth.coordinates import coordinate_function
+from ufl_smooth.gmsh_optimize import METHODS, gmsh_optimize
+from ufl_smooth.io import read_msh
+from ufl_smooth.orientation import mesh_orientation
+from ufl_smooth.quality import (
+    SmoothnessFunctional,
+    corner_angles,
+    count_inverted,
+    scaled_jacobians,
+)
+from ufl_smooth.reference import corner_cycle
+
+# Coarser sizes for --quick (each builder's own size parameter).
+QUICK = {
+    "plate-two-holes": {"h": 0.1}, "split-delaunay": {"h": 0.12}, "dfg-quads": {"h": 0.05},
+    "dfg-mixed": {"h": 0.05}, "dfg-triangles": {"h": 0.07}, "blossom-hole": {"h": 0.1},
+    "tfi-unstructured-mixed": {"n": 13}, "tfi-unstructured-quads": {"n": 13},
+    "boundary-layer": {"h": 0.07}, "boundary-layer-triangles": {"h": 0.07},
+    "plate-hole-p2": {"h": 0.12}, "dfg-quads-p2": {"h": 0.07}, "t11-quads": {"scale": 0.08},
+    "l-tfi": {"n": 9}, "u-tfi": {"n": 9}, "ellipse-triangles": {"h": 0.07},
+    "ellipse-quads": {"h": 0.06},
+}
+OURS = {
+    "ours-default": {},
+    "ours-paper": {"target": "neighbour", "max_it": 100},
+}
+
+
+def _corners(X: dolfinx.fem.Function) -> np.ndarray:
+    """Corner positions of each owned cell, counter-clockwise in the reference, (cells, k, 2)."""
+    V = X.function_space
+    owned = V.mesh.topology.index_map(2).size_local
+    nodes = X.x.array.reshape(-1, 2)[V.dofmap.list[:owned]]
+    return nodes[:, corner_cycle(V.mesh.basix_cell())]
+
+
+def mean_ratios(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:
+    """Mean ratio 4 sqrt(3) A / (sum of squared edge lengths) of each owned triangle.
+
+    1 for the equilateral triangle, 0 for a degenerate one, negative when inverted (the
+    signed corner area times the cell's orientation).
+    """
+    p = _corners(X)
+    q = np.roll(p, -1, axis=1)
+    area = 0.5 * np.sum(p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1], axis=1)
+    edges = np.sum((q - p) ** 2, axis=(1, 2))
+    return 4.0 * math.sqrt(3.0) * area * orientation / edges
+
+
+def shapes(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:
+    """Per-cell shape: mean ratio for triangles, minimum corner scaled Jacobian for quads."""
+    if X.function_space.mesh.basix_cell() == basix.CellType.triangle:
+        return mean_ratios(X, orientation)
+    return scaled_jacobians(X, orientation)
+
+
+def _boundary_nodes(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
+    """Geometry node indices on exterior facets (mid-edge nodes included)."""
+    mesh.topology.create_connectivity(1, 2)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    return np.unique(dolfinx.mesh.entities_to_geometry(mesh, 1, facets))
+
+
+def _on_input(mesh: dolfinx.mesh.Mesh, output: dolfinx.mesh.Mesh) -> dolfinx.fem.Function:
+    """The output's node positions as a coordinate field on the input mesh (same numbering)."""
+    X = coordinate_function(mesh)
+    X.x.array.reshape(-1, 2)[X.function_space.dofmap.list] = output.geometry.x[
+        mesh.geometry.dofmaps[0], :2]
+    return X
+
+
+def measure(mesh, X, orientation, nsf0: float) -> dict:
+    """Quality figures of the positions X on the topology of ``mesh``."""
+    comm = mesh.comm
+    shape, angles = shapes(X, orientation), corner_angles(X)
+    cells = comm.allreduce(len(shape))
+    return {
+        "inverted": count_inverted(X, orientation),
+        "worst_shape": comm.allreduce(shape.min(initial=np.inf), op=MPI.MIN),
+        "mean_shape": comm.allreduce(shape.sum()) / cells,
+        "min_angle_deg": comm.allreduce(angles.min(initial=np.inf), op=MPI.MIN),
+        "nsf_relative": SmoothnessFunctional(X).value() / nsf0,
+    }
+
+
+def boundary_moved(mesh, X, boundary: np.ndarray) -> float:
+    """Largest boundary node displacement from ``mesh`` to the positions X."""
+    moved = mesh_positions(X)[boundary] - mesh.geometry.x[boundary, :2]
+    return mesh.comm.allreduce(float(np.abs(moved).max(initial=0.0)), op=MPI.MAX)
+
+
+def mesh_positions(X: dolfinx.fem.Function) -> np.ndarray:
+    """X at each geometry node of its mesh, (nodes, 2)."""
+    mesh = X.function_space.mesh
+    x = np.empty((mesh.geometry.x.shape[0], 2))
+    x[mesh.geometry.dofmaps[0]] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
+    return x
+
+
+def run_method(method: str, mesh, orientation, nsf0, boundary) -> dict:
+    """One smoother on one mesh: its figures, or the error it raised."""
+    row: dict = {"method": method, "converged": None}
+    start = time.perf_counter()
+    try:
+        if method in OURS:
+            result = ufl_smooth.smooth(mesh, **OURS[method])
+            X = result.coordinates
+            row.update(converged=result.converged, iterations=result.iterations,
+                       time_s=result.wall_time_s)
+        else:
+            result = gmsh_optimize(mesh, method)
+            X = _on_input(mesh, result.mesh)
+            row.update(time_s=time.perf_counter() - start,
+                       gmsh_time_s=result.optimize_time_s)
+    except Exception as error:  # record and go on: the table must show every failure
+        message = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        row.update(status=f"error: {type(error).__name__}: {message}"[:120],
+                   time_s=time.perf_counter() - start)
+        return row
+    row.update(status="ok", **measure(mesh, X, orientation, nsf0),
+               boundary_moved=boundary_moved(mesh, X, boundary))
+    return row
+
+
+def bench_mesh(record: corpus.CorpusMesh) -> list[dict]:
+    """Every method on one corpus mesh, the input's own figures first."""
+    base = {"mesh": record.name, "cells": record.cells, "cell_types": "+".join(
+        t[:4] for t in record.cell_types), "order": record.order, "folded": record.folded}
+    methods = ["input", *OURS, *METHODS]
+    if record.mixed:  # the reader refuses mixed meshes: nothing (ours or gmsh's) can run
+        return [{**base, "method": "all", "status": "refused: mixed"}]
+    mesh = read_msh(record.path).mesh
+    X0 = coordinate_function(mesh)
+    orientation = mesh_orientation(X0)
+    nsf0 = SmoothnessFunctional(X0).value()
+    boundary = _boundary_nodes(mesh)
+    rows = [{**base, "method": "input", "status": "ok", "converged": None, "time_s": 0.0,
+             "boundary_moved": 0.0, **measure(mesh, X0, orientation, nsf0)}]
+    for method in methods[1:]:
+        if method in METHODS and record.order > 1:
+            rows.append({**base, "method": method, "status": "n/a: degree 2"})
+            continue
+        rows.append({**base, **run_method(method, mesh, orientation, nsf0, boundary)})
+    return rows
+
+
+def _cell(value, fmt: str) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    return format(value, fmt)
+
+
+def table(rows: list[dict]) -> str:
+    """The rows as a markdown table."""
+    head = ("| mesh | cells | type | p | method | status | conv | inv | worst shape | mean shape "
+            "| min angle | NSF/NSF0 | time [s] | bnd moved |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        ok = r.get("status") == "ok"
+        lines.append("| " + " | ".join([
+            r["mesh"], str(r["cells"]), r["cell_types"], str(r["order"]), r["method"],
+            r["status"] if not ok else "ok", _cell(r.get("converged"), ""),
+            _cell(r.get("inverted"), "d") if ok else "-",
+            _cell(r.get("worst_shape"), ".3f") if ok else "-",
+            _cell(r.get("mean_shape"), ".3f") if ok else "-",
+            _cell(r.get("min_angle_deg"), ".1f") if ok else "-",
+            _cell(r.get("nsf_relative"), ".3f") if ok else "-",
+            _cell(r.get("time_s"), ".2f") if "time_s" in r else "-",
+            _cell(r.get("boundary_moved"), ".1e") if ok else "-",
+        ]) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--json", type=pathlib.Path)
+    parser.add_argument("--quick", action="store_true", help="coarser meshes")
+    parser.add_argument("--cases", nargs="+", help="only these corpus cases (and their folds)")
+    args = parser.parse_args()
+    comm = MPI.COMM_WORLD
+    names = args.cases or list(corpus.CASES)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = pathlib.Path(comm.bcast(tmp if comm.rank == 0 else None, root=0))
+        records = []
+        for name in names:
+            size = QUICK.get(name, {}) if args.quick else {}
+            records += corpus.build_pair(name, folder, comm, **size)
+        for name, (base, *_) in corpus.MOTIONS.items():
+            if base in names:
+                size = QUICK.get(base, {}) if args.quick else {}
+                records.append(corpus.build(name, folder, comm=comm, **size))
+        rows = []
+        for record in records:
+            rows += bench_mesh(record)
+            if comm.rank == 0:
+                print(table([r for r in rows if r["mesh"] == record.name]).split("\n", 2)[-1],
+                      flush=True)
+        comm.barrier()
+    if comm.rank == 0:
+        print()
+        print(table(rows))
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(rows, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()
