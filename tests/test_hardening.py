@@ -80,6 +80,7 @@ def test_failure_on_one_rank_raises_on_every_rank(case):
 def test_monitor_on_rank_zero_only():
     """``monitor=f if rank == 0 else None`` runs: the monitor decides no collective."""
     script = textwrap.dedent("""
+        import pathlib
         import ufl_smooth
         from mpi4py import MPI
         from ufl_smooth import gallery
@@ -250,3 +251,25 @@ def test_timings_add_up():
     assert all(value >= 0.0 for value in phases.values()), phases
     assert sum(phases.values()) <= result.wall_time_s * 1.05
     assert MPI.COMM_WORLD.allreduce(len(phases)) == len(phases) * MPI.COMM_WORLD.size
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("suffix", [".msh", ".xdmf", ".bp"])
+def test_write_failure_on_rank_zero_raises_on_every_rank(suffix):
+    script = textwrap.dedent(f"""
+        import pathlib
+        import ufl_smooth
+        from mpi4py import MPI
+        from ufl_smooth import gallery
+        from ufl_smooth.io import MshMesh, write_mesh
+        mesh = gallery.swan(11)
+        try:
+            source = MshMesh(mesh, None, pathlib.Path("in.xdmf"))
+            write_mesh(source, mesh, "/no/such/folder/out{suffix}")
+        except OSError as error:
+            print(f"rank {{MPI.COMM_WORLD.rank}} raised: {{error}}", flush=True)
+    """)
+    run = run_on_two_ranks(script)
+    assert run.returncode == 0, run.stderr
+    assert sorted(re.findall(r"rank (\d) raised: ", run.stdout)) == ["0", "1"], run.stdout
+    assert run.stdout.count("output folder does not exist") == 2, run.stdout

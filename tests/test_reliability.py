@@ -200,7 +200,7 @@ def test_report_plot_and_progress(folder):
 def test_quality_command(folder):
     run = subprocess.run([str(EXE), "quality", "swan.msh"], capture_output=True, text=True,
                          cwd=folder)
-    assert run.returncode == 0, run.stderr
+    assert run.returncode == 3, run.stderr  # a folded mesh (documented in --help)
     assert "inverted cells: 6" in run.stdout  # the swan TFI at 11 x 11 (test_gallery)
     assert run.stdout.count("inverted at") == 5 and "worst cells" in run.stdout
 

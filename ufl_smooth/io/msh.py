@@ -9,14 +9,13 @@ import contextlib
 import dataclasses
 import os
 import pathlib
-import shutil
-import tempfile
 
 import dolfinx
 import numpy as np
 from mpi4py import MPI
 
-from ufl_smooth.meshes import create_mesh, with_planar_geometry
+from ufl_smooth.io.files import atomic_path, on_rank_zero
+from ufl_smooth.meshes import create_mesh
 
 # gmsh element type -> (dolfinx cell, degree)
 GMSH_CELLS = {2: ("triangle", 1), 3: ("quadrilateral", 1), 9: ("triangle", 2),
@@ -150,29 +149,11 @@ def _msh_format(path: pathlib.Path) -> tuple[float, bool]:
     return 4.1, False
 
 
-@contextlib.contextmanager
-def atomic_path(target: pathlib.Path):
-    """A temporary path beside ``target`` that replaces it when the block succeeds."""
-    target = pathlib.Path(target)
-    if not target.parent.is_dir():
-        raise FileNotFoundError(f"{target.parent}: output folder does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=target.suffix, dir=target.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a new file gets the usual mode
-    try:
-        yield pathlib.Path(tmp)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def write_msh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike) -> None:
     """Write ``mesh`` (same topology as ``source.mesh``) as the input file with moved nodes."""
     x = gather_coordinates(mesh, None if source.node_tags is None else len(source.node_tags))
-    if mesh.comm.rank == 0:
+
+    def write() -> None:
         version, binary = _msh_format(source.path)
         with atomic_path(pathlib.Path(path)) as tmp, gmsh_session() as gmsh:
             gmsh.open(str(source.path))
@@ -183,7 +164,8 @@ def write_msh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike)
             gmsh.option.setNumber("Mesh.Binary", int(binary))
             gmsh.option.setNumber("Mesh.SaveAll", 1)
             gmsh.write(str(tmp))
-    mesh.comm.barrier()
+
+    on_rank_zero(mesh.comm, write)
 
 
 def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: int = 1) -> None:
@@ -194,7 +176,9 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
     topology = mesh.geometry.dofmaps[0][: mesh.topology.index_map(2).size_local]
     cells = mesh.geometry.input_global_indices[topology]
     cells = mesh.comm.gather(cells, root=0)
-    if mesh.comm.rank == 0:
+
+    def write() -> None:
+        nonlocal cells
         cells = np.concatenate(cells)
         cell, degree = mesh.basix_cell().name, mesh.geometry.cmaps[0].degree
         gmsh_type = {v: k for k, v in GMSH_CELLS.items()}[(cell, degree)]
@@ -210,79 +194,7 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
             )
             gmsh.model.addPhysicalGroup(2, [surface], physical)
             gmsh.write(str(tmp))
-    mesh.comm.barrier()
+
+    on_rank_zero(mesh.comm, write)
 
 
-SUFFIXES = (".msh", ".xdmf", ".bp")
-
-
-def read_mesh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMesh:
-    """Read a .msh or .xdmf mesh (the suffix decides); XDMF meshes have no gmsh node tags."""
-    path = pathlib.Path(path)
-    if path.suffix == ".msh":
-        return read_msh(path, comm)
-    if path.suffix != ".xdmf":
-        raise MeshFileError(f"{path}: unknown mesh format (use .msh or .xdmf)")
-    if not path.is_file():
-        raise MeshFileError(f"{path}: no such file")
-    try:
-        with dolfinx.io.XDMFFile(comm, str(path), "r") as xdmf:
-            mesh = xdmf.read_mesh(ghost_mode=dolfinx.mesh.GhostMode.shared_facet)
-    except Exception as error:
-        message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise MeshFileError(f"{path}: not a readable XDMF mesh ({message})") from None
-    if mesh.geometry.dim == 3 and comm.allreduce(
-        np.abs(mesh.geometry.x[:, 2]).max(initial=0.0), op=MPI.MAX
-    ) > 0.0:
-        raise MeshFileError(f"{path}: nodes are not in the plane z = 0; a 2D mesh is needed")
-    if mesh.topology.dim != 2:
-        raise MeshFileError(f"{path}: a {mesh.topology.dim}D mesh; ufl-smooth smooths 2D meshes")
-    # XDMF stores z = 0 as a third coordinate; the smoother works on 2D geometry.
-    return MshMesh(with_planar_geometry(mesh, mesh.geometry.x), None, path)
-
-
-@contextlib.contextmanager
-def _atomic_folder(targets: list[pathlib.Path]):
-    """A temporary folder beside the targets; its files of the same names replace them."""
-    parent = targets[0].parent
-    if not parent.is_dir():
-        raise FileNotFoundError(f"{parent}: output folder does not exist")
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=".ufl-smooth.", dir=parent))
-    try:
-        yield tmp
-        for target in targets:
-            if target.is_dir():
-                shutil.rmtree(target)
-            os.replace(tmp / target.name, target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def write_mesh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike) -> None:
-    """Write the smoothed mesh in the format of ``path``'s suffix, atomically.
-
-    .msh keeps the input file's structure when the input was .msh; .xdmf writes the mesh
-    (an .xdmf and an .h5 file); .bp writes a VTX folder for ParaView.
-    """
-    path = pathlib.Path(path)
-    if path.suffix == ".msh":
-        if source.node_tags is not None or source.path.suffix == ".msh":
-            write_msh(source, mesh, path)
-        else:
-            write_new_msh(mesh, path)
-        return
-    if path.suffix not in SUFFIXES:
-        raise ValueError(f"{path}: unknown output format (use {', '.join(SUFFIXES)})")
-    targets = [path, path.with_suffix(".h5")] if path.suffix == ".xdmf" else [path]
-    with contextlib.ExitStack() as stack:
-        # Rank 0 owns the temporary folder (renamed into place when the block ends).
-        folder = stack.enter_context(_atomic_folder(targets)) if mesh.comm.rank == 0 else None
-        out = pathlib.Path(mesh.comm.bcast(folder, root=0)) / path.name
-        if path.suffix == ".xdmf":
-            with dolfinx.io.XDMFFile(mesh.comm, str(out), "w") as xdmf:
-                xdmf.write_mesh(mesh)
-        else:
-            with dolfinx.io.VTXWriter(mesh.comm, str(out), mesh, engine="BP4") as vtx:
-                vtx.write(0.0)
-        mesh.comm.barrier()
-    mesh.comm.barrier()
