@@ -14,6 +14,7 @@ import json
 import pathlib
 import re
 import sys
+import warnings
 
 from mpi4py import MPI
 
@@ -65,9 +66,8 @@ def _plot_size(text: str) -> tuple[float, float]:
 def smooth_parser() -> argparse.ArgumentParser:
     """Options of ``ufl-smooth INPUT -o OUTPUT``."""
     import ufl_smooth
-    from ufl_smooth.problem import LINEAR_SOLVERS
-    from ufl_smooth.smooth import SOLVERS
-    from ufl_smooth.target import BOUNDARY_RULES, TARGETS
+    from ufl_smooth.options import LINEAR_SOLVERS, SOLVERS
+    from ufl_smooth.target import GHOST_RULES, TARGETS
 
     parser = _Parser(prog="ufl-smooth", description="Smooth and untangle a 2D mesh "
                      "(Hansen et al.'s finite-element elliptic method). Subcommands: "
@@ -84,9 +84,12 @@ def smooth_parser() -> argparse.ArgumentParser:
     parser.add_argument("--keep-unconverged", action="store_true",
                         help="write an unconverged result as OUTPUT.unconverged.SUFFIX")
     parser.add_argument("--target", choices=TARGETS, default="auto")
-    parser.add_argument("--boundary", choices=BOUNDARY_RULES, default="continuous")
+    parser.add_argument("--ghost", choices=GHOST_RULES, default="continuous",
+                        help="ghost centre rule of boundary cells")
+    parser.add_argument("--boundary", dest="ghost", choices=(*GHOST_RULES, "orthogonal"),
+                        help=argparse.SUPPRESS)  # the old name of --ghost
     parser.add_argument("--delta", type=float, default=None,
-                        help="ghost spacing for --boundary spacing")
+                        help="ghost spacing for --ghost spacing")
     parser.add_argument("--solver", choices=SOLVERS, default="auto")
     parser.add_argument("--linear-solver", choices=LINEAR_SOLVERS, default="auto",
                         help="auto: MUMPS LU for small meshes, Krylov for large ones")
@@ -172,11 +175,14 @@ def run_smooth(argv: list[str]) -> int:
         raise CliError("--rtol must be positive and --max-it at least 1")
     _check_plot_options(args)
     source = read_mesh(args.input)
-    result = ufl_smooth.smooth(
-        source.mesh, target=args.target, boundary=args.boundary, delta=args.delta,
-        solver=args.solver, linear_solver=args.linear_solver, rtol=args.rtol, max_it=args.max_it,
-        monitor=None if args.quiet else _progress,
-    )
+    with warnings.catch_warnings():  # the CLI reports a failure itself
+        warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        result = ufl_smooth.smooth(
+            source.mesh, target=args.target, ghost=args.ghost, delta=args.delta,
+            solver=args.solver, linear_solver=args.linear_solver, rtol=args.rtol,
+            max_it=args.max_it, monitor=None if args.quiet else _progress,
+        )
     if args.report is not None and MPI.COMM_WORLD.rank == 0:
         with atomic_path(args.report) as tmp:
             tmp.write_text(json.dumps(result.report(), indent=1))
