@@ -15,7 +15,7 @@
 # - the smoothed meshes as `.msh`.
 #
 # Our grids are not the paper's (its dimensions are not given), so the numbers differ; the
-# closing note of issue 3 discusses the differences case by case.
+# tables print ours beside the paper's.
 
 # +
 import os
@@ -97,8 +97,8 @@ for name in GRIDS:
     assert fem.converged and fem.inverted_cells_after == 0, name
     # The paper's own settings: ghosts at distance delta normal to the boundary (quads),
     # Eq. 31's neighbour rule (triangles).
-    paper_settings = ({"target": "paper-eq31"} if mesh.basix_cell().name == "triangle"
-                      else {"boundary": "spacing"})
+    paper_settings = ({"target": "paper-triangle"} if mesh.basix_cell().name == "triangle"
+                      else {"ghost": "spacing"})
     as_paper = ufl_smooth.smooth(mesh, max_it=100, **paper_settings)
     laplace = laplace_smooth(mesh)
     optimisers = {}
@@ -123,8 +123,8 @@ for name in GRIDS:
 # Our swan starts folded, so its first iterations are Picard steps (marked p; r is a
 # rejected Newton step); the triangle grids use the `equilateral` target by default, which
 # does not depend on X: one linear solve. A second row per grid uses the paper's settings:
-# ghost cells at distance delta normal to the boundary (`boundary="spacing"`) for the quads,
-# Eq. 31's rule (`target="paper-eq31"`) for the triangles.
+# ghost cells at distance delta normal to the boundary (`ghost="spacing"`) for the quads,
+# Eq. 31's rule with g12 = sqrt(g11 g22)/2 (`target="paper-triangle"`) for the triangles.
 
 # +
 def _table1_row(label, result, cells=""):
@@ -143,7 +143,7 @@ def table1():
     for name, row in rows.items():
         fem, paper_like = row["fem"], row["as_paper"]
         cells = row["mesh"].topology.index_map(2).size_global
-        setting = "paper-eq31" if fem.target == "equilateral" else "spacing ghosts"
+        setting = "paper-triangle" if fem.target == "equilateral" else "spacing ghosts"
         lines.append(f"| {name} " + _table1_row(f"ours, default ({fem.target})", fem, cells)[2:])
         lines.append(_table1_row(f"ours, paper's settings ({setting})", paper_like))
         lines.append("| | | paper | " + " | ".join(f"{v:.4f}" for v in PAPER_TABLE1[name])

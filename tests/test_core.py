@@ -35,7 +35,7 @@ def test_identity_property(cell):
     lambda: gallery.equilateral(8, 7),
 ], ids=["uniform-quads", "right-triangles", "equilateral"])
 def test_neighbour_fixed_points(build):
-    """Uniform grids are left where they are by the neighbour rule (DESIGN.md section 2)."""
+    """Uniform grids are left where they are by the neighbour rule (docs/method.md section 2)."""
     mesh = build()
     result = ufl_smooth.smooth(mesh, target="neighbour")
     assert result.converged

@@ -50,7 +50,7 @@ def test_second_order_grid(name):
 @pytest.mark.parametrize(("n", "negative_area", "with_a_negative_corner"),
                          [(11, 2, 6), (21, 12, 18), (41, 47, 57)])
 def test_swan_fold_counts(n, negative_area, with_a_negative_corner):
-    """DESIGN.md's 2 / 12 / 47 count cells of negative area; we also flag any negative corner."""
+    """docs/method.md's 2 / 12 / 47 count cells of negative area; we also flag any negative corner."""
     X = coordinate_function(gallery.swan(n))
     assert np.sum(signed_corner_areas(X) < 0) == negative_area
     assert count_inverted(X, np.ones(len(signed_corner_areas(X)))) == with_a_negative_corner

@@ -1,4 +1,4 @@
-"""Test grids: the paper's six grids (Section 7, DESIGN.md section 5) and reference meshes.
+"""Test grids: the paper's six grids (Section 7; docs/method.md section 6) and reference meshes.
 
 Single-block TFI grids (swan, chevron, horseshoe, half-annulus) are the closed-form Coons
 patch of the boundary curves; the multi-block engine is a gmsh transfinite mesh; the
@@ -75,7 +75,7 @@ def _polyline(points) -> Callable:
     )
 
 
-# The rectangular horseshoe: a U-shaped channel opening downwards (DESIGN.md section 5).
+# The rectangular horseshoe: a U-shaped channel opening downwards (docs/method.md section 6).
 HORSESHOE_INNER = [(-1.0, -2.0), (-1.0, 0.0), (1.0, 0.0), (1.0, -2.0)]
 HORSESHOE_OUTER = [(-2.0, -2.0), (-2.0, 1.0), (2.0, 1.0), (2.0, -2.0)]
 

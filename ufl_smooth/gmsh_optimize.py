@@ -1,4 +1,4 @@
-"""gmsh's own mesh optimisers on our meshes, for comparison (Table 2, issue 3).
+"""gmsh's own mesh optimisers on our meshes, for comparison (Table 2 of the paper demo).
 
 gmsh optimises only meshes that live on a parametrised surface, and moves a node only if it
 is classified on the surface's interior. So the mesh is rebuilt as a plane surface bounded by

@@ -1,4 +1,4 @@
-"""Globalisation: when to take Picard steps and when Newton steps (DESIGN.md section 3)."""
+"""Globalisation: when to take Picard steps and when Newton steps (docs/method.md section 3)."""
 
 from collections.abc import Callable
 
