@@ -43,6 +43,7 @@ QUICK = {
     "dfg-mixed": {"h": 0.05}, "dfg-triangles": {"h": 0.07}, "blossom-hole": {"h": 0.1},
     "tfi-unstructured-mixed": {"n": 13}, "tfi-unstructured-quads": {"n": 13},
     "boundary-layer": {"h": 0.07}, "boundary-layer-triangles": {"h": 0.07},
+    "airfoil-layer": {"h": 0.4}, "airfoil-layer-triangles": {"h": 0.4},
     "plate-hole-p2": {"h": 0.12}, "dfg-quads-p2": {"h": 0.07}, "t11-quads": {"scale": 0.08},
     "l-tfi": {"n": 9}, "u-tfi": {"n": 9}, "ellipse-triangles": {"h": 0.07},
     "ellipse-quads": {"h": 0.06},
@@ -133,7 +134,7 @@ def run_method(method: str, mesh, orientation, nsf0, boundary) -> dict:
             result = ufl_smooth.smooth(mesh, **OURS[method])
             X = result.coordinates
             row.update(converged=result.converged, iterations=result.iterations,
-                       time_s=result.wall_time_s)
+                       time_s=result.wall_time_s, inverted_at=result.inverted_at)
         else:
             result = gmsh_optimize(mesh, method)
             X = _on_input(mesh, result.mesh)

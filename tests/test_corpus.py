@@ -91,7 +91,8 @@ def test_folded_meshes_read_back_inverted(meshes):
 
 def test_gmsh_count_finds_folds_in_mixed_meshes(meshes):
     mixed = _by_name(_select(meshes, mixed=True))
-    assert {"dfg-mixed", "tfi-unstructured-mixed", "boundary-layer"} <= set(mixed)
+    assert {"dfg-mixed", "tfi-unstructured-mixed", "boundary-layer", "airfoil-layer"} <= set(
+        mixed)
     for name, m in mixed.items():
         assert m.inverted == 0 if not m.folded else m.inverted > 0, name
 

@@ -9,10 +9,17 @@ so that cell inverts (for order 2, the mid-edge nodes of the moved vertex's edge
 it); boundary nodes are untouched. The boundary-motion cases (``MOTIONS``) instead move the
 nodes of a hole's boundary (rotated or shifted) and leave the interior nodes where they were.
 
-Cells are counted as inverted where gmsh's Jacobian determinant, at the cell's nodes and
-Gauss points, has the sign opposite to its surface's total area, or is zero (the same
-test as :func:`ufl_smooth.quality.count_inverted`). Meshes are built on rank 0 and the
-resulting records broadcast, so every rank gets the same list.
+A cell counts as inverted where det J, at its nodes and Gauss points, has the sign
+opposite to its surface's total area, or is zero (the test of
+:func:`ufl_smooth.quality.count_inverted`); this count works on mixed meshes too. Meshes are
+built on rank 0 and the records broadcast, so every rank gets the same list.
+
+Usage::
+
+    from ufl_smooth import corpus
+    records = corpus.build_all(folder)                 # every case, clean and folded
+    clean, folded = corpus.build_pair("dfg-quads", folder, h=0.05)
+    moved = corpus.build("ellipse-quads-rotate90", folder)
 """
 
 import dataclasses
@@ -27,8 +34,6 @@ from ufl_smooth.io import gmsh_session
 # gmsh element type -> (cell name, degree, number of corners)
 _ELEMENTS = {2: ("triangle", 1, 3), 3: ("quadrilateral", 1, 4), 9: ("triangle", 2, 3),
              10: ("quadrilateral", 2, 4)}
-# Order-2 node layout (gmsh numbering): mid-edge node of corners (k, k + 1) comes after the
-# corners in edge order; a 9-node quad's last node is its centre.
 _FOLD_COUNT = 4
 _FOLD_SEED = 2024
 
@@ -390,6 +395,60 @@ def boundary_layer_triangles(gmsh, h: float = 0.04) -> dict:
     return {"circle": (*DFG["centre"], DFG["radius"])}
 
 
+def _naca_layer(gmsh, h: float, quads: int, points: int = 40) -> None:
+    """A NACA 0012 airfoil (chord 1, 5 degrees incidence) in a 4 x 2 box, boundary layer.
+
+    geo kernel: two splines (upper and lower surface) meet at the leading edge and at the
+    sharp trailing edge, where the layer fans out (FanPointsList).
+    """
+    geo = gmsh.model.geo
+    beta = np.linspace(0.0, np.pi, points)
+    x = (1 - np.cos(beta)) / 2  # cosine spacing: denser at both edges
+    t = 0.6 * (0.2969 * np.sqrt(x) - 0.1260 * x - 0.3516 * x**2 + 0.2843 * x**3
+               - 0.1036 * x**4)  # the closed-trailing-edge NACA 0012 thickness
+    angle = np.radians(-5.0)
+
+    def point(px, py, size):
+        """A point of the airfoil turned about its quarter chord."""
+        u, v = px - 0.25, py
+        return geo.addPoint(np.cos(angle) * u - np.sin(angle) * v + 0.25,
+                            np.sin(angle) * u + np.cos(angle) * v, 0.0, size)
+
+    leading, trailing = point(0.0, 0.0, h / 15), point(1.0, 0.0, h / 6)
+    upper = [point(px, py, h / 6) for px, py in zip(x[-2:0:-1], t[-2:0:-1], strict=True)]
+    lower = [point(px, -py, h / 6) for px, py in zip(x[1:-1], t[1:-1], strict=True)]
+    curves = [geo.addSpline([trailing, *upper, leading]),
+              geo.addSpline([leading, *lower, trailing])]
+    box = [geo.addPoint(bx, by, 0.0, h) for bx, by in [(-1, -1), (3, -1), (3, 1), (-1, 1)]]
+    lines = [geo.addLine(box[k], box[(k + 1) % 4]) for k in range(4)]
+    geo.addPlaneSurface([geo.addCurveLoop(lines), geo.addCurveLoop(curves)])
+    geo.synchronize()
+    field = gmsh.model.mesh.field
+    layer = field.add("BoundaryLayer")
+    field.setNumbers(layer, "CurvesList", curves)
+    field.setNumbers(layer, "FanPointsList", [trailing])
+    field.setNumber(layer, "Size", 0.002)
+    field.setNumber(layer, "Ratio", 1.25)
+    field.setNumber(layer, "Thickness", 0.02)
+    field.setNumber(layer, "Quads", quads)
+    field.setAsBoundaryLayer(layer)
+    gmsh.model.mesh.generate(2)
+    _physical_groups(gmsh, lambda box, domain: _channel_names(
+        box, domain, labels=("inlet", "outlet", "walls", "walls", "airfoil")))
+
+
+def airfoil_layer(gmsh, h: float = 0.25) -> dict:
+    """A quad boundary layer (Quads = 1) round a NACA 0012 airfoil, triangles outside."""
+    _naca_layer(gmsh, h, quads=1)
+    return {}
+
+
+def airfoil_layer_triangles(gmsh, h: float = 0.25) -> dict:
+    """The airfoil's boundary layer with its quads split (Quads = 0): all triangles."""
+    _naca_layer(gmsh, h, quads=0)
+    return {}
+
+
 def plate_hole_p2(gmsh, h: float = 0.08) -> dict:
     """Order-2 frontal triangles of a unit square with a hole of radius 0.25 at its centre.
 
@@ -556,6 +615,8 @@ CASES: dict[str, Callable] = {
     "tfi-unstructured-quads": tfi_unstructured_quads,
     "boundary-layer": boundary_layer,
     "boundary-layer-triangles": boundary_layer_triangles,
+    "airfoil-layer": airfoil_layer,
+    "airfoil-layer-triangles": airfoil_layer_triangles,
     "plate-hole-p2": plate_hole_p2,
     "dfg-quads-p2": dfg_quads_p2,
     "t11-quads": t11_quads,
@@ -699,6 +760,8 @@ def _fold(gmsh, count: int = _FOLD_COUNT, seed: int = _FOLD_SEED) -> list[int]:
 
 def _follow(gmsh, x: dict, kind: int, row: np.ndarray, v: int) -> list[int]:
     """Straighten an order-2 cell's nodes round its moved vertex v; the moved node tags."""
+    # gmsh numbering: the mid-edge node of corners (k, k + 1) is node corners + k; a 9-node
+    # quad's last node is its centre.
     _, degree, corners = _ELEMENTS[kind]
     if degree == 1:
         return []
