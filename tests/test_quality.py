@@ -11,6 +11,7 @@ from ufl_smooth.quality import (
     SmoothnessFunctional,
     count_inverted,
     jacobian_determinants,
+    mean_ratios,
     scaled_jacobians,
 )
 
@@ -67,3 +68,22 @@ def test_uniform_grids_score_one():
         assert np.allclose(scaled_jacobians(X), expected)
     X = coordinate_function(gallery.equilateral(5, 5))
     assert np.allclose(scaled_jacobians(X), 1.0)
+
+
+@pytest.mark.serial
+def test_mean_ratio_against_gmsh(tmp_path):
+    """Our mean ratio of P1 triangles is gmsh's minSICN (the signed inverse condition number)."""
+    from ufl_smooth.io import gmsh_session, read_msh
+
+    with gmsh_session() as gmsh:
+        gmsh.model.occ.addDisk(0, 0, 0, 1.0, 0.6)
+        gmsh.model.occ.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 0.2)
+        gmsh.model.mesh.generate(2)
+        _, elements, _ = gmsh.model.mesh.getElements(2)
+        expected = np.sort(gmsh.model.mesh.getElementQualities(elements[0], "minSICN"))
+        gmsh.write(str(tmp_path / "disk.msh"))
+    X = coordinate_function(read_msh(tmp_path / "disk.msh").mesh)
+    ours = np.sort(mean_ratios(X, mesh_orientation(X)))
+    assert len(ours) == len(expected) > 50
+    assert np.abs(ours - expected).max() < 1e-9

@@ -8,6 +8,7 @@ only ``geometry.x`` differs.
 import basix
 import dolfinx
 import numpy as np
+from mpi4py import MPI
 
 from ufl_smooth.meshes import with_planar_geometry
 
@@ -50,3 +51,28 @@ def boundary_condition(X: dolfinx.fem.Function) -> dolfinx.fem.DirichletBC:
     fixed = dolfinx.fem.Function(V)
     fixed.x.array[:] = X.x.array
     return dolfinx.fem.dirichletbc(fixed, dofs)
+
+
+def planar_mesh(mesh) -> dolfinx.mesh.Mesh:
+    """The mesh as gdim 2: a ``Mesh`` or a gmsh ``MeshData``, gdim 2 or gdim 3 with one z.
+
+    gmsh's ``model_to_mesh`` gives gdim 3 with z = 0; such a mesh is taken with its x and y
+    (same topology, same node numbering). ValueError on every rank otherwise.
+    """
+    mesh = getattr(mesh, "mesh", mesh)  # dolfinx.io.gmsh.MeshData
+    if not isinstance(mesh, dolfinx.mesh.Mesh):
+        raise ValueError(f"expected a dolfinx Mesh or MeshData, got {type(mesh).__name__}")
+    if mesh.geometry.dim == 3 and mesh.topology.dim == 2:
+        z = mesh.geometry.x[:, 2]
+        low = mesh.comm.allreduce(z.min(initial=np.inf), op=MPI.MIN)
+        high = mesh.comm.allreduce(z.max(initial=-np.inf), op=MPI.MAX)
+        if high > low:
+            raise ValueError("the mesh's nodes are not in one plane z = const; ufl-smooth "
+                             "smooths planar 2D meshes")
+        return with_planar_geometry(mesh, mesh.geometry.x)
+    return mesh
+
+
+def boundary_dofs(X: dolfinx.fem.Function) -> np.ndarray:
+    """Local indices into ``X.x.array`` of the boundary nodes' components (owned and ghost)."""
+    return boundary_condition(X).dof_indices()[0]

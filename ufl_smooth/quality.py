@@ -120,6 +120,25 @@ def scaled_jacobians(X: dolfinx.fem.Function, orientation: np.ndarray | float = 
     return value.min(axis=1)
 
 
+def mean_ratios(X: dolfinx.fem.Function, orientation: np.ndarray | float = 1.0) -> np.ndarray:
+    """Mean ratio 4 sqrt(3) A / (a^2 + b^2 + c^2) of each owned triangle's corner triangle.
+
+    1 for the equilateral triangle, 0 for a degenerate one, negative when inverted (A is the
+    signed area times the orientation).
+    """
+    p = _owned_cell_nodes(X)[:, :3]
+    edges = p[:, [1, 2, 0]] - p
+    area = 0.5 * (edges[:, 0, 0] * edges[:, 1, 1] - edges[:, 0, 1] * edges[:, 1, 0])
+    return 4 * np.sqrt(3) * np.reshape(orientation, -1) * area / np.sum(edges**2, axis=(1, 2))
+
+
+def worst_shapes(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:
+    """Each owned cell's shape: mean ratio for triangles, min scaled Jacobian for quads."""
+    if X.function_space.mesh.basix_cell() == basix.CellType.triangle:
+        return mean_ratios(X, orientation)
+    return scaled_jacobians(X, orientation)
+
+
 def summary(X: dolfinx.fem.Function, orientation: np.ndarray) -> dict:
     """Global quality figures: inverted cells, minimum angle, minimum scaled Jacobian."""
     comm = X.function_space.mesh.comm
