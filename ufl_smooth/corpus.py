@@ -4,10 +4,11 @@ Every case is a gmsh model (geo or OpenCASCADE kernel) meshed by one of gmsh's o
 algorithms and written as a .msh 4.1 file with physical groups: a surface group ``domain``
 and curve groups for the boundary (``inlet``, ``outlet``, ``walls``, ``hole``, ...). Each
 clean case has a folded variant: a few interior vertices, two cell layers away from the
-boundary, are reflected across the line through their two neighbours in one adjacent cell,
-so that cell inverts (for order 2, the mid-edge nodes of the moved vertex's edges follow
-it); boundary nodes are untouched. The boundary-motion cases (``MOTIONS``) instead move the
-nodes of a hole's boundary (rotated or shifted) and leave the interior nodes where they were.
+boundary, are pushed across the line through their two neighbours in one adjacent cell, to
+half their distance from it on the far side, so that cell inverts (for order 2, the mid-edge
+nodes of the moved vertex's edges follow it); boundary nodes are untouched. The
+boundary-motion cases (``MOTIONS``) instead move the nodes of a hole's boundary (rotated or
+shifted) and leave the interior nodes where they were.
 
 A cell counts as inverted where det J, at its nodes and Gauss points, has the sign
 opposite to its surface's total area, or is zero (the test of
@@ -35,6 +36,7 @@ from ufl_smooth.io import gmsh_session
 _ELEMENTS = {2: ("triangle", 1, 3), 3: ("quadrilateral", 1, 4), 9: ("triangle", 2, 3),
              10: ("quadrilateral", 2, 4)}
 _FOLD_COUNT = 4
+_FOLD_DEPTH = 0.5  # how far past the line a folded vertex goes, relative to its distance
 _FOLD_SEED = 2024
 
 DFG = {"length": 2.2, "height": 0.41, "centre": (0.2, 0.2), "radius": 0.05}
@@ -709,14 +711,15 @@ def boundary_node_tags(gmsh) -> np.ndarray:
 
 
 def _fold(gmsh, count: int = _FOLD_COUNT, seed: int = _FOLD_SEED) -> list[int]:
-    """Reflect ``count`` interior vertices across a neighbouring cell's edge; moved node tags.
+    """Push ``count`` interior vertices across a neighbouring cell's edge; moved node tags.
 
     A vertex qualifies if no cell round it touches the boundary (so it stays inside the
-    domain), and the chosen vertices share no cells (the folds are separate). Each is
-    reflected across the line through its two neighbours in one adjacent cell, chosen at
-    random: that cell's corner at the vertex turns inside out. For order 2, the mid-edge
-    nodes of the vertex's edges go to the new edges' midpoints and a 9-node quad's centre to
-    its bilinear place.
+    domain), and the chosen vertices share no cells (the folds are separate). Each crosses
+    the line through its two neighbours in one adjacent cell, chosen at random, to half its
+    distance from the line on the far side: that cell's corner at the vertex turns inside
+    out (a full reflection would put it on the far corner of a parallelogram cell). For
+    order 2, the mid-edge nodes of the vertex's edges go to the new edges' midpoints and a
+    9-node quad's centre to its bilinear place.
     """
     x = _positions(gmsh)
     blocks = _elements(gmsh)
@@ -748,7 +751,7 @@ def _fold(gmsh, count: int = _FOLD_COUNT, seed: int = _FOLD_SEED) -> list[int]:
         a, b = x[int(corners[k - 1])], x[int(corners[(k + 1) % len(corners)])]
         d = b - a
         foot = a + np.dot(x[v] - a, d) / np.dot(d, d) * d
-        new = 2.0 * foot - x[v]
+        new = foot + _FOLD_DEPTH * (foot - x[v])
         gmsh.model.mesh.setNode(v, [*new, 0.0], [])
         x[v] = new
         moved.append(v)
