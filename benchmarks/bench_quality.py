@@ -13,13 +13,11 @@ does not read them yet. ``--quick`` uses coarser meshes.
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
 import json
-import math
 import pathlib
 import tempfile
 import time
 
 import ufl_smooth
-import basix
 import dolfinx
 import numpy as np
 from mpi4py import MPI
@@ -29,13 +27,7 @@ from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.gmsh_optimize import METHODS, gmsh_optimize
 from ufl_smooth.io import read_msh
 from ufl_smooth.orientation import mesh_orientation
-from ufl_smooth.quality import (
-    SmoothnessFunctional,
-    corner_angles,
-    count_inverted,
-    scaled_jacobians,
-)
-from ufl_smooth.reference import corner_cycle
+from ufl_smooth.quality import SmoothnessFunctional, corner_angles, count_inverted, worst_shapes
 
 # Coarser sizes for --quick (each builder's own size parameter).
 QUICK = {
@@ -52,34 +44,6 @@ OURS = {
     "ours-default": {},
     "ours-paper": {"target": "neighbour", "max_it": 100},
 }
-
-
-def _corners(X: dolfinx.fem.Function) -> np.ndarray:
-    """Corner positions of each owned cell, counter-clockwise in the reference, (cells, k, 2)."""
-    V = X.function_space
-    owned = V.mesh.topology.index_map(2).size_local
-    nodes = X.x.array.reshape(-1, 2)[V.dofmap.list[:owned]]
-    return nodes[:, corner_cycle(V.mesh.basix_cell())]
-
-
-def mean_ratios(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:
-    """Mean ratio 4 sqrt(3) A / (sum of squared edge lengths) of each owned triangle.
-
-    1 for the equilateral triangle, 0 for a degenerate one, negative when inverted (the
-    signed corner area times the cell's orientation).
-    """
-    p = _corners(X)
-    q = np.roll(p, -1, axis=1)
-    area = 0.5 * np.sum(p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1], axis=1)
-    edges = np.sum((q - p) ** 2, axis=(1, 2))
-    return 4.0 * math.sqrt(3.0) * area * orientation / edges
-
-
-def shapes(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:
-    """Per-cell shape: mean ratio for triangles, minimum corner scaled Jacobian for quads."""
-    if X.function_space.mesh.basix_cell() == basix.CellType.triangle:
-        return mean_ratios(X, orientation)
-    return scaled_jacobians(X, orientation)
 
 
 def _boundary_nodes(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
@@ -100,7 +64,7 @@ def _on_input(mesh: dolfinx.mesh.Mesh, output: dolfinx.mesh.Mesh) -> dolfinx.fem
 def measure(mesh, X, orientation, nsf0: float) -> dict:
     """Quality figures of the positions X on the topology of ``mesh``."""
     comm = mesh.comm
-    shape, angles = shapes(X, orientation), corner_angles(X)
+    shape, angles = worst_shapes(X, orientation), corner_angles(X)
     cells = comm.allreduce(len(shape))
     return {
         "inverted": count_inverted(X, orientation),
