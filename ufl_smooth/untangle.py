@@ -41,6 +41,10 @@ LU_OPTIONS = {
 
 # Garanzha et al.: weight of the area term against the shape term.
 THETA = 1.0 / 128.0
+# First Levenberg-Marquardt shift of the Hessian (times its mean |diagonal|).
+SHIFT_START = 0.1
+# Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
+STAGE_RETRIES = 3
 # The last eps of Garanzha's schedule (in units of the target determinant).
 EPS_FLOOR = 1e-9
 
@@ -166,7 +170,9 @@ def untangle(
 
     The energy is ``forms.shape_energy.untangling_energy`` with the target determinant lam the
     mean D over cells (the domain's area per ideal cell) and eps in units of lam. Each solve is
-    at most ``max_it`` Newton steps (MUMPS LU, backtracking on the energy); between solves eps
+    at most ``max_it`` Newton steps (MUMPS LU, backtracking on the energy; after a failed
+    line search the next solve's Hessian is shifted, see :func:`_shifted_jacobian`); between
+    solves eps
     follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, 1/10) and
     mu = (1 - sigma) chi(min D, eps), eps = 2 sqrt(mu (mu - min D)) if min D < mu, else
     ``EPS_FLOOR``. The loop ends when ``quality.count_inverted`` finds no inverted cell (at
@@ -225,6 +231,8 @@ def untangle(
     try:
         snes = _solver(problem, petsc_options_prefix, options)
         snes.setObjective(_objective(X, energy))
+        shift = [0.0]
+        _shifted_jacobian(problem, X, bcs, shift)
         record.min_det_history.append(d)
         for _ in range(max_solves):
             E_prev = _assemble(energy, setup.comm)
@@ -240,6 +248,7 @@ def untangle(
             inverted = count_inverted(X, orientation)
             if inverted == 0:
                 break
+            shift[0] = _next_shift(shift[0], snes.getConvergedReason())
             sigma = max(1.0 - E_now / E_prev, 0.1) if E_prev > 0 else 0.1
             eps.value = _next_eps(float(eps.value), d, sigma)
     finally:
@@ -248,6 +257,35 @@ def untangle(
     record.converged = inverted == 0
     record.wall_time_s = time.perf_counter() - start
     return record
+
+
+def _shifted_jacobian(problem, X: dolfinx.fem.Function, bcs: list, shift: list) -> None:
+    """Set the SNES Jacobian to the UFL Hessian plus ``shift[0]`` times its mean |diagonal|.
+
+    The barrier's Hessian is indefinite where cells are folded or distorted, and the Newton
+    step is then no descent direction (the line search fails). A diagonal shift (a
+    Levenberg-Marquardt step) bends the step towards steepest descent; ``shift`` is raised
+    after a failed line search and lowered after a solve that went through.
+    """
+    kargs = {"u": X, "jacobian": problem.J, "preconditioner": problem.preconditioner,
+             "bcs": bcs}
+
+    def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat, **kw) -> None:
+        dolfinx.fem.petsc.assemble_jacobian(snes, x, A, P, **kw)
+        if shift[0] > 0.0:
+            diagonal = A.getDiagonal()
+            scale = diagonal.norm(PETSc.NormType.NORM_1) / diagonal.getSize()
+            diagonal.destroy()
+            A.shift(shift[0] * scale)
+
+    problem.solver.setJacobian(jacobian, problem.A, problem.P_mat, kargs=kargs)
+
+
+def _next_shift(shift: float, reason: int) -> float:
+    """Raise the Hessian shift tenfold after a failed line search, else lower it tenfold."""
+    if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
+        return max(10.0 * shift, SHIFT_START)
+    return shift / 10.0 if shift > SHIFT_START else 0.0
 
 
 def _chi(eps: float, d: float) -> float:
@@ -292,8 +330,11 @@ def improve(
     is indefinite there: steps fold at once and the line search creeps (a perturbed 21 x 21
     grid with worst scaled Jacobian 0.04 stays at 0.04 after 30 steps). So p is reached by
     continuation, 1, 2, 4, ..., p, each stage started from the previous one's best iterate.
-    Whatever SNES does, X holds on return the valid iterate of least sum of w^p (at the
-    requested p) seen in any stage, the input included: never folded, never worse in energy.
+    A stage whose line search fails (an indefinite Hessian gives no descent direction) is
+    repeated up to ``STAGE_RETRIES`` times from its best iterate with a Levenberg-Marquardt
+    shift of the Hessian, tenfold larger each time (see :func:`_shifted_jacobian`). Whatever
+    SNES does, X holds on return the valid iterate of least sum of w^p (at the requested p)
+    seen in any stage, the input included: never folded, never worse in energy.
 
     Args:
         X: node positions of a valid mesh (no inverted cell, else ValueError).
@@ -306,7 +347,8 @@ def improve(
         petsc_options_prefix: options prefix of the SNES.
 
     Returns:
-        The record of the run: ``solves`` is the number of stages, ``energy_history`` the
+        The record of the run: ``solves`` is the number of SNES solves (stages and their
+        repeats), ``energy_history`` the
         energy at the requested p of the input and of every accepted Newton iterate.
     """
     start = time.perf_counter()
@@ -347,14 +389,21 @@ def improve(
         snes.setFunction(_guarded_residual(X, valid), problem.b, kargs={
             "u": X, "residual": problem.F, "jacobian": problem.J, "bcs": bcs})
         snes.setConvergenceTest(track.converged)
+        shift = [0.0]
+        _shifted_jacobian(problem, X, bcs, shift)
         for q in _exponents(p):
             stage_p.value = q
-            track.start_stage()
-            problem.solve()
-            track.finish_stage()  # X <- the stage's best iterate
-            record.solves += 1
-            record.iterations += snes.getIterationNumber()
-            record.reasons.append(int(snes.getConvergedReason()))
+            for _ in range(1 + STAGE_RETRIES):
+                track.start_stage()
+                problem.solve()
+                track.finish_stage()  # X <- the stage's best iterate
+                record.solves += 1
+                record.iterations += snes.getIterationNumber()
+                reason = snes.getConvergedReason()
+                record.reasons.append(int(reason))
+                shift[0] = _next_shift(shift[0], reason)
+                if reason != PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
+                    break
         record.converged = record.reasons[-1] > 0
     finally:
         del problem
