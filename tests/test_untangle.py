@@ -17,7 +17,7 @@ from ufl_smooth.forms import shape_energy
 
 from ufl_smooth import gallery
 from ufl_smooth.coordinates import boundary_condition, coordinate_function, mesh_with_coordinates
-from ufl_smooth.meshes import create_mesh
+from ufl_smooth.meshes import create_mesh, structured_quads
 from ufl_smooth.options import leftover_options
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import count_inverted, scaled_jacobians
@@ -236,6 +236,24 @@ def test_untangle_folded_triangles():
     assert result.inverted_cells_before == before
     assert result.inverted_cells == 0 == count_inverted(X, orientation)
     assert boundary_change(X, bc, x0) < 1e-12
+
+
+@pytest.mark.mpi
+def test_untangle_a_cell_with_a_flat_corner():
+    """A 180-degree corner makes 1 / |det J| of the integration mesh infinite at that node: the
+    energies then integrate at interior Gauss points only, and the cell is still repaired."""
+    x = gallery.unit_square_nodes(5)
+    x[np.all(np.isclose(x, [0.5, 0.5]), axis=1)] = [0.375, 0.375]
+    mesh = create_mesh(MPI.COMM_WORLD, structured_quads(5, 5), x, "quadrilateral")
+    X, bc, orientation = setup(mesh)
+    assert count_inverted(X, orientation) == 1  # det = 0 at the flat corner
+    assert worst_sj(X, orientation) == pytest.approx(0.0, abs=1e-14)
+    result = untangle(X, [bc], orientation)
+    assert result.quadrature == "interior"
+    assert result.inverted_cells == 0 == count_inverted(X, orientation)
+    # the boundary is the unit square's: the barrier's minimiser is the uniform grid
+    assert worst_sj(X, orientation) == pytest.approx(1.0, abs=1e-6)
+    assert improve(X, [bc], orientation).inverted_cells == 0
 
 
 @pytest.mark.mpi
