@@ -295,14 +295,35 @@ def test_untangle_then_improve_order_two_swan():
     assert count_inverted(X, orientation) > 0
     x0 = X.x.array.copy()
     assert untangle(X, [bc], orientation).inverted_cells == 0
-    # On curved cells the corner scaled Jacobian (of the corner polygon) is not what w^p
-    # measures; the worst pointwise w is (measured: 5.63 -> 5.50, where a domain corner, whose
-    # nodes are all fixed, bounds it).
+    # The worst pointwise w after untangling depends on the path of the eps schedule (5.63
+    # serially, 5.50 on two ranks), and 5.50 is a bound set by a domain corner whose nodes are
+    # all fixed: improve can lower the energy, not that bound.
     after_untangle = max_shape_measure(X, orientation)
     result = improve(X, [bc], orientation)
     assert result.inverted_cells == 0 == count_inverted(X, orientation)
     assert min(result.energy_history) < result.energy_history[0]
-    assert max_shape_measure(X, orientation) < after_untangle - 1e-2
+    assert max_shape_measure(X, orientation) <= after_untangle + 1e-12
+    assert boundary_change(X, bc, x0) < 1e-12
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("mesh_factory, expected_w", [
+    (lambda: gallery.annulus(6, order=2), None),
+    (lambda: gallery.perturbed_square(9, amplitude=0.4, order=2), 1.0),
+    (lambda: gallery.perturbed_square(9, "triangle", amplitude=0.4, order=2), 2 / np.sqrt(3)),
+], ids=["annulus-P2", "perturbed-Q2", "perturbed-P2"])
+def test_improve_order_two(mesh_factory, expected_w):
+    """Degree-2 cells: the worst pointwise w falls (measured 1.39 -> 1.16 on the annulus, whose
+    boundary nodes lie on the circles); on the square the uniform grid is reached (w = 1 for
+    squares, 2 / sqrt(3) for right isosceles triangles against the equilateral ideal)."""
+    X, bc, orientation = setup(mesh_factory())
+    x0, before = X.x.array.copy(), max_shape_measure(X, orientation)
+    result = improve(X, [bc], orientation)
+    assert result.inverted_cells == 0 == count_inverted(X, orientation)
+    after = max_shape_measure(X, orientation)
+    assert after < before - 0.1
+    if expected_w is not None:
+        assert after == pytest.approx(expected_w, rel=1e-6)
     assert boundary_change(X, bc, x0) < 1e-12
 
 

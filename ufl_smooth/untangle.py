@@ -54,9 +54,11 @@ class EnergyResult:
     """What :func:`untangle` and :func:`improve` return (X itself is updated in place).
 
     Attributes:
-        converged: untangle: no cell is inverted; improve: SNES reached its tolerance.
+        converged: untangle: no cell is left inverted; improve: the last SNES solve (the
+            stage at the requested p) ended on a convergence test.
         iterations: Newton iterations over all SNES solves.
-        solves: SNES solves (one per eps for untangle; 1 for improve).
+        solves: SNES solves (untangle: one per eps; improve: the stages of the continuation
+            in p and their repeats).
         inverted_cells_before: inverted cells of the input.
         inverted_cells: inverted cells of the result.
         energy_history: untangle: the energy after each solve (each at its own eps);
