@@ -257,6 +257,18 @@ def test_untangle_a_cell_with_a_flat_corner():
 
 
 @pytest.mark.mpi
+def test_a_zero_area_triangle_is_refused():
+    """A triangle flat in the integration mesh has 1 / |det J| infinite at every point."""
+    x = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.0]], dtype=float)
+    cells = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    X, bc, orientation = setup(create_mesh(MPI.COMM_WORLD, cells, x, "triangle"))
+    assert count_inverted(X, orientation) == 1
+    with pytest.raises(ValueError, match="zero area"):
+        untangle(X, [bc], orientation)
+    assert leftover_options("ufl_smooth_untangle_") == []
+
+
+@pytest.mark.mpi
 def test_untangle_leaves_a_valid_mesh_alone():
     X, bc, orientation = setup(gallery.chevron(8))
     x0 = X.x.array.copy()

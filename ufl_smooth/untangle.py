@@ -26,6 +26,8 @@ from ufl_smooth.forms.shape_energy import (
     EQUILATERAL,
     oriented_area,
     polish_energy,
+    quadrature_rule,
+    reference_measure,
     reference_volume,
     untangling_energy,
 )
@@ -100,6 +102,12 @@ class _Energy:
         self.o.x.array[:num_owned] = self.orientation
         self.o.x.scatter_forward()
         self.interior = _degenerate_integration_mesh(mesh)
+        # 1 / |det J| times |det J| is NaN where det J = 0: then even interior points fail.
+        weight, dx = reference_measure(
+            X, quadrature_rule(self.cellname, self.degree, self.interior), self.cellname)
+        if not np.isfinite(_assemble(weight * dx, self.comm)):
+            raise ValueError("the integration mesh has a cell of zero area (det J = 0 at all "
+                             "its quadrature points); it cannot carry the energies")
         # det(W) for the equilateral ideal triangle, 1 for the unit square
         self.det_w = float(np.linalg.det(EQUILATERAL)) if self.cellname == "triangle" else 1.0
 
