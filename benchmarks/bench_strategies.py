@@ -44,7 +44,7 @@ def main() -> None:
     for case, build in CASES.items():
         mesh = build()
         for name, kwargs in STRATEGIES.items():
-            result = ufl_smooth.smooth(mesh, max_it=args.max_it, **kwargs)
+            result = ufl_smooth.smooth(mesh, method="paper", max_it=args.max_it, **kwargs)
             history = result.residual_history
             row = {
                 "case": case, "strategy": name, "converged": result.converged,

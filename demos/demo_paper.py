@@ -93,13 +93,13 @@ def nsf_and_inverted(mesh, reference):
 rows = {}
 for name in GRIDS:
     mesh = build(name)
-    fem = ufl_smooth.smooth(mesh)
+    fem = ufl_smooth.smooth(mesh, method="paper")
     assert fem.converged and fem.inverted_cells_after == 0, name
     # The paper's own settings: ghosts at distance delta normal to the boundary (quads),
     # Eq. 31's neighbour rule (triangles).
     paper_settings = ({"target": "paper-triangle"} if mesh.basix_cell().name == "triangle"
                       else {"ghost": "spacing"})
-    as_paper = ufl_smooth.smooth(mesh, max_it=100, **paper_settings)
+    as_paper = ufl_smooth.smooth(mesh, method="paper", max_it=100, **paper_settings)
     laplace = laplace_smooth(mesh)
     optimisers = {}
     for method in METHODS:

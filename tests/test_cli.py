@@ -69,7 +69,8 @@ def test_parallel_command_matches_serial(swan_msh):
 @pytest.mark.mpi
 def test_unconverged_writes_nothing(swan_msh):
     out = swan_msh.with_name(f"unconverged{MPI.COMM_WORLD.size}.msh")
-    assert main([str(swan_msh), "-o", str(out), "--max-it", "2", "-q"]) == 2
+    assert main([str(swan_msh), "-o", str(out), "--method", "paper", "--max-it", "2",
+                 "-q"]) == 2
     assert not out.exists()
     leftovers = [p for p in swan_msh.parent.iterdir() if p.name.startswith(".")]
     assert leftovers == []

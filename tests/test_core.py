@@ -23,7 +23,7 @@ def test_identity_property(cell):
     problem.solver.computeJacobian(X.x.petsc_vec, problem.A)
     scale = problem.A.norm() * X.x.petsc_vec.norm()
     assert F <= 1e-12 * scale
-    result = ufl_smooth.smooth(mesh, target="current")
+    result = ufl_smooth.smooth(mesh, method="paper", target="current")
     assert result.converged
     moved = np.abs(result.mesh.geometry.x - mesh.geometry.x).max(initial=0.0)
     assert max_over_ranks(moved) <= 1e-12
@@ -37,7 +37,7 @@ def test_identity_property(cell):
 def test_neighbour_fixed_points(build):
     """Uniform grids are left where they are by the neighbour rule (docs/method.md section 2)."""
     mesh = build()
-    result = ufl_smooth.smooth(mesh, target="neighbour")
+    result = ufl_smooth.smooth(mesh, method="paper", target="neighbour")
     assert result.converged
     moved = np.abs(result.mesh.geometry.x - mesh.geometry.x).max(initial=0.0)
     assert max_over_ranks(moved) <= 1e-10
@@ -60,8 +60,8 @@ def test_taylor_jacobian(cell, target, ghost):
 def test_newton_quadratic_and_picard_linear():
     """Newton converges quadratically near the solution; Picard needs many more steps."""
     mesh = gallery.perturbed_square(21)
-    newton = ufl_smooth.smooth(mesh, solver="newton", rtol=1e-10)
-    picard = ufl_smooth.smooth(mesh, solver="picard", rtol=1e-6, max_it=600)
+    newton = ufl_smooth.smooth(mesh, method="paper", solver="newton", rtol=1e-10)
+    picard = ufl_smooth.smooth(mesh, method="paper", solver="picard", rtol=1e-6, max_it=600)
     assert newton.converged and picard.converged
     r = np.array(newton.residual_history) / newton.residual_history[0]
     # Observed order log(r_{k+1}) / log(r_k) on the steps above round-off.
@@ -82,7 +82,7 @@ def test_newton_quadratic_and_picard_linear():
 def test_untangles_and_smooths(build):
     """The folded swan TFI and a perturbed grid converge, unfolded, smoother, boundary kept."""
     mesh = build()
-    result = ufl_smooth.smooth(mesh)
+    result = ufl_smooth.smooth(mesh, method="paper")
     assert result.converged
     assert result.residual_history[-1] <= 1e-6 * result.residual_history[0]
     assert result.inverted_cells_after == 0
@@ -95,7 +95,7 @@ def test_untangles_and_smooths(build):
 
 def test_swan_is_folded():
     mesh = gallery.swan(21)
-    result = ufl_smooth.smooth(mesh)
+    result = ufl_smooth.smooth(mesh, method="paper")
     assert result.inverted_cells_before > 0
 
 
@@ -105,8 +105,8 @@ def test_swan_is_folded():
                          ids=["swan", "triangles"])
 def test_serial_equals_parallel(build):
     """The run on all ranks gives the same nodes as a run on one rank, to 1e-10."""
-    world = ufl_smooth.smooth(build(MPI.COMM_WORLD), target="neighbour")
-    alone = ufl_smooth.smooth(build(MPI.COMM_SELF), target="neighbour",
+    world = ufl_smooth.smooth(build(MPI.COMM_WORLD), method="paper", target="neighbour")
+    alone = ufl_smooth.smooth(build(MPI.COMM_SELF), method="paper", target="neighbour",
                               petsc_options_prefix=f"self{MPI.COMM_WORLD.rank}_")
     assert world.converged and alone.converged
     assert world.iterations == alone.iterations
@@ -117,13 +117,13 @@ def test_serial_equals_parallel(build):
 
 def test_negatively_oriented_mesh():
     """A clockwise (negatively oriented) valid grid is smoothed without spurious folds."""
-    result = ufl_smooth.smooth(gallery.half_annulus(21, 9))
+    result = ufl_smooth.smooth(gallery.half_annulus(21, 9), method="paper")
     assert result.converged and result.inverted_cells_before == 0
     assert result.inverted_cells_after == 0
 
 
 def test_reason_is_reported():
-    result = ufl_smooth.smooth(gallery.swan(21), max_it=2)
+    result = ufl_smooth.smooth(gallery.swan(21), method="paper", max_it=2)
     assert not result.converged and result.reason == PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT
 
 
@@ -137,9 +137,9 @@ def test_user_target_function_and_callable():
     mesh = gallery.perturbed_square(11, "triangle", amplitude=0.4)
     T = dolfinx.fem.Function(tensor_space(mesh))
     T.x.array.reshape(-1, 4)[:] = np.array(EQUILATERAL).ravel()
-    reference = ufl_smooth.smooth(mesh, target="equilateral")
+    reference = ufl_smooth.smooth(mesh, method="paper", target="equilateral")
     for target in (T, lambda X: T):
-        result = ufl_smooth.smooth(mesh, target=target)
+        result = ufl_smooth.smooth(mesh, method="paper", target=target)
         assert result.converged and result.target == "user"
         diff = np.abs(result.mesh.geometry.x - reference.mesh.geometry.x).max(initial=0.0)
         assert max_over_ranks(diff) <= 1e-12

@@ -28,7 +28,7 @@ def test_grid_smooths_without_folds(name):
     mesh = gallery.PAPER_GRIDS[name](SMALL[name])
     folded = _inverted(mesh)
     assert (folded > 0) == (name == "swan")
-    result = ufl_smooth.smooth(mesh)
+    result = ufl_smooth.smooth(mesh, method="paper")
     assert result.converged and result.inverted_cells_after == 0
     assert result.nsf_history[-1] < 1.0
     before, after = nodes_by_input_index(mesh), nodes_by_input_index(result.mesh)
@@ -50,7 +50,7 @@ def test_second_order_grid(name):
 @pytest.mark.parametrize(("n", "negative_area", "with_a_negative_corner"),
                          [(11, 2, 6), (21, 12, 18), (41, 47, 57)])
 def test_swan_fold_counts(n, negative_area, with_a_negative_corner):
-    """docs/method.md's 2 / 12 / 47 count cells of negative area; we also flag any negative corner."""
+    """2 / 12 / 47 cells of negative area (docs/method.md); we also flag any negative corner."""
     X = coordinate_function(gallery.swan(n))
     assert np.sum(signed_corner_areas(X) < 0) == negative_area
     assert count_inverted(X, np.ones(len(signed_corner_areas(X)))) == with_a_negative_corner
@@ -69,7 +69,7 @@ def test_laplace_equals_fem_with_the_equilateral_target_on_triangles():
     is the graph Laplacian, whose solution is Laplace smoothing's fixed point."""
     mesh = gallery.random_delaunay(50)
     lap = laplace_smooth(mesh, xtol=1e-13)
-    fem = ufl_smooth.smooth(mesh, target="equilateral", rtol=1e-12)
+    fem = ufl_smooth.smooth(mesh, method="paper", target="equilateral", rtol=1e-12)
     gap = np.abs(nodes_by_input_index(lap.mesh) - nodes_by_input_index(fem.mesh)).max()
     assert MPI.COMM_WORLD.allreduce(gap, op=MPI.MAX) < 1e-9
 

@@ -215,10 +215,10 @@ def test_options_scope_restores_what_was_there():
 @pytest.mark.mpi
 def test_failure_warns_or_raises():
     with pytest.warns(ufl_smooth.SmoothingWarning, match="not converged"):
-        result = ufl_smooth.smooth(gallery.swan(21), max_it=2)
+        result = ufl_smooth.smooth(gallery.swan(21), method="paper", max_it=2)
     assert not result.converged
     with pytest.raises(ufl_smooth.SmoothingError, match="not converged"):
-        ufl_smooth.smooth(gallery.swan(21), max_it=2, strict=True)
+        ufl_smooth.smooth(gallery.swan(21), method="paper", max_it=2, strict=True)
 
 
 @pytest.mark.parametrize("kwargs,message", [

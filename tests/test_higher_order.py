@@ -36,7 +36,7 @@ def _second_order(cell: str, amplitude: float, comm=MPI.COMM_WORLD):
 def test_second_order_identity_and_fixed_point(cell):
     mesh = _second_order(cell, 0.0)
     for target in ["current", "neighbour"]:
-        result = ufl_smooth.smooth(mesh, target=target)
+        result = ufl_smooth.smooth(mesh, method="paper", target=target)
         assert result.converged and result.inverted_cells_before == 0
         moved = np.abs(result.mesh.geometry.x - mesh.geometry.x).max(initial=0.0)
         assert max_over_ranks(moved) <= 1e-10
@@ -45,7 +45,7 @@ def test_second_order_identity_and_fixed_point(cell):
 @pytest.mark.parametrize("cell", ["triangle", "quadrilateral"])
 def test_second_order_untangles(cell):
     mesh = _second_order(cell, 0.02)
-    result = ufl_smooth.smooth(mesh, target="neighbour")
+    result = ufl_smooth.smooth(mesh, method="paper", target="neighbour")
     assert result.inverted_cells_before > 0
     assert result.converged and result.inverted_cells_after == 0
 
@@ -54,7 +54,7 @@ def test_second_order_untangles(cell):
 def test_dolfinx_unit_square_mixed_vertex_order():
     """create_unit_square's triangles run both ways round: none of them counts as inverted."""
     mesh = dolfinx.mesh.create_unit_square(MPI.COMM_SELF, 6, 6)
-    result = ufl_smooth.smooth(mesh, target="neighbour")
+    result = ufl_smooth.smooth(mesh, method="paper", target="neighbour")
     assert result.converged and result.inverted_cells_before == 0
     assert np.abs(result.mesh.geometry.x - mesh.geometry.x).max() <= 1e-10
 
@@ -75,7 +75,7 @@ def test_curved_annulus_keeps_every_boundary_node(cell):
     """Mid-edge nodes on the circles stay on them to 1e-12; the folded P2 mesh untangles."""
     mesh = _perturbed(gallery.annulus(6, 2, cell), 0.04)
     before = nodes_by_input_index(mesh)
-    result = ufl_smooth.smooth(mesh)
+    result = ufl_smooth.smooth(mesh, method="paper")
     assert result.inverted_cells_before > 0
     assert result.converged and result.inverted_cells_after == 0
     after = nodes_by_input_index(result.mesh)
@@ -100,9 +100,9 @@ def test_taylor_jacobian_second_order(cell, target, ghost):
 
 @pytest.mark.parametrize("cell", ["triangle", "quadrilateral"])
 def test_second_order_serial_equals_parallel(cell):
-    world = ufl_smooth.smooth(_perturbed(gallery.annulus(4, 2, cell), 0.02))
+    world = ufl_smooth.smooth(_perturbed(gallery.annulus(4, 2, cell), 0.02), method="paper")
     alone = ufl_smooth.smooth(
-        _perturbed(gallery.annulus(4, 2, cell, comm=MPI.COMM_SELF), 0.02),
+        _perturbed(gallery.annulus(4, 2, cell, comm=MPI.COMM_SELF), 0.02), method="paper",
         petsc_options_prefix=f"self{MPI.COMM_WORLD.rank}_",
     )
     assert world.converged and alone.converged and world.iterations == alone.iterations

@@ -97,7 +97,7 @@ def test_picard_squared_iterations_barely_grow_with_the_mesh():
 def test_krylov_smoothing_matches_lu(build):
     """Both linear solvers reach the same mesh; in parallel this is also serial == 2 ranks."""
     mesh = build()
-    results = [ufl_smooth.smooth(mesh, linear_solver=choice, rtol=1e-10)
+    results = [ufl_smooth.smooth(mesh, method="paper", linear_solver=choice, rtol=1e-10)
                for choice in ("lu", "krylov")]
     assert [r.linear_solver for r in results] == ["lu-mumps", "gmres-picard-squared"]
     for result in results:
@@ -115,14 +115,14 @@ def test_linear_solver_by_size():
     assert linear_solver_options(True, 10, 1e-6, "krylov")[0] == "gmres-picard-squared"
     assert linear_solver_options(False, 10**6, 1e-6)[0] == "cg-gamg"
     with pytest.raises(ValueError, match="unknown linear solver"):
-        ufl_smooth.smooth(gallery.uniform_square(3), linear_solver="qr")
+        ufl_smooth.smooth(gallery.uniform_square(3), method="paper", linear_solver="qr")
 
 
 def test_auto_falls_back_to_lu(monkeypatch):
     """When the Krylov path does not converge, ``auto`` starts again with LU."""
     monkeypatch.setattr(options, "NEWTON_KRYLOV_THRESHOLD", 0)
     monkeypatch.setitem(options.NEWTON_KRYLOV_OPTIONS, "ksp_max_it", 1)
-    result = ufl_smooth.smooth(gallery.perturbed_square(21), max_it=6)
+    result = ufl_smooth.smooth(gallery.perturbed_square(21), method="paper", max_it=6)
     assert result.converged
     assert result.linear_solver == "gmres-picard-squared, then lu-mumps"
 
@@ -130,5 +130,5 @@ def test_auto_falls_back_to_lu(monkeypatch):
 @pytest.mark.mpi
 def test_petsc_options_are_removed_after_a_run():
     """Options set for one run (Krylov included) do not leak into the next."""
-    ufl_smooth.smooth(gallery.perturbed_square(11), linear_solver="krylov")
+    ufl_smooth.smooth(gallery.perturbed_square(11), method="paper", linear_solver="krylov")
     assert not [key for key in PETSc.Options().getAll() if key.startswith("ufl_smooth_")]

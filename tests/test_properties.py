@@ -21,10 +21,15 @@ SETTINGS = settings(max_examples=12, deadline=None, derandomize=True,
 
 
 def _check(result):
-    """A converged result is unfolded; an unconverged one says so by its reason or folds."""
-    assert result.converged == (result.reason > 0 and result.inverted_cells_after == 0)
+    """A converged result is unfolded (and no worse than a valid input); others say why."""
+    valid = result.inverted_cells_after == 0
+    if result.method == "paper":
+        assert result.converged == (result.reason > 0 and valid)
+    else:
+        assert result.converged == (valid and not result.shortfalls)
+        if result.inverted_cells_before == 0:
+            assert result.converged, result.shortfalls  # the contract for a valid input
     if result.converged:
-        assert result.inverted_cells_after == 0
         assert np.isfinite(result.mesh.geometry.x).all()
 
 
@@ -77,13 +82,14 @@ def test_random_gmsh_domains(seed, quads, size):
 @SETTINGS
 @given(target=st.sampled_from([t for t in TARGETS if t != "current"]),
        ghost=st.sampled_from(GHOST_RULES), solver=st.sampled_from(SOLVERS),
-       rtol=st.floats(1e-10, 1e-2), mesh_name=st.sampled_from(["swan", "triangles"]))
-def test_random_options(target, ghost, solver, rtol, mesh_name):
+       rtol=st.floats(1e-10, 1e-2), mesh_name=st.sampled_from(["swan", "triangles"]),
+       method=st.sampled_from(["paper", "robust"]))
+def test_random_options(target, ghost, solver, rtol, mesh_name, method):
     mesh = (gallery.swan(11, comm=MPI.COMM_SELF) if mesh_name == "swan"
             else gallery.perturbed_square(9, "triangle", amplitude=0.3, comm=MPI.COMM_SELF))
     try:
-        result = ufl_smooth.smooth(mesh, target=target, ghost=ghost, solver=solver,
-                                   rtol=rtol, max_it=30)
+        result = ufl_smooth.smooth(mesh, method=method, target=target, ghost=ghost,
+                                   solver=solver, rtol=rtol, max_it=30)
     except ValueError as error:  # a refusal must be one clear line (paper-triangle on quads)
         assert str(error) and "\n" not in str(error)
         return

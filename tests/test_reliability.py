@@ -131,8 +131,8 @@ def test_bad_option(folder, case):
 
 @pytest.mark.serial
 def test_unconverged_says_why_and_writes_nothing(folder):
-    message = _one_line_failure(["swan.msh", "-o", "out.msh", "--max-it", "2", "-q"], folder,
-                                expected_status=2)
+    message = _one_line_failure(["swan.msh", "-o", "out.msh", "--method", "paper", "--max-it",
+                                 "2", "-q"], folder, expected_status=2)
     assert "SNES reason" in message and "|F|/|F0|" in message and "no output" in message
 
 
@@ -140,7 +140,7 @@ def test_unconverged_says_why_and_writes_nothing(folder):
 def test_keep_unconverged_names_the_file(folder):
     out = folder / f"kept{MPI.COMM_WORLD.size}.msh"
     assert main([str(folder / "swan.msh"), "-o", str(out),
-                 "--max-it", "2", "--keep-unconverged", "-q"]) == 2
+                 "--method", "paper", "--max-it", "2", "--keep-unconverged", "-q"]) == 2
     assert not out.exists()
     assert out.with_name(f"{out.stem}.unconverged.msh").is_file()
 
@@ -148,16 +148,17 @@ def test_keep_unconverged_names_the_file(folder):
 @pytest.mark.mpi
 @pytest.mark.parametrize("suffix", [".xdmf", ".bp", ".msh"])
 def test_output_formats_round_trip(folder, suffix):
-    """Every format is written; .xdmf reads back and is a smoothed mesh (a fixed point)."""
+    """Every format is written; .xdmf reads back and is a fixed point of the paper's method."""
     size = MPI.COMM_WORLD.size
     out = folder / f"formats{size}{suffix}"
-    assert main([str(folder / "swan.msh"), "-o", str(out), "-q"]) == 0
+    assert main([str(folder / "swan.msh"), "-o", str(out), "--method", "paper", "-q"]) == 0
     assert out.exists()
     if suffix == ".xdmf":
         assert out.with_suffix(".h5").is_file()
         again = out.with_name(f"again{size}.xdmf")
         report = out.with_name(f"again{size}.json")
-        assert main([str(out), "-o", str(again), "--report", str(report), "-q"]) == 0
+        assert main([str(out), "-o", str(again), "--method", "paper", "--report", str(report),
+                     "-q"]) == 0
         if MPI.COMM_WORLD.rank == 0:
             data = json.loads(report.read_text())
             assert data["inverted_cells_before"] == 0 and data["iterations"] <= 1
@@ -171,7 +172,7 @@ def test_in_place_replaces_the_input_only_on_success(folder):
     target = folder / "in-place.msh"
     target.write_bytes((folder / "swan.msh").read_bytes())
     original = target.read_bytes()
-    assert main([str(target), "--in-place", "--max-it", "2", "-q"]) == 2
+    assert main([str(target), "--in-place", "--method", "paper", "--max-it", "2", "-q"]) == 2
     assert target.read_bytes() == original
     assert main([str(target), "--in-place", "-q"]) == 0
     assert target.read_bytes() != original

@@ -67,6 +67,7 @@ def smooth_parser() -> argparse.ArgumentParser:
     """Options of ``ufl-smooth INPUT -o OUTPUT``."""
     import ufl_smooth
     from ufl_smooth.options import LINEAR_SOLVERS, SOLVERS
+    from ufl_smooth.smooth import METHODS
     from ufl_smooth.target import GHOST_RULES, TARGETS
 
     parser = _Parser(prog="ufl-smooth", description="Smooth and untangle a 2D mesh "
@@ -83,6 +84,9 @@ def smooth_parser() -> argparse.ArgumentParser:
                         help="replace the input file (only when smoothing succeeded)")
     parser.add_argument("--keep-unconverged", action="store_true",
                         help="write an unconverged result as OUTPUT.unconverged.SUFFIX")
+    parser.add_argument("--method", choices=METHODS, default="robust",
+                        help="robust: untangle, the paper's method, polish, no worse than the "
+                        "input; paper: the paper's method alone")
     parser.add_argument("--target", choices=TARGETS, default="auto")
     parser.add_argument("--ghost", choices=GHOST_RULES, default="continuous",
                         help="ghost centre rule of boundary cells")
@@ -164,10 +168,18 @@ def _check_plot_options(args) -> None:
                        f"{args.dpi or 120} dpi is over {MAX_PLOT_PIXELS} pixels a side")
 
 
+def _write_json(path: pathlib.Path, data: dict) -> None:
+    from ufl_smooth.io import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=1))
+
+
 def run_smooth(argv: list[str]) -> int:
     """Smooth INPUT into OUTPUT; return the exit status."""
     import ufl_smooth
-    from ufl_smooth.io import atomic_path, read_mesh, write_mesh
+    from ufl_smooth.io import on_rank_zero, read_mesh, write_mesh
+    from ufl_smooth.smooth import failure_message
 
     args = smooth_parser().parse_args(argv)
     output = _output_path(args)
@@ -179,13 +191,13 @@ def run_smooth(argv: list[str]) -> int:
         warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
         warnings.simplefilter("ignore", DeprecationWarning)
         result = ufl_smooth.smooth(
-            source.mesh, target=args.target, ghost=args.ghost, delta=args.delta,
+            source.mesh, method=args.method, target=args.target, ghost=args.ghost,
+            delta=args.delta,
             solver=args.solver, linear_solver=args.linear_solver, rtol=args.rtol,
             max_it=args.max_it, monitor=None if args.quiet else _progress,
         )
-    if args.report is not None and MPI.COMM_WORLD.rank == 0:
-        with atomic_path(args.report) as tmp:
-            tmp.write_text(json.dumps(result.report(), indent=1))
+    if args.report is not None:
+        on_rank_zero(MPI.COMM_WORLD, lambda: _write_json(args.report, result.report()))
     if args.plot is not None:
         from ufl_smooth.plot import before_after
 
@@ -196,19 +208,15 @@ def run_smooth(argv: list[str]) -> int:
         if args.keep_unconverged:
             kept = output.with_name(f"{output.stem}.unconverged{output.suffix}")
             write_mesh(source, result.mesh, kept)
-        last = result.residual_history[-1] / result.residual_history[0]
-        if result.reason > 0:
-            where = ", ".join(f"({x:.4g}, {y:.4g})" for x, y in result.inverted_at[:3])
-            why = f"{result.inverted_cells_after} inverted cells remain, at {where}"
-        else:
-            why = f"SNES reason {result.reason}"
         written = f"wrote {kept}" if args.keep_unconverged else "no output written"
-        raise CliError(f"not converged after {result.iterations} iterations ({why}, "
-                       f"|F|/|F0| = {last:.2e}); {written}", EXIT_UNCONVERGED)
+        raise CliError(f"{failure_message(result)}; {written}", EXIT_UNCONVERGED)
     write_mesh(source, result.mesh, output)
     if not args.quiet and MPI.COMM_WORLD.rank == 0:
-        print(f"converged in {result.iterations} iterations, NSF {result.nsf_history[-1]:.4f}, "
-              f"wrote {output}", file=sys.stderr)
+        after = result.quality_after
+        print(f"done ({result.method}): {result.inverted_cells_before} -> 0 inverted cells, "
+              f"worst shape {result.quality_before['worst_shape']:.4f} -> "
+              f"{after['worst_shape']:.4f}, NSF {after['nsf'] / result.quality_before['nsf']:.4f}"
+              f"; wrote {output}", file=sys.stderr)
     return 0
 
 

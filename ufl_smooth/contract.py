@@ -15,8 +15,9 @@ from mpi4py import MPI
 
 from ufl_smooth.quality import SmoothnessFunctional, corner_angles, count_inverted, worst_shapes
 
-# Round-off allowance of the comparisons: a mesh at its own fixed point is "no worse".
-RTOL = 1e-9
+# "Worse" means worse by more than a millionth (relative; angles in degrees relative to 1):
+# an optimiser that ends where it started, up to its convergence tolerance, is no worse.
+RTOL = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,8 +60,8 @@ def shortfalls(after: MeshQuality, before: MeshQuality) -> list[str]:
         reasons.append(f"{after.inverted_cells} inverted cells")
     if after.nsf > before.nsf * (1 + RTOL):
         reasons.append(f"NSF {after.nsf / before.nsf:.4f} > 1")
-    if after.worst_shape < before.worst_shape - RTOL:
+    if after.worst_shape < before.worst_shape - RTOL * abs(before.worst_shape):
         reasons.append(f"worst shape {after.worst_shape:.4f} < {before.worst_shape:.4f}")
-    if after.min_angle_deg < before.min_angle_deg - 1e-7:
+    if after.min_angle_deg < before.min_angle_deg * (1 - RTOL):
         reasons.append(f"min angle {after.min_angle_deg:.2f} < {before.min_angle_deg:.2f} deg")
     return reasons

@@ -38,8 +38,9 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
             :func:`ufl_smooth.options.smoothing_options`); they are in the options database
             only while they are read (set-up and :meth:`solve`).
         policy: ``"newton"`` (or ``None``) for Newton steps throughout, ``"picard"`` for
-            Picard steps, or a step policy such as :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before
-            every step which Jacobian to use.
+            Picard steps, or a step policy such as
+            :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step which
+            Jacobian to use.
 
     Attributes:
         A: the Jacobian operator (K + (dF/dT) M, or K when T does not depend on X).

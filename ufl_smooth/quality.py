@@ -1,4 +1,4 @@
-"""Mesh quality (docs/method.md section 4): smoothness functional, inverted cells, shape measures."""
+"""Mesh quality (docs/method.md section 4): smoothness functional, inverted cells, shapes."""
 
 import functools
 

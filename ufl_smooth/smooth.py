@@ -1,4 +1,17 @@
-"""The user-facing entry point: ``smooth(mesh, ...) -> SmoothResult``."""
+"""The user-facing entry point: ``smooth(mesh, ...) -> SmoothResult``.
+
+Two methods. ``paper``: the paper's method alone (:mod:`ufl_smooth.harmonic`). ``robust``
+(the default) keeps the paper's method as its middle stage and adds what makes it safe on
+the meshes users have (:mod:`ufl_smooth.untangle`):
+
+1. untangle, if the start is folded (a folded input, or one whose boundary was moved):
+   Garanzha et al.'s regularised barrier, until no cell is inverted;
+2. the paper's method from there; its result is kept only if it converged unfolded;
+3. polish: minimise the sum of w^p (Eq. 45's density to a power, with a barrier), which
+   cannot fold a cell and lifts the worst ones;
+4. check the contract (:mod:`ufl_smooth.contract`) against a valid input: if the result is
+   worse anywhere, the polish is tried from the input itself.
+"""
 
 import dataclasses
 import time
@@ -9,37 +22,29 @@ import dolfinx
 import numpy as np
 from mpi4py import MPI
 
+from ufl_smooth.contract import MeshQuality, QualityMeter, shortfalls
 from ufl_smooth.coordinates import (
     boundary_condition,
+    boundary_dofs,
     check_mesh,
     coordinate_function,
     mesh_with_coordinates,
+    planar_mesh,
 )
-from ufl_smooth.options import (
-    LU_OPTIONS,
-    SOLVERS,
-    linear_solver_options,
-    names_linear_solver,
-    smoothing_options,
-)
-from ufl_smooth.parallel import any_rank, raise_if_any
-from ufl_smooth.problem import SmoothingProblem
-from ufl_smooth.quality import (
-    SmoothnessFunctional,
-    collapsed_cells,
-    count_inverted,
-    gather_points,
-    inverted_locations,
-)
-from ufl_smooth.strategy import PicardNewtonSwitch
+from ufl_smooth.harmonic import HarmonicRun, solve_harmonic
+from ufl_smooth.options import SOLVERS
+from ufl_smooth.parallel import raise_if_any
+from ufl_smooth.quality import collapsed_cells, gather_points, inverted_locations
 from ufl_smooth.target import (
-    TargetMap,
-    build_target,
-    given_target,
+    RENAMED_TARGETS,
+    canonical_name,
     mesh_orientation,
     resolve_ghost,
     resolve_target,
 )
+from ufl_smooth.untangle import improve, untangle
+
+METHODS = ("robust", "paper")
 
 
 class SmoothingError(RuntimeError):
@@ -55,7 +60,10 @@ class SmoothResult:
     """What ``smooth`` returns: the smoothed positions, a new mesh and the solve record.
 
     ``mesh`` shares the input's topology (so its cell and facet tags stay valid); only the
-    node positions differ: ``mesh.geometry.x`` in the input's node order.
+    node positions differ: ``mesh.geometry.x`` in the input's node order. ``converged`` means
+    valid and, for a valid input with a fixed boundary, no worse (``shortfalls`` says where
+    it is worse otherwise). The residual, NSF and step histories are those of the paper's
+    method's stage.
     """
 
     coordinates: dolfinx.fem.Function
@@ -72,10 +80,15 @@ class SmoothResult:
     target: str
     ghost: str
     solver: str
+    method: str
     wall_time_s: float
     timings: dict = dataclasses.field(default_factory=dict)
     linear_solver: str = ""
     inverted_at: list = dataclasses.field(default_factory=list)
+    quality_before: dict = dataclasses.field(default_factory=dict)
+    quality_after: dict = dataclasses.field(default_factory=dict)
+    stages: list = dataclasses.field(default_factory=list)
+    shortfalls: list = dataclasses.field(default_factory=list)
 
     def report(self) -> dict:
         """The JSON-ready record of the run."""
@@ -100,8 +113,10 @@ class SmoothResult:
         }
 
 
-def check_arguments(solver: str, rtol: float, max_it: int) -> None:
+def check_arguments(method: str, solver: str, rtol: float, max_it: int) -> None:
     """ValueError for option values the CLI would refuse too."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; choose from {', '.join(SOLVERS)}")
     if not (np.isfinite(rtol) and rtol > 0):
@@ -124,106 +139,81 @@ def check_coordinates(X: dolfinx.fem.Function) -> None:
                          f"({x:.6g}, {y:.6g})")
 
 
-def make_target(X, target, ghost: str, delta, orientation) -> tuple[TargetMap | None, str]:
-    """(target map, name) for a target name, a DG0 Function or a callable ``f(X) -> Function``."""
-    if isinstance(target, dolfinx.fem.Function):
-        return given_target(X, target), "user"
-    if callable(target):
-        return given_target(X, target(X)), "user"
-    name = resolve_target(target, X.function_space.mesh.basix_cell())
-    if name == "current":
-        return None, name
-    return build_target(X, name, ghost, delta, orientation), name
+def displace_boundary(X: dolfinx.fem.Function, displacement) -> None:
+    """Move X's boundary nodes (mid-edge nodes included) by ``displacement``.
 
-
-@dataclasses.dataclass
-class _Attempt:
-    """One SNES run with one linear solver."""
-
-    linear_solver: str
-    reason: int
-    iterations: int
-    linear_solves: int
-    residuals: list
-    nsf: list
-    steps: list
-    timings: dict
-
-
-def _attempt(X, target_map, bcs, options, *, solver, prefix, count_inverted, nsf, monitor,
-             report_inverted) -> _Attempt:
-    """Run SNES from X with these options; X holds the last iterate."""
-    quality = [0.0]  # seconds of quality checks inside SNES (monitor and policy)
-
-    def timed_inverted() -> int:
-        start = time.perf_counter()
-        count = count_inverted()
-        quality[0] += time.perf_counter() - start
-        return count
-
-    policy = PicardNewtonSwitch(
-        timed_inverted, newton_linesearch=None if "snes_linesearch_type" in options.user
-        else "l2") if solver == "auto" else solver
-    initial_nsf = nsf.value()
-    residuals, nsf_history = [], []
-
-    def record(snes, iteration: int, fnorm: float) -> None:
-        # X holds the last residual evaluation; make sure it is this iterate.
-        snes.getSolution().copy(X.x.petsc_vec)
-        X.x.scatter_forward()
-        start = time.perf_counter()
-        residuals.append(float(fnorm))
-        nsf_history.append(nsf.value() / initial_nsf)
-        quality[0] += time.perf_counter() - start
-        inverted = timed_inverted() if report_inverted else None
-        if monitor is not None:
-            monitor(iteration, float(fnorm), nsf_history[-1], inverted)
-
-    problem = SmoothingProblem(X, target_map, bcs, petsc_options_prefix=prefix,
-                               petsc_options=options.all, policy=policy)
-    try:
-        problem.solver.setMonitor(record)
-        reason = problem.solve()
-        timings = dict(problem.timings)
-        timings["linear_solve"] -= quality[0]  # the quality checks ran inside SNES
-        timings["quality"] = quality[0]
-        return _Attempt(options.name, int(reason), problem.solver.getIterationNumber(),
-                        problem.linear_solves, residuals, nsf_history,
-                        policy.modes if isinstance(policy, PicardNewtonSwitch) else [], timings)
-    finally:
-        problem.destroy()
-        if isinstance(policy, PicardNewtonSwitch):
-            policy.destroy()
-
-
-@dataclasses.dataclass
-class _Options:
-    name: str
-    all: dict
-    user: dict
-
-
-def _option_sets(depends_on_x, num_unknowns, *, solver, linear_solver, rtol, atol, max_it,
-                 user) -> list[_Options]:
-    """The option sets to try in turn: the chosen linear solver, then LU if ``auto`` chose Krylov.
-
-    Inexact Newton steps globalise worse on strongly folded input, so an unconverged Krylov
-    run is started again with LU, whose steps are exact.
+    ``displacement`` is a callable ``u(x)`` (x of shape (3, N), as for
+    ``Function.interpolate``, returning (2, N) or (3, N)) or a vector Function on the mesh.
     """
-    user = dict(user or {})
-    name, linear = linear_solver_options(depends_on_x, num_unknowns, rtol, linear_solver)
-    if names_linear_solver(user):
-        name = "user"
-    common = {"solver": solver, "rtol": rtol, "atol": atol, "max_it": max_it, "user": user}
-    sets = [_Options(name, smoothing_options(linear, **common), user)]
-    if linear_solver == "auto" and name == "gmres-picard-squared":
-        sets.append(_Options("lu-mumps", smoothing_options(LU_OPTIONS, **common), user))
-    return sets
+    u = dolfinx.fem.Function(X.function_space)
+    if isinstance(displacement, dolfinx.fem.Function):
+        u.interpolate(displacement)
+    else:
+        u.interpolate(lambda x: np.asarray(displacement(x), dtype=float)[:2])
+    dofs = boundary_dofs(X)
+    raise_if_any(X.function_space.mesh.comm, None if np.all(np.isfinite(u.x.array[dofs]))
+                 else "the boundary displacement is NaN or infinite somewhere")
+    X.x.array[dofs] += u.x.array[dofs]
+
+
+def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> dict:
+    return {"stage": name, "time_s": time.perf_counter() - start,
+            "converged": bool(record.converged), "iterations": record.iterations,
+            **X_quality.as_dict(), **more}
+
+
+def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,
+            harmonic: dict, prefix: str) -> tuple[HarmonicRun | None, list]:
+    """Stages 1-4 of the robust method (module docstring); X holds the result."""
+    stages = []
+    if meter().inverted_cells:
+        start = time.perf_counter()
+        record = untangle(X, bcs, orientation, petsc_options_prefix=f"{prefix}untangle_")
+        stages.append(_stage("untangle", start, record, meter(), solves=record.solves))
+        if record.inverted_cells:
+            return None, stages
+    valid = X.x.array.copy()
+    start = time.perf_counter()
+    run = solve_harmonic(X, bcs, orientation, petsc_options_prefix=prefix, **harmonic)
+    stages.append(_stage("paper", start, run, meter(), kept=run.converged))
+    if not run.converged:
+        X.x.array[:] = valid
+    for source in ("result", "input") if contract else ("result",):
+        if source == "input":
+            X.x.array[:] = x_input
+        start = time.perf_counter()
+        record = improve(X, bcs, orientation, petsc_options_prefix=f"{prefix}improve_")
+        figures = meter()
+        stages.append(_stage(f"polish from the {source}", start, record, figures))
+        if not contract or not shortfalls(figures, before):
+            return run, stages
+    start = time.perf_counter()
+    step = back_off(X, x_input, meter, before)
+    stages.append({"stage": "back off towards the input", "time_s": time.perf_counter() - start,
+                   "converged": step > 0, "iterations": 0, "step": step, **meter().as_dict()})
+    return run, stages
+
+
+def back_off(X, x_input: np.ndarray, meter: QualityMeter, before: MeshQuality) -> float:
+    """Put X at input + t (X - input) for the largest t = 2^-k (k < 20) that is no worse.
+
+    The figures of the contract are continuous in t and the input itself is no worse, so a
+    small enough step is found unless the input is at a kink of a figure (returned as t = 0,
+    X = input).
+    """
+    step = X.x.array - x_input
+    for k in range(1, 20):
+        X.x.array[:] = x_input + 0.5**k * step
+        if not shortfalls(meter(), before):
+            return 0.5**k
+    X.x.array[:] = x_input
+    return 0.0
 
 
 def smooth(
-    mesh: dolfinx.mesh.Mesh,
+    mesh,
     *,
+    method: str = "robust",
     target: str | dolfinx.fem.Function | Callable = "auto",
     ghost: str = "continuous",
     solver: str = "auto",
@@ -231,35 +221,44 @@ def smooth(
     rtol: float = 1e-6,
     max_it: int = 50,
     delta: float | None = None,
+    boundary_displacement=None,
+    in_place: bool = False,
     petsc_options: dict | None = None,
     petsc_options_prefix: str = "ufl_smooth_",
     monitor: Callable[[int, float, float, int], None] | None = None,
     strict: bool = False,
     boundary: str | None = None,
 ) -> SmoothResult:
-    """Smooth a 2D mesh with the finite-element elliptic method of Hansen et al.
+    """Smooth and untangle a 2D mesh: Hansen et al.'s method with a robust quality layer.
 
     Every rank must call it (it is collective); an error raised on one rank is raised on all.
 
     Args:
-        mesh: triangle or quadrilateral mesh (any degree), ghosted by shared facets in
-            parallel. It is not modified.
-        target: ``auto``, ``neighbour``, ``paper-triangle``, ``equilateral``, ``orthogonal``,
-            ``current``, a DG0 2x2 tensor Function, or a callable ``f(X) -> Function``.
+        mesh: a triangle or quadrilateral mesh (any degree) or a gmsh ``MeshData``, gdim 2 or
+            gdim 3 with all z equal, ghosted by shared facets in parallel. It is not modified
+            unless ``in_place``.
+        method: ``robust`` (untangle, the paper's method, polish, no-worse check) or
+            ``paper`` (the paper's method alone).
+        target: the paper's target rule: ``auto``, ``neighbour``, ``paper-triangle``,
+            ``equilateral``, ``orthogonal``, ``current``, a DG0 2x2 tensor Function, or a
+            callable ``f(X) -> Function``.
         ghost: ghost centre rule for boundary cells: ``continuous``, ``normal``, ``spacing``.
         solver: ``auto`` (Picard/Newton switch), ``newton`` or ``picard``.
         linear_solver: ``auto`` (by problem size), ``lu`` (MUMPS) or ``krylov`` (GMRES with
             :class:`~ufl_smooth.preconditioner.PicardSquared` for Newton, CG + GAMG for a
             linear problem); see :func:`~ufl_smooth.options.linear_solver_options`.
-        rtol: stop when ||F|| / ||F0|| <= rtol.
-        max_it: iteration limit.
+        rtol: the paper's method stops when ||F|| / ||F0|| <= rtol.
+        max_it: iteration limit of the paper's method.
         delta: ghost spacing for ``ghost="spacing"`` (default: mean boundary cell width).
-        petsc_options: PETSc options of the SNES, its KSP and PC; they override ours key by
-            key, and replace the automatic linear solver if they name a ``ksp_type`` or
-            ``pc_type`` (:func:`~ufl_smooth.options.smoothing_options`).
+        boundary_displacement: move the boundary nodes by u(x) first (a callable of x with
+            shape (3, N) returning (2, N), or a vector Function); they then stay there.
+        in_place: on success, write the result into ``mesh.geometry.x``.
+        petsc_options: PETSc options of the paper's method's SNES, its KSP and PC; they
+            override ours key by key, and replace the automatic linear solver if they name a
+            ``ksp_type`` or ``pc_type`` (:func:`~ufl_smooth.options.smoothing_options`).
         petsc_options_prefix: options prefix of the SNES.
-        monitor: called after every iteration, on the ranks that pass one, with (iteration,
-            ||F||, NSF, inverted cells).
+        monitor: called after every iteration of the paper's method, on the ranks that pass
+            one, with (iteration, ||F||, NSF, inverted cells).
         strict: raise :class:`SmoothingError` when the run fails; otherwise a
             :class:`SmoothingWarning` is warned and the result says ``converged=False``.
         boundary: the old name of ``ghost`` (deprecated).
@@ -269,73 +268,76 @@ def smooth(
         warnings.warn("smooth(boundary=...) is now smooth(ghost=...)", DeprecationWarning,
                       stacklevel=2)
         ghost = boundary
+    user_mesh = getattr(mesh, "mesh", mesh)
+    mesh = planar_mesh(mesh)
     check_mesh(mesh)
-    check_arguments(solver, rtol, max_it)
+    check_arguments(method, solver, rtol, max_it)
     ghost = resolve_ghost(ghost)
-    comm = mesh.comm
+    if isinstance(target, str):
+        target = canonical_name(target, RENAMED_TARGETS, "target")
+        resolve_target(target, mesh.basix_cell())  # refuse a bad name before any work
     X = coordinate_function(mesh)
     check_coordinates(X)
     orientation = mesh_orientation(X)
+    meter = QualityMeter(X, orientation)
+    before = meter()
+    x_input = X.x.array.copy()
+    if boundary_displacement is not None:
+        displace_boundary(X, boundary_displacement)
     bcs = [boundary_condition(X)]
-    target_map, target_name = make_target(X, target, ghost, delta, orientation)
-    try:
-        def inverted() -> int:
-            return count_inverted(X, orientation)
-
-        nsf = SmoothnessFunctional(X)
-        inverted_before = inverted()
-        depends_on_x = target_map is not None and target_map.depends_on_x
-        # Round-off floor: residual entries scale like coordinates, so ||F|| below
-        # 1e-12 ||X|| is as solved as it gets (the identity case starts there, ||F0|| ~ 0).
-        atol = 1e-12 * X.x.petsc_vec.norm()
-        option_sets = _option_sets(depends_on_x, X.x.petsc_vec.getSize(), solver=solver,
-                                   linear_solver=linear_solver, rtol=rtol, atol=atol,
-                                   max_it=max_it, user=petsc_options)
-        x0 = X.x.array.copy()
-        attempts = []
-        for options in option_sets:
-            X.x.array[:] = x0
-            attempts.append(_attempt(
-                X, target_map, bcs, options, solver=solver, prefix=petsc_options_prefix,
-                count_inverted=inverted, nsf=nsf, monitor=monitor,
-                report_inverted=any_rank(comm, monitor is not None)))
-            inverted_after = inverted()
-            if attempts[-1].reason > 0 and inverted_after == 0:
-                break
-    finally:
-        if target_map is not None:
-            target_map.destroy()
-    last = attempts[-1]
-    timings = {}
-    for attempt in attempts:
-        for key, value in attempt.timings.items():
-            timings[key] = timings.get(key, 0.0) + value
-    converged = last.reason > 0 and inverted_after == 0
+    harmonic = {"target": target, "ghost": ghost, "delta": delta, "solver": solver,
+                "linear_solver": linear_solver, "rtol": rtol, "max_it": max_it,
+                "petsc_options": petsc_options, "monitor": monitor}
+    # The contract compares with the input only where the input is the same domain, valid.
+    contract = before.inverted_cells == 0 and boundary_displacement is None
+    if method == "paper":
+        run = solve_harmonic(X, bcs, orientation, petsc_options_prefix=petsc_options_prefix,
+                             **harmonic)
+        stages = []
+    else:
+        run, stages = _robust(X, bcs, orientation, meter, before, x_input, contract, harmonic,
+                              petsc_options_prefix)
+    after = meter()
+    missing = shortfalls(after, before) if contract and method == "robust" else (
+        [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
+    if stages and stages[-1].get("step") == 0.0:
+        missing = ["no placement better than the input was found; the input is returned"]
+    valid = after.inverted_cells == 0
+    converged = valid and not missing and (method == "robust" or run.converged)
     result = SmoothResult(
-        coordinates=X, mesh=mesh_with_coordinates(X), converged=converged, reason=last.reason,
-        iterations=last.iterations, linear_solves=sum(a.linear_solves for a in attempts),
-        residual_history=last.residuals, nsf_history=last.nsf, steps=last.steps,
-        inverted_cells_before=inverted_before, inverted_cells_after=inverted_after,
-        target=target_name, ghost=ghost, solver=solver, wall_time_s=0.0, timings=timings,
-        linear_solver=", then ".join(a.linear_solver for a in attempts),
-        inverted_at=inverted_locations(X, orientation) if inverted_after else [],
+        coordinates=X, mesh=mesh_with_coordinates(X), converged=converged,
+        reason=run.reason if run else 0, iterations=run.iterations if run else 0,
+        linear_solves=run.linear_solves if run else 0,
+        residual_history=run.residual_history if run else [],
+        nsf_history=run.nsf_history if run else [], steps=run.steps if run else [],
+        inverted_cells_before=before.inverted_cells, inverted_cells_after=after.inverted_cells,
+        target=run.target if run else str(target), ghost=ghost, solver=solver, method=method,
+        wall_time_s=0.0, timings=run.timings if run else {},
+        linear_solver=run.linear_solver if run else "",
+        inverted_at=inverted_locations(X, orientation) if not valid else [],
+        quality_before=before.as_dict(), quality_after=after.as_dict(), stages=stages,
+        shortfalls=missing,
     )
-    result.wall_time_s = comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
+    result.wall_time_s = mesh.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
     if not converged:
         _report_failure(result, strict)
+    elif in_place:
+        user_mesh.geometry.x[:, :2] = result.mesh.geometry.x[:, :2]
     return result
 
 
 def failure_message(result: SmoothResult) -> str:
     """Why a run failed, in one line."""
-    last = result.residual_history[-1] / result.residual_history[0] if (
-        result.residual_history and result.residual_history[0]) else float("nan")
-    if result.reason > 0:
+    history = result.residual_history
+    last = history[-1] / history[0] if history and history[0] else float("nan")
+    why = [f"SNES reason {result.reason}"] if result.reason <= 0 and history else []
+    if result.inverted_cells_after:
         where = ", ".join(f"({x:.4g}, {y:.4g})" for x, y in result.inverted_at[:3])
-        why = f"{result.inverted_cells_after} inverted cells remain, at {where}"
-    else:
-        why = f"SNES reason {result.reason}"
-    return f"not converged after {result.iterations} iterations ({why}, |F|/|F0| = {last:.2e})"
+        why.append(f"{result.inverted_cells_after} inverted cells remain, at {where}")
+    if result.shortfalls and not result.inverted_cells_after:
+        why.append("worse than the input: " + "; ".join(result.shortfalls))
+    return (f"not converged after {result.iterations} iterations ({'; '.join(why)}, "
+            f"|F|/|F0| = {last:.2e})")
 
 
 def _report_failure(result: SmoothResult, strict: bool) -> None:

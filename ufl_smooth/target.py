@@ -28,8 +28,8 @@ from ufl_smooth.reference import centre_weights, counterclockwise_facets, facet_
 TARGETS = ("auto", "neighbour", "paper-triangle", "equilateral", "orthogonal", "current")
 GHOST_RULES = ("continuous", "normal", "spacing")
 # Old names kept for one release.
-_RENAMED_TARGETS = {"paper-eq31": "paper-triangle"}
-_RENAMED_GHOSTS = {"orthogonal": "normal"}
+RENAMED_TARGETS = {"paper-eq31": "paper-triangle"}
+RENAMED_GHOSTS = {"orthogonal": "normal"}
 
 # beta[a, k] of t_a = sum_k beta[a, k] P_k; P_k is the centre across facet k, the last the own.
 _QUAD_NEIGHBOUR = np.array([[0, -0.5, 0.5, 0, 0], [-0.5, 0, 0, 0.5, 0]])  # Eqs. 28-30
@@ -77,7 +77,7 @@ def resolve_target(name: str, cell: basix.CellType) -> str:
     On triangles the neighbour rules can fold raw Delaunay meshes of random points, while the
     equilateral target is X-independent, so its problem is linear and always solvable.
     """
-    name = canonical_name(name, _RENAMED_TARGETS, "target")
+    name = canonical_name(name, RENAMED_TARGETS, "target")
     if name not in TARGETS:
         raise ValueError(f"unknown target {name!r}; choose from {', '.join(TARGETS)}")
     if name == "auto":
@@ -89,7 +89,7 @@ def resolve_target(name: str, cell: basix.CellType) -> str:
 
 def resolve_ghost(name: str) -> str:
     """The ghost rule's current name; ValueError for an unknown one."""
-    name = canonical_name(name, _RENAMED_GHOSTS, "ghost rule")
+    name = canonical_name(name, RENAMED_GHOSTS, "ghost rule")
     if name not in GHOST_RULES:
         raise ValueError(f"unknown ghost rule {name!r}; choose from {', '.join(GHOST_RULES)}")
     return name
