@@ -67,9 +67,9 @@ def test_pixel_size_follows_dpi_and_domain(folder):
 
 @pytest.mark.mpi
 def test_close_up_shows_the_inverted_cluster():
-    cells = gather_cells(channel())
+    cells, clean = gather_cells(channel()), gather_cells(channel(moves=()))  # collective
     if MPI.COMM_WORLD.rank != 0:
-        assert cells is None
+        assert cells is None and clean is None
         return
     assert cells.inverted.sum() >= 3
     xmin, ymin, xmax, ymax = zoom_window(cells)
@@ -77,7 +77,6 @@ def test_close_up_shows_the_inverted_cluster():
     centres = cells.centres[cells.inverted]
     inside = (centres >= (xmin, ymin)).all(axis=1) & (centres <= (xmax, ymax)).all(axis=1)
     assert inside.sum() >= 3
-    clean = gather_cells(channel(moves=()))
     xmin, ymin, xmax, ymax = zoom_window(clean)
     assert 0 <= xmin and xmax <= 5 and 0 <= ymin and ymax <= 1  # kept inside the domain
 
@@ -126,6 +125,13 @@ print("ok")
     assert run.returncode == 0 and run.stdout == "ok\n", run.stderr
     width, height = png_size(tmp_path / "p.png")  # fits the default box (12 x 8 in) at 30 dpi
     assert width <= 360 and height <= 240 and max(width / 360, height / 240) > 0.99
+
+
+@pytest.mark.mpi
+def test_unwritable_picture_fails_on_every_rank(folder):
+    mesh = gallery.perturbed_square(5)
+    with pytest.raises(OSError, match="output folder does not exist"):
+        before_after(mesh, mesh, folder / "no-such-folder" / "p.png")
 
 
 @pytest.mark.mpi

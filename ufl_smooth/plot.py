@@ -22,7 +22,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
 from ufl_smooth.coordinates import coordinate_function
-from ufl_smooth.io import atomic_path
+from ufl_smooth.io import atomic_path, on_rank_zero
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import inverted_cells, scaled_jacobians
 from ufl_smooth.reference import corner_cycle
@@ -183,8 +183,9 @@ def layout(aspect: float, box: tuple[float, float], colour: bool) -> tuple[str, 
     """The arrangement of two meshes' full views and close-ups that fits ``box`` best.
 
     ``aspect`` is the domain's width / height. Returns the arrangement ('rows': a mesh a row,
-    full view then close-up; 'columns': a mesh a column; 'strip': all four in one row) and
-    the figure size in inches: the box's for 'rows'-like shapes, trimmed to the panels.
+    full view then close-up; 'columns': a mesh a column; 'strip': all four in one row), the
+    one whose full views come out largest, and the size in inches of the largest figure of
+    that shape (with room for titles and the colour bar) that fits in ``box``.
     """
     aspect = float(np.clip(aspect, 1 / 20, 20))
     # (width, height) in panel units, panel rows, area of a full view, of a close-up
@@ -218,14 +219,18 @@ def before_after(before: dolfinx.mesh.Mesh, after: dolfinx.mesh.Mesh, path, titl
     if orientation is None:
         orientation = mesh_orientation(coordinate_function(before))
     meshes = [gather_cells(before, orientation), gather_cells(after, orientation)]
-    if before.comm.rank != 0:
-        return
+    # Rank 0 draws and writes; an error there (say, a full disk) is raised on every rank.
+    on_rank_zero(before.comm, lambda: _save(meshes, pathlib.Path(path), titles, colour, size,
+                                            dpi))
+
+
+def _save(meshes: list[Cells], path: pathlib.Path, titles, colour: bool, size, dpi) -> None:
+    """Draw and write the picture of ``before_after`` (rank 0)."""
     xmin, ymin, xmax, ymax = np.vstack([m.bounds() for m in meshes]).T
-    width, height = xmax.max() - xmin.min(), ymax.max() - ymin.min()
-    arrangement, figsize = layout(width / max(height, 1e-300), size or DEFAULT_BOX, colour)
+    aspect = (xmax.max() - xmin.min()) / max(ymax.max() - ymin.min(), 1e-300)
+    arrangement, figsize = layout(aspect, size or DEFAULT_BOX, colour)
     figure = Figure(figsize=size or figsize, dpi=dpi, layout="constrained")
     FigureCanvasAgg(figure)
-    aspect = width / max(height, 1e-300)
     if arrangement == "rows":
         axes = figure.subplots(2, 2, width_ratios=[aspect, 1]).tolist()
     elif arrangement == "columns":
@@ -241,7 +246,7 @@ def before_after(before: dolfinx.mesh.Mesh, after: dolfinx.mesh.Mesh, path, titl
     if colour:
         figure.colorbar(collection, ax=sum(axes, []), location="bottom", shrink=0.5,
                         aspect=40, label="scaled Jacobian (inverted cells red)")
-    with atomic_path(pathlib.Path(path)) as tmp:
+    with atomic_path(path) as tmp:
         figure.savefig(tmp, dpi=dpi, format="png")
 
 
