@@ -2,7 +2,8 @@
 
 Run: ``python benchmarks/bench_quality.py [--quick] [--json FILE] [--cases NAME ...]``. For
 every corpus mesh (clean, folded, boundary motion; see ``ufl_smooth.corpus``) it runs
-``smooth(mesh)`` (default), ``smooth(mesh, target="neighbour", max_it=100)`` (paper mode)
+``smooth(mesh)`` (default), ``smooth(mesh, method="paper", target="neighbour", max_it=100)``
+(paper mode)
 and gmsh's ``Laplace2D``, ``Relocate2D`` and ``UntangleMeshGeometry`` (boundary fixed), and
 reports: converged (ours only), inverted cells, worst and mean shape (minimum corner scaled
 Jacobian for quadrilaterals, mean ratio for triangles; negative when inverted), minimum
@@ -29,20 +30,9 @@ from ufl_smooth.io import read_msh
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import SmoothnessFunctional, corner_angles, count_inverted, worst_shapes
 
-# Coarser sizes for --quick (each builder's own size parameter).
-QUICK = {
-    "plate-two-holes": {"h": 0.1}, "split-delaunay": {"h": 0.12}, "dfg-quads": {"h": 0.05},
-    "dfg-mixed": {"h": 0.05}, "dfg-triangles": {"h": 0.07}, "blossom-hole": {"h": 0.1},
-    "tfi-unstructured-mixed": {"n": 13}, "tfi-unstructured-quads": {"n": 13},
-    "boundary-layer": {"h": 0.07}, "boundary-layer-triangles": {"h": 0.07},
-    "airfoil-layer": {"h": 0.4}, "airfoil-layer-triangles": {"h": 0.4},
-    "plate-hole-p2": {"h": 0.12}, "dfg-quads-p2": {"h": 0.07}, "t11-quads": {"scale": 0.08},
-    "l-tfi": {"n": 9}, "u-tfi": {"n": 9}, "ellipse-triangles": {"h": 0.07},
-    "ellipse-quads": {"h": 0.06},
-}
 OURS = {
     "ours-default": {},
-    "ours-paper": {"target": "neighbour", "max_it": 100},
+    "ours-paper": {"method": "paper", "target": "neighbour", "max_it": 100},
 }
 
 
@@ -98,7 +88,10 @@ def run_method(method: str, mesh, orientation, nsf0, boundary) -> dict:
             result = ufl_smooth.smooth(mesh, **OURS[method])
             X = result.coordinates
             row.update(converged=result.converged, iterations=result.iterations,
-                       time_s=result.wall_time_s, inverted_at=result.inverted_at)
+                       time_s=result.wall_time_s, inverted_at=result.inverted_at,
+                       shortfalls=result.shortfalls, stages=[
+                           {k: stage[k] for k in ("stage", "time_s", "iterations")}
+                           for stage in result.stages])
         else:
             result = gmsh_optimize(mesh, method)
             X = _on_input(mesh, result.mesh)
@@ -177,11 +170,11 @@ def main() -> None:
         folder = pathlib.Path(comm.bcast(tmp if comm.rank == 0 else None, root=0))
         records = []
         for name in names:
-            size = QUICK.get(name, {}) if args.quick else {}
+            size = corpus.SMALL.get(name, {}) if args.quick else {}
             records += corpus.build_pair(name, folder, comm, **size)
         for name, (base, *_) in corpus.MOTIONS.items():
             if base in names:
-                size = QUICK.get(base, {}) if args.quick else {}
+                size = corpus.SMALL.get(base, {}) if args.quick else {}
                 records.append(corpus.build(name, folder, comm=comm, **size))
         rows = []
         for record in records:

@@ -65,7 +65,8 @@ def one(cell: str, n: int, linear_solver: str = "auto") -> dict:
     floor = poisson_floor(mesh)
     floor_memory = MPI.COMM_WORLD.allreduce(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, op=MPI.SUM)
-    result = ufl_smooth.smooth(mesh, linear_solver=linear_solver)
+    # The paper's method: the robust default's energy stages use LU (see the README).
+    result = ufl_smooth.smooth(mesh, method="paper", linear_solver=linear_solver)
     baselines = engine_baselines(mesh) if cell == "engine" else {}
     memory = MPI.COMM_WORLD.allreduce(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, op=MPI.SUM)

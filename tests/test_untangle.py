@@ -251,9 +251,11 @@ def test_untangle_a_cell_with_a_flat_corner():
     result = untangle(X, [bc], orientation)
     assert result.quadrature == "interior"
     assert result.inverted_cells == 0 == count_inverted(X, orientation)
-    # the boundary is the unit square's: the barrier's minimiser is the uniform grid
-    assert worst_sj(X, orientation) == pytest.approx(1.0, abs=1e-6)
+    assert worst_sj(X, orientation) > 0.5
+    # the boundary is the unit square's: the polish's minimiser is the uniform grid (the
+    # barrier's is not quite: its targets are the input's local cell sizes)
     assert improve(X, [bc], orientation).inverted_cells == 0
+    assert worst_sj(X, orientation) == pytest.approx(1.0, abs=1e-6)
 
 
 @pytest.mark.mpi

@@ -628,6 +628,18 @@ CASES: dict[str, Callable] = {
     "ellipse-quads": ellipse_quads,
 }
 
+# Coarser sizes (each builder's own size parameter): the tests' and bench_quality --quick's.
+SMALL = {
+    "plate-two-holes": {"h": 0.1}, "split-delaunay": {"h": 0.12}, "dfg-quads": {"h": 0.05},
+    "dfg-mixed": {"h": 0.05}, "dfg-triangles": {"h": 0.07}, "blossom-hole": {"h": 0.1},
+    "tfi-unstructured-mixed": {"n": 13}, "tfi-unstructured-quads": {"n": 13},
+    "boundary-layer": {"h": 0.07}, "boundary-layer-triangles": {"h": 0.07},
+    "airfoil-layer": {"h": 0.4}, "airfoil-layer-triangles": {"h": 0.4},
+    "plate-hole-p2": {"h": 0.12}, "dfg-quads-p2": {"h": 0.07}, "t11-quads": {"scale": 0.08},
+    "l-tfi": {"n": 9}, "u-tfi": {"n": 9}, "ellipse-triangles": {"h": 0.07},
+    "ellipse-quads": {"h": 0.06},
+}
+
 # Clean cases whose input already has cells with det J <= 0 somewhere (by construction).
 DEGENERATE = {"l-tfi": "one cell has a 180-degree corner at the re-entrant corner (det J = 0)"}
 

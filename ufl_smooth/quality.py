@@ -47,9 +47,11 @@ def jacobian_determinants(X: dolfinx.fem.Function) -> np.ndarray:
     """det(grad_xi X) of each owned cell at its nodes and quadrature points, (cells, pts)."""
     mesh = X.function_space.mesh
     tables = _jacobian_tables(mesh.basix_cell(), mesh.geometry.cmaps[0].degree)
-    # J[c, p, i, a] = sum_j x[c, j, i] dphi_j/dxi_a(p), as one BLAS product
-    J = np.tensordot(_owned_cell_nodes(X), tables, axes=([1], [2])).transpose(0, 3, 1, 2)
-    return J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+    nodes = _owned_cell_nodes(X)  # (cells, dofs, 2)
+    # J[c, a, p, i] = sum_j dphi_j/dxi_a(p) x[c, j, i]: one batched product (a tensordot
+    # was 6x slower here, its BLAS threads fighting over the cores)
+    J = (tables.reshape(-1, tables.shape[2]) @ nodes).reshape(len(nodes), 2, -1, 2)
+    return J[:, 0, :, 0] * J[:, 1, :, 1] - J[:, 1, :, 0] * J[:, 0, :, 1]
 
 
 def inverted_cells(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:

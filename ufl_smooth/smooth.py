@@ -45,6 +45,9 @@ from ufl_smooth.target import (
 from ufl_smooth.untangle import improve, untangle
 
 METHODS = ("robust", "paper")
+# The polish serves the worst cells, not an exact minimiser: a loose stop (fewer Newton steps
+# at the same worst cell on the random Delaunay, horseshoe and annulus grids).
+POLISH_RTOL = 1e-3
 
 
 class SmoothingError(RuntimeError):
@@ -182,7 +185,8 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         if source == "input":
             X.x.array[:] = x_input
         start = time.perf_counter()
-        record = improve(X, bcs, orientation, petsc_options_prefix=f"{prefix}improve_")
+        record = improve(X, bcs, orientation, rtol=POLISH_RTOL,
+                         petsc_options_prefix=f"{prefix}improve_")
         figures = meter()
         stages.append(_stage(f"polish from the {source}", start, record, figures))
         if not contract or not shortfalls(figures, before):

@@ -32,6 +32,7 @@ from ufl_smooth.forms.shape_energy import (
     untangling_energy,
 )
 from ufl_smooth.options import options_scope
+from ufl_smooth.orientation import facet_neighbours
 from ufl_smooth.quality import count_inverted, jacobian_determinants
 
 LU_OPTIONS = {
@@ -111,10 +112,32 @@ class _Energy:
         # det(W) for the equilateral ideal triangle, 1 for the unit square
         self.det_w = float(np.linalg.det(EQUILATERAL)) if self.cellname == "triangle" else 1.0
 
-    def min_det(self, X: dolfinx.fem.Function) -> float:
-        """Global minimum of D = det(F) orientation over the checked points."""
+    def min_det(self, X: dolfinx.fem.Function, scale: np.ndarray | float = 1.0) -> float:
+        """Global minimum of D / scale (D = det(F) orientation) over the checked points."""
         det = jacobian_determinants(X) * self.orientation[:, None] / self.det_w
+        det = det / np.reshape(scale, (-1, 1))
         return self.comm.allreduce(float(det.min(initial=np.inf)), op=MPI.MIN)
+
+    def target_sizes(self, X: dolfinx.fem.Function) -> dolfinx.fem.Function:
+        """Per cell target determinant: the mean |D| of the cell and its facet neighbours.
+
+        A uniform target (the mean D) fought graded meshes: on a folded boundary-layer mesh
+        of an airfoil, 30 solves left 37 cells inverted. The local input size keeps the
+        grading, and a folded cell takes its size from its neighbours as much as its own.
+        """
+        num_owned = self.mesh.topology.index_map(2).size_local
+        size = dolfinx.fem.Function(self.o.function_space)
+        det = jacobian_determinants(X) * self.orientation[:, None] / self.det_w
+        size.x.array[:num_owned] = np.abs(det).mean(axis=1)
+        size.x.scatter_forward()
+        neighbour = facet_neighbours(self.mesh, num_owned)
+        around = np.where(neighbour >= 0, size.x.array[np.maximum(neighbour, 0)], 0.0)
+        count = 1 + np.sum(neighbour >= 0, axis=1)
+        local = (size.x.array[:num_owned] + around.sum(axis=1)) / count
+        floor = 1e-6 * self.mean_det(X)  # a collapsed patch still gets a positive target
+        size.x.array[:num_owned] = np.maximum(local, floor)
+        size.x.scatter_forward()
+        return size
 
     def mean_det(self, X: dolfinx.fem.Function) -> float:
         """Mean D over the reference cells: the domain's area per (ideal) cell."""
@@ -171,18 +194,18 @@ def untangle(
     bcs: list,
     orientation: np.ndarray,
     *,
-    max_solves: int = 30,
+    max_solves: int = 100,
     max_it: int = 10,
     theta: float = THETA,
     petsc_options_prefix: str = "ufl_smooth_untangle_",
 ) -> EnergyResult:
     """Remove inverted cells by minimising Garanzha's regularised barrier (X updated in place).
 
-    The energy is ``forms.shape_energy.untangling_energy`` with the target determinant lam the
-    mean D over cells (the domain's area per ideal cell) and eps in units of lam. Each solve is
-    at most ``max_it`` Newton steps (MUMPS LU, backtracking on the energy; after a failed
-    line search the next solve's Hessian is shifted, see :func:`_shifted_jacobian`); between
-    solves eps
+    The energy is ``forms.shape_energy.untangling_energy`` with a target determinant lam per
+    cell (:meth:`_Energy.target_sizes`: the input's local size) and eps in units of lam.
+    Each solve is at most ``max_it`` Newton steps (MUMPS LU, backtracking on the energy;
+    after a failed line search the next solve's Hessian is shifted, see
+    :func:`_shifted_jacobian`); between solves eps
     follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, 1/10) and
     mu = (1 - sigma) chi(min D, eps), eps = 2 sqrt(mu (mu - min D)) if min D < mu, else
     ``EPS_FLOOR``. The loop ends when ``quality.count_inverted`` finds no inverted cell (at
@@ -217,7 +240,8 @@ def untangle(
     lam_value = setup.mean_det(X)
     if not lam_value > 0:
         raise ValueError("the boundary encloses no positive area: nothing to untangle into")
-    lam = dolfinx.fem.Constant(mesh, lam_value)
+    lam = setup.target_sizes(X)
+    lam_cells = lam.x.array[: len(setup.orientation)]
     eps = dolfinx.fem.Constant(mesh, 1.0)
     th = dolfinx.fem.Constant(mesh, float(theta))
     V = X.function_space
@@ -225,7 +249,7 @@ def untangle(
     residual = ufl.derivative(E, X, ufl.TestFunction(V))
     hessian = ufl.derivative(residual, X, ufl.TrialFunction(V))
     energy = dolfinx.fem.form(E)
-    d = detmin / lam_value
+    d = setup.min_det(X, lam_cells)
     # Garanzha's rule from eps = 1 (the target determinant): eps ends near |min D| at folds.
     eps.value = _next_eps(1.0, d, 0.0)
     options = LU_OPTIONS | {
@@ -253,7 +277,7 @@ def untangle(
             record.reasons.append(int(snes.getConvergedReason()))
             E_now = _assemble(energy, setup.comm)
             record.energy_history.append(E_now)
-            d = setup.min_det(X) / lam_value
+            d = setup.min_det(X, lam_cells)
             record.min_det_history.append(d)
             inverted = count_inverted(X, orientation)
             if inverted == 0:
