@@ -152,7 +152,7 @@ def test_mistakes_fail_in_one_line(swan_msh, argv, message):
 
 
 @pytest.mark.serial
-def test_an_existing_file_named_like_a_command_is_smoothed(tmp_path, swan_msh):
+def test_an_existing_file_named_like_a_command_is_read_as_input(tmp_path, swan_msh):
     (tmp_path / "qualty").write_bytes(swan_msh.read_bytes())
     run = _run(["qualty", "-o", "out.msh", "-q"], tmp_path)
     assert run.returncode == 1 and "unknown mesh format" in run.stderr  # read, not a typo
