@@ -158,12 +158,49 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def summary(rows: list[dict]) -> str:
+    """One line per mesh: worst shape (inverted cells) and time of every method, as markdown.
+
+    Inverted results are marked "inv N"; the default's time is also given as a multiple of
+    the paper mode's.
+    """
+    methods = ["input", *OURS, *METHODS]
+    lines = ["| mesh | cells | " + " | ".join(methods) + " | default / paper time |",
+             "|---|---|" + "---|" * (len(methods) + 1)]
+    for mesh in dict.fromkeys(r["mesh"] for r in rows):
+        by = {r["method"]: r for r in rows if r["mesh"] == mesh}
+        if "all" in by:
+            lines.append(f"| {mesh} | {by['all']['cells']} | {by['all']['status']} |"
+                         + " |" * len(methods))
+            continue
+
+        def entry(method, by=by):
+            r = by.get(method, {})
+            if r.get("status") != "ok":
+                return r.get("status", "-")[:12]
+            text = f"{r['worst_shape']:.3f}" + (f", inv {r['inverted']}" if r["inverted"] else "")
+            return text + (f" ({r['time_s']:.2f} s)" if method != "input" else "")
+
+        ratio = by["ours-default"]["time_s"] / max(by["ours-paper"]["time_s"], 1e-9) if all(
+            by.get(m, {}).get("status") == "ok" for m in OURS) else float("nan")
+        lines.append(f"| {mesh} | {by['input']['cells']} | "
+                     + " | ".join(entry(m) for m in methods) + f" | {ratio:.1f} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--quick", action="store_true", help="coarser meshes")
     parser.add_argument("--cases", nargs="+", help="only these corpus cases (and their folds)")
+    parser.add_argument("--summary", type=pathlib.Path,
+                        help="also write the one-line-per-mesh table (markdown) here")
+    parser.add_argument("--from-json", type=pathlib.Path,
+                        help="print the summary of an earlier run's JSON and stop")
     args = parser.parse_args()
+    if args.from_json:
+        print(summary(json.loads(args.from_json.read_text())))
+        return
     comm = MPI.COMM_WORLD
     names = args.cases or list(corpus.CASES)
     with tempfile.TemporaryDirectory() as tmp:
@@ -186,9 +223,13 @@ def main() -> None:
     if comm.rank == 0:
         print()
         print(table(rows))
+        print()
+        print(summary(rows))
         if args.json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(rows, indent=1, default=str))
+        if args.summary:
+            args.summary.write_text(summary(rows) + "\n")
 
 
 if __name__ == "__main__":
