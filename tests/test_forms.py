@@ -16,18 +16,20 @@ from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.problem import SmoothingProblem
 from ufl_smooth.target import build_target
 
-FORMS = pathlib.Path(__file__).parents[1] / "forms" / "harmonic_map.py"
+FOLDER = pathlib.Path(__file__).parents[1] / "forms"
+FORMS = FOLDER / "harmonic_map.py"
 
 
 @pytest.mark.serial
-def test_ffcx_compiles_the_form_file(tmp_path):
-    subprocess.run([sys.executable, "-m", "ffcx", str(FORMS), "-d", str(tmp_path)], check=True,
-                   capture_output=True)
+@pytest.mark.parametrize("name", ["harmonic_map", "shape_energy"])
+def test_ffcx_compiles_the_form_file(tmp_path, name):
+    subprocess.run([sys.executable, "-m", "ffcx", str(FOLDER / f"{name}.py"), "-d",
+                    str(tmp_path)], check=True, capture_output=True)
     import ffcx.codegeneration
 
     include = ffcx.codegeneration.get_include_path()
     subprocess.run(["gcc", "-c", "-std=c17", "-I", str(include), "-o", str(tmp_path / "f.o"),
-                    str(tmp_path / "harmonic_map.c")], check=True, capture_output=True)
+                    str(tmp_path / f"{name}.c")], check=True, capture_output=True)
     assert (tmp_path / "f.o").stat().st_size > 0
 
 
