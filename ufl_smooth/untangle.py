@@ -41,6 +41,23 @@ LU_OPTIONS = {
     "pc_type": "lu",
     "pc_factor_mat_solver_type": "mumps",
 }
+# Above this many unknowns (global, boundary included) the Newton systems are solved by
+# KRYLOV_OPTIONS instead of LU (``linear_solver="auto"``).
+KRYLOV_THRESHOLD = 20_000
+# Inexact Newton: CG preconditioned by smoothed-aggregation AMG (2 x 2 blocks, near null space
+# the rigid motions, see :func:`_near_null_space`). The tolerance
+# follows Eisenstat and Walker; a CG stopped early (at its iteration limit or on negative
+# curvature) still gives a descent direction for the line search.
+KRYLOV_OPTIONS = {
+    "snes_type": "newtonls",
+    "ksp_type": "cg",
+    "ksp_max_it": 200,
+    "pc_type": "gamg",
+    "pc_gamg_agg_nsmooths": 0,  # plain aggregation: half the set-up, twice the (few) iterations
+    "snes_ksp_ew": True,
+    "snes_max_linear_solve_fail": 10**6,
+}
+LINEAR_SOLVERS = ("auto", "lu", "krylov")
 
 # Garanzha et al.: weight of the area term against the shape term.
 THETA = 1.0 / 128.0
@@ -73,6 +90,8 @@ class EnergyResult:
         reasons: SNES converged reasons of the solves.
         quadrature: ``"checked points"`` or ``"interior"`` (see
             ``forms.shape_energy.quadrature_rule``).
+        linear_solver: ``"lu-mumps"`` or ``"cg-gamg"`` (see ``linear_solver`` of the calls).
+        linear_iterations: Krylov iterations over all Newton steps (1 per step with LU).
     """
 
     converged: bool
@@ -86,6 +105,8 @@ class EnergyResult:
     eps_history: list[float] = dataclasses.field(default_factory=list)
     reasons: list[int] = dataclasses.field(default_factory=list)
     quadrature: str = "checked points"
+    linear_solver: str = ""
+    linear_iterations: int = 0
 
 
 class _Energy:
@@ -168,25 +189,139 @@ def _assign(x: PETSc.Vec, X: dolfinx.fem.Function) -> None:
     dolfinx.fem.petsc.assign(x, X)
 
 
-def _objective(X: dolfinx.fem.Function, energy: dolfinx.fem.Form, valid=None):
-    """The SNES objective: the energy at x (+inf where ``valid`` says no), for the line search."""
-    comm = X.function_space.mesh.comm
+class _Point:
+    """The validity and energies of the point X holds, each computed once per point.
+
+    SNES looks at an accepted point up to four times (the line search's objective, the
+    residual's validity check, the convergence test, the next line search's objective at its
+    start), and each look is a pass over all cells. The point is recognised by comparing X
+    with a copy (on every rank, so the decision is collective); call :meth:`new_parameters`
+    after a change of a form's parameters.
+    """
+
+    def __init__(self, X: dolfinx.fem.Function, orientation: np.ndarray,
+                 valid: bool | None = None):
+        self.X, self.orientation = X, orientation
+        self.comm = X.function_space.mesh.comm
+        self._x = X.x.array.copy()
+        self._valid = valid  # at X now, if the caller knows it
+        self._energies: dict[int, float] = {}
+
+    def new_parameters(self) -> None:
+        """Forget the energies (the forms' parameters changed; the validity stays)."""
+        self._energies = {}
+
+    def _here(self) -> None:
+        same = np.array_equal(self._x, self.X.x.array)
+        if not self.comm.allreduce(same, op=MPI.LAND):
+            self._x = self.X.x.array.copy()
+            self._valid = None
+            self._energies = {}
+
+    def valid(self) -> bool:
+        """No cell inverted (``quality.count_inverted``; collective)."""
+        self._here()
+        if self._valid is None:
+            self._valid = count_inverted(self.X, self.orientation) == 0
+        return self._valid
+
+    def energy(self, form: dolfinx.fem.Form) -> float:
+        """The scalar ``form`` summed over all ranks (collective)."""
+        self._here()
+        key = id(form)  # the caller keeps its forms alive
+        if key not in self._energies:
+            self._energies[key] = _assemble(form, self.comm)
+        return self._energies[key]
+
+
+def _objective(X: dolfinx.fem.Function, energy: dolfinx.fem.Form, point: _Point,
+               check: bool = False):
+    """The SNES objective: the energy at x (+inf if ``check`` and x is not valid)."""
 
     def objective(snes: PETSc.SNES, x: PETSc.Vec) -> float:
         _assign(x, X)
-        if valid is not None and not valid():
+        if check and not point.valid():
             return np.inf
-        return _assemble(energy, comm)
+        return point.energy(energy)
 
     return objective
 
 
-def _solver(problem, prefix: str, options: dict) -> PETSc.SNES:
-    """The problem's SNES with ``options`` read under ``prefix`` (none left behind)."""
+def _linear_solver(X: dolfinx.fem.Function, choice: str) -> tuple[str, dict]:
+    """(name, PETSc options) of the Newton systems' solver: LU, or Krylov above the threshold."""
+    if choice not in LINEAR_SOLVERS:
+        raise ValueError(f"unknown linear solver {choice!r}; choose from "
+                         f"{', '.join(LINEAR_SOLVERS)}")
+    index_map = X.function_space.dofmap.index_map
+    size = index_map.size_global * X.function_space.dofmap.index_map_bs
+    if choice == "lu" or (choice == "auto" and size <= KRYLOV_THRESHOLD):
+        return "lu-mumps", dict(LU_OPTIONS)
+    return "cg-gamg", dict(KRYLOV_OPTIONS)
+
+
+def _near_null_space(X: dolfinx.fem.Function, A: PETSc.Mat) -> PETSc.NullSpace:
+    """The rigid motions of the node positions (two translations, the rotation), orthonormal.
+
+    The shape energies depend on grad X alone and are invariant under rotation: without the
+    boundary conditions these are in the Hessian's null space (as in elasticity; the polish's
+    invariance under scaling, added as a fourth mode, made GAMG's set-up slower, not better).
+    """
+    V = X.function_space
+    owned = V.dofmap.index_map.size_local
+    x = X.x.array.reshape(-1, 2)[:owned]
+    centre = np.array([V.mesh.comm.allreduce(float(x[:, k].sum()), op=MPI.SUM)
+                       for k in range(2)]) / max(V.dofmap.index_map.size_global, 1)
+    y = x - centre
+    modes = [np.stack([np.ones(owned), np.zeros(owned)], axis=1),
+             np.stack([np.zeros(owned), np.ones(owned)], axis=1),
+             np.stack([-y[:, 1], y[:, 0]], axis=1)]
+    vectors = []
+    for mode in modes:
+        v = A.createVecRight()
+        v.array_w[:] = mode.ravel()
+        vectors.append(v)
+    for i, v in enumerate(vectors):  # Gram-Schmidt (collective dots)
+        for u in vectors[:i]:
+            v.axpy(-v.dot(u), u)
+        v.normalize()
+    space = PETSc.NullSpace().create(vectors=vectors, comm=V.mesh.comm)
+    for v in vectors:
+        v.destroy()
+    return space
+
+
+def _solver(problem, X: dolfinx.fem.Function, bcs: list, prefix: str,
+            options: dict) -> PETSc.SNES:
+    """The problem's SNES with ``options`` read under ``prefix`` (none left behind).
+
+    For AMG the Jacobian gets the near null space of :func:`_near_null_space`. A Krylov
+    solve gives a step that is only nearly zero at the held nodes (the preconditioner mixes
+    them with the free ones), so it is set to zero there after every solve.
+    """
     snes = problem.solver
+    if options.get("pc_type") == "gamg":
+        space = _near_null_space(X, problem.A)
+        problem.A.setNearNullSpace(space)
+        space.destroy()
+    if options.get("ksp_type") != "preonly":
+        snes.getKSP().setPostSolve(_hold_boundary(X, bcs))
     with options_scope(prefix, options):
         snes.setFromOptions()
     return snes
+
+
+def _hold_boundary(X: dolfinx.fem.Function, bcs: list):
+    """A KSP post-solve callback that zeroes the step at the owned Dirichlet dofs."""
+    V = X.function_space
+    owned = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+    held = np.concatenate([bc.dof_indices()[0] for bc in bcs] or [np.empty(0, np.int32)])
+    held = held[held < owned]
+
+    def post_solve(ksp: PETSc.KSP, rhs: PETSc.Vec, x: PETSc.Vec) -> None:
+        with x.localForm() as local:  # the owned part first (ghosted or not)
+            local.array[held] = 0.0
+
+    return post_solve
 
 
 def untangle(
@@ -197,6 +332,7 @@ def untangle(
     max_solves: int = 100,
     max_it: int = 10,
     theta: float = THETA,
+    linear_solver: str = "auto",
     petsc_options_prefix: str = "ufl_smooth_untangle_",
 ) -> EnergyResult:
     """Remove inverted cells by minimising Garanzha's regularised barrier (X updated in place).
@@ -218,18 +354,21 @@ def untangle(
         max_solves: at most this many SNES solves (values of eps).
         max_it: Newton iterations per solve.
         theta: weight of the area term (Garanzha et al.'s 1/128).
+        linear_solver: ``auto`` (MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, inexact
+            Newton with CG + GAMG above), ``lu`` or ``krylov``.
         petsc_options_prefix: options prefix of the SNES.
 
     Returns:
         The record of the run; ``converged`` is True iff no cell is left inverted.
     """
     start = time.perf_counter()
+    solver_name, linear = _linear_solver(X, linear_solver)
     setup = _Energy(X, orientation)
     inverted_before = inverted = count_inverted(X, orientation)
     detmin = setup.min_det(X)
     record = EnergyResult(False, 0, 0, inverted_before, inverted, [], 0.0,
                           quadrature="interior" if setup.interior else "checked points",
-                          min_det_history=[])
+                          min_det_history=[], linear_solver=solver_name)
     if inverted == 0:
         record.converged = True
         record.min_det_history.append(detmin)
@@ -252,7 +391,7 @@ def untangle(
     d = setup.min_det(X, lam_cells)
     # Garanzha's rule from eps = 1 (the target determinant): eps ends near |min D| at folds.
     eps.value = _next_eps(1.0, d, 0.0)
-    options = LU_OPTIONS | {
+    options = linear | {
         "snes_linesearch_type": "bt",
         "snes_max_it": max_it,
         "snes_rtol": 1e-6,
@@ -263,19 +402,22 @@ def untangle(
     problem = dolfinx.fem.petsc.NonlinearProblem(
         residual, X, bcs=bcs, J=hessian, petsc_options_prefix=petsc_options_prefix)
     try:
-        snes = _solver(problem, petsc_options_prefix, options)
-        snes.setObjective(_objective(X, energy))
+        snes = _solver(problem, X, bcs, petsc_options_prefix, options)
+        point = _Point(X, orientation)
+        snes.setObjective(_objective(X, energy, point))
         shift = [0.0]
         _shifted_jacobian(problem, X, bcs, shift)
         record.min_det_history.append(d)
         for _ in range(max_solves):
-            E_prev = _assemble(energy, setup.comm)
+            point.new_parameters()  # a new eps
+            E_prev = point.energy(energy)
             record.eps_history.append(float(eps.value))
             problem.solve()
             record.solves += 1
             record.iterations += snes.getIterationNumber()
+            record.linear_iterations += snes.getLinearSolveIterations()
             record.reasons.append(int(snes.getConvergedReason()))
-            E_now = _assemble(energy, setup.comm)
+            E_now = point.energy(energy)
             record.energy_history.append(E_now)
             d = setup.min_det(X, lam_cells)
             record.min_det_history.append(d)
@@ -350,6 +492,7 @@ def improve(
     p: float = 8.0,
     max_it: int = 30,
     rtol: float = 1e-8,
+    linear_solver: str = "auto",
     petsc_options_prefix: str = "ufl_smooth_improve_",
 ) -> EnergyResult:
     """Polish the worst cells of a valid mesh: minimise sum of w^p (X updated in place).
@@ -378,6 +521,8 @@ def improve(
         max_it: Newton iterations per stage of the continuation.
         rtol: relative tolerance on the residual norm of each stage; a stage also ends when
             a step no longer lowers the energy by a relative 1e-14 (round-off).
+        linear_solver: ``auto`` (MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, inexact
+            Newton with CG + GAMG above), ``lu`` or ``krylov``.
         petsc_options_prefix: options prefix of the SNES.
 
     Returns:
@@ -386,13 +531,15 @@ def improve(
         energy at the requested p of the input and of every accepted Newton iterate.
     """
     start = time.perf_counter()
+    solver_name, linear = _linear_solver(X, linear_solver)
     setup = _Energy(X, orientation)
     inverted = count_inverted(X, orientation)
     if inverted:
         raise ValueError(f"improve needs a valid mesh; {inverted} cells are inverted "
                          "(untangle first)")
     record = EnergyResult(False, 0, 0, 0, 0, [], 0.0,
-                          quadrature="interior" if setup.interior else "checked points")
+                          quadrature="interior" if setup.interior else "checked points",
+                          linear_solver=solver_name)
     V = X.function_space
     mesh = setup.mesh
     stage_p = dolfinx.fem.Constant(mesh, 1.0)
@@ -404,13 +551,12 @@ def improve(
     target_energy = dolfinx.fem.form(
         polish_energy(X, setup.o, target_p, setup.cellname, setup.degree, setup.interior))
 
-    def valid() -> bool:
-        # collective: every rank reaches this in the same callback
-        return count_inverted(X, orientation) == 0
-
-    track = _Tracker(X, stage_energy, target_energy, valid, rtol, max_it)
+    # collective: every rank reaches it in the same callback; the input is valid (see above)
+    point = _Point(X, orientation, valid=True)
+    track = _Tracker(X, point, stage_energy, target_energy,
+                     lambda: stage_p.value == target_p.value, rtol, max_it)
     record.energy_history.append(track.best_value)
-    options = LU_OPTIONS | {
+    options = linear | {
         "snes_linesearch_type": "bt",
         "snes_max_it": max_it,
         "snes_max_funcs": 100 * max_it,
@@ -418,9 +564,9 @@ def improve(
     problem = dolfinx.fem.petsc.NonlinearProblem(
         residual, X, bcs=bcs, J=hessian, petsc_options_prefix=petsc_options_prefix)
     try:
-        snes = _solver(problem, petsc_options_prefix, options)
-        snes.setObjective(_objective(X, stage_energy, valid))
-        snes.setFunction(_guarded_residual(X, valid), problem.b, kargs={
+        snes = _solver(problem, X, bcs, petsc_options_prefix, options)
+        snes.setObjective(_objective(X, stage_energy, point, check=True))
+        snes.setFunction(_guarded_residual(X, point), problem.b, kargs={
             "u": X, "residual": problem.F, "jacobian": problem.J, "bcs": bcs})
         snes.setConvergenceTest(track.converged)
         shift = [0.0]
@@ -433,6 +579,7 @@ def improve(
                 track.finish_stage()  # X <- the stage's best iterate
                 record.solves += 1
                 record.iterations += snes.getIterationNumber()
+                record.linear_iterations += snes.getLinearSolveIterations()
                 reason = snes.getConvergedReason()
                 record.reasons.append(int(reason))
                 shift[0] = _next_shift(shift[0], reason)
@@ -454,19 +601,21 @@ class _Tracker:
     Holds no SNES: it is handed to one as a plain callback.
     """
 
-    def __init__(self, X, stage_energy, target_energy, valid, rtol: float, max_it: int):
-        self.X, self.valid, self.rtol, self.max_it = X, valid, rtol, max_it
-        self.comm = X.function_space.mesh.comm
+    def __init__(self, X, point: _Point, stage_energy, target_energy, at_target,
+                 rtol: float, max_it: int):
+        self.X, self.point, self.rtol, self.max_it = X, point, rtol, max_it
         self.stage_energy, self.target_energy = stage_energy, target_energy
+        self.at_target = at_target  # whether the stage's p is the requested p
         self.best_x = X.x.petsc_vec.copy()
         self.stage_x = X.x.petsc_vec.copy()
-        self.best_value = _assemble(target_energy, self.comm)
+        self.best_value = point.energy(target_energy)
         self.history: list[float] = []
 
     def start_stage(self) -> None:
-        """Reset the stage's records to X (the previous stage's best)."""
+        """Reset the stage's records to X (the previous stage's best); p has changed."""
         self.X.x.petsc_vec.copy(self.stage_x)
-        self.stage_value = _assemble(self.stage_energy, self.comm)
+        self.point.new_parameters()
+        self.stage_value = self.point.energy(self.stage_energy)
         self.previous = self.stage_value
         self.fnorm0 = None
 
@@ -479,10 +628,10 @@ class _Tracker:
             return reason.ITERATING
         x = snes.getSolution()
         _assign(x, self.X)
-        if not self.valid():  # not an accepted point (a failed line search ends here)
+        if not self.point.valid():  # not an accepted point (a failed line search ends here)
             return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
-        value = _assemble(self.stage_energy, self.comm)
-        target = _assemble(self.target_energy, self.comm)
+        value = self.point.energy(self.stage_energy)
+        target = value if self.at_target() else self.point.energy(self.target_energy)
         self.history.append(target)
         if value < self.stage_value:
             self.stage_value = value
@@ -511,12 +660,12 @@ class _Tracker:
         self.stage_x.destroy()
 
 
-def _guarded_residual(X: dolfinx.fem.Function, valid):
+def _guarded_residual(X: dolfinx.fem.Function, point: _Point):
     """The dolfinx residual assembly, or a SNES domain error where a cell is inverted."""
 
     def residual(snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec, **kargs) -> None:
         _assign(x, X)
-        if not valid():
+        if not point.valid():
             snes.setFunctionDomainError()
             return
         dolfinx.fem.petsc.assemble_residual(snes, x, b, **kargs)
