@@ -398,6 +398,59 @@ def test_serial_and_parallel_agree(mesh_factory):
     assert np.abs(results["self"][0] - results["world"][0]).max() < 1e-8
 
 
+def polished_by(choice, mesh_factory, folded):
+    """(nodes by input index, least energy, record of improve) of untangle + improve."""
+    X, bc, orientation = setup(mesh_factory())
+    x0 = X.x.array.copy()
+    if folded:
+        untangled = untangle(X, [bc], orientation, linear_solver=choice)
+        assert untangled.converged and untangled.solves > 0
+        assert untangled.inverted_cells == 0 == count_inverted(X, orientation)
+        assert boundary_change(X, bc, x0) < 1e-12
+    polished = improve(X, [bc], orientation, linear_solver=choice)
+    assert polished.inverted_cells == 0 == count_inverted(X, orientation)
+    assert boundary_change(X, bc, x0) < 1e-12
+    if folded:
+        assert untangled.linear_solver == polished.linear_solver
+    return (nodes_by_input_index(mesh_with_coordinates(X)), min(polished.energy_history),
+            polished)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("mesh_factory, folded, tolerance", [
+    (lambda: gallery.perturbed_square(21, amplitude=0.4), False, 1e-6),
+    (lambda: gallery.perturbed_square(21, "triangle", amplitude=0.4), False, 1e-6),
+    (lambda: gallery.perturbed_square(9, amplitude=0.4, order=2), False, 1e-6),
+    (lambda: gallery.swan(21), True, 1e-4),
+    (lambda: folded_delaunay(), True, 1e-4),
+], ids=["Q1", "P1", "Q2", "swan-21", "folded-triangles"])
+def test_krylov_gives_the_result_of_lu(monkeypatch, mesh_factory, folded, tolerance):
+    """Above ``KRYLOV_THRESHOLD`` unknowns (here 0) the Newton systems are solved by CG + GAMG:
+    the polish reaches the same minimiser as with LU (after untangling by another path when
+    the mesh is folded: measured 2e-7 to 5e-6 apart), the boundary held, no option left."""
+    import ufl_smooth.untangle as module
+
+    lu = polished_by("auto", mesh_factory, folded)  # small: LU
+    assert lu[2].linear_solver == "lu-mumps"
+    monkeypatch.setattr(module, "KRYLOV_THRESHOLD", 0)
+    krylov = polished_by("auto", mesh_factory, folded)
+    assert krylov[2].linear_solver == "cg-gamg"
+    assert krylov[2].linear_iterations > 0
+    assert np.abs(lu[0] - krylov[0]).max() < tolerance
+    assert krylov[1] == pytest.approx(lu[1], rel=1e-8)
+    assert polished_by("lu", mesh_factory, folded)[2].linear_solver == "lu-mumps"
+    assert leftover_options("ufl_smooth_untangle_") == []
+    assert leftover_options("ufl_smooth_improve_") == []
+
+
+def test_an_unknown_linear_solver_is_refused():
+    X, bc, orientation = setup(gallery.perturbed_square(5))
+    with pytest.raises(ValueError, match="linear solver"):
+        improve(X, [bc], orientation, linear_solver="cholesky")
+    with pytest.raises(ValueError, match="linear solver"):
+        untangle(X, [bc], orientation, linear_solver="cholesky")
+
+
 @pytest.mark.serial
 def test_ffcx_compiles_the_form_file(tmp_path):
     subprocess.run([sys.executable, "-m", "ffcx", str(FORMS), "-d", str(tmp_path)], check=True,

@@ -43,19 +43,19 @@ LU_OPTIONS = {
 }
 # Above this many unknowns (global, boundary included) the Newton systems are solved by
 # KRYLOV_OPTIONS instead of LU (``linear_solver="auto"``).
-KRYLOV_THRESHOLD = 20_000
-# Inexact Newton: CG preconditioned by smoothed-aggregation AMG (2 x 2 blocks, near null space
-# the rigid motions, see :func:`_near_null_space`). The tolerance
-# follows Eisenstat and Walker; a CG stopped early (at its iteration limit or on negative
-# curvature) still gives a descent direction for the line search.
+KRYLOV_THRESHOLD = 10_000
+# Inexact Newton: CG preconditioned by aggregation AMG (2 x 2 blocks, near null space the rigid
+# motions, see :func:`_near_null_space`) to a relative 1e-2. A CG stopped early (at its
+# iteration limit, or on negative curvature where a folded cell makes the Hessian indefinite)
+# still gives a descent direction for the line search.
 KRYLOV_OPTIONS = {
     "snes_type": "newtonls",
     "ksp_type": "cg",
+    "ksp_rtol": 1e-2,
     "ksp_max_it": 200,
     "pc_type": "gamg",
     "pc_gamg_agg_nsmooths": 0,  # plain aggregation: half the set-up, twice the (few) iterations
-    "snes_ksp_ew": True,
-    "snes_max_linear_solve_fail": 10**6,
+    "snes_max_linear_solve_fail": 10**6,  # a stopped CG is not a failure
 }
 LINEAR_SOLVERS = ("auto", "lu", "krylov")
 
