@@ -1,6 +1,11 @@
 """gmsh .msh input and output that keep nodes, cells, node numbering and physical groups.
 
 The file is read with the gmsh API on rank 0: every 2D cell, whatever its physical groups.
+The physical groups become dolfinx tags as :func:`dolfinx.io.gmsh.model_to_mesh` makes them:
+``cell_tags`` (2D groups) and ``facet_tags`` (1D groups), distributed to the ranks that own
+the entities. A cell in no 2D group has no tag; an element in several groups of its dimension
+keeps the lowest tag; 1D elements that are not edges of the 2D cells, and 0D groups, are left
+out.
 Writing reopens the input, moves its nodes and saves it, so everything but the coordinates is
 the input's own; the file is written to a temporary name and renamed (never half-written).
 """
@@ -22,17 +27,34 @@ GMSH_CELLS = {2: ("triangle", 1), 3: ("quadrilateral", 1), 9: ("triangle", 2),
               10: ("quadrilateral", 2)}
 
 
+# The tags' names in MshMesh and in the files written (dolfinx.io.gmsh.MeshData's names)
+TAG_NAMES = {2: "cell_tags", 1: "facet_tags"}
+
+
 class MeshFileError(ValueError):
     """A mesh file that cannot be read as a 2D triangle or quadrilateral mesh."""
 
 
 @dataclasses.dataclass
 class MshMesh:
-    """A mesh read from a .msh file and the gmsh node tag of each input node (rank 0)."""
+    """A mesh read from a file, the gmsh node tag of each input node (rank 0) and its tags.
+
+    Attributes:
+        mesh: The mesh.
+        node_tags: The gmsh node tag of each row of the array the mesh was made from, on rank 0
+            (``None`` elsewhere and for XDMF input).
+        path: The file read.
+        cell_tags: The cells' tags (``None``: the file has none), named ``cell_tags``.
+        facet_tags: The facets' tags (``None``: the file has none), named ``facet_tags``.
+        physical_groups: The named physical groups of a .msh file, ``{name: (dim, tag)}``.
+    """
 
     mesh: dolfinx.mesh.Mesh
     node_tags: np.ndarray | None
     path: pathlib.Path
+    cell_tags: dolfinx.mesh.MeshTags | None = None
+    facet_tags: dolfinx.mesh.MeshTags | None = None
+    physical_groups: dict = dataclasses.field(default_factory=dict)
 
 
 @contextlib.contextmanager
@@ -49,13 +71,66 @@ def gmsh_session():
 
 
 def _read_rank0(path: pathlib.Path):
-    """Nodes, cells (dolfinx order), cell name and degree from a .msh file."""
+    """Nodes, cells (dolfinx order), cell name, degree and physical groups from a .msh file."""
     with gmsh_session() as gmsh:
         try:
             gmsh.open(str(path))
         except Exception as error:
             raise MeshFileError(f"{path}: not a readable gmsh mesh ({error})") from None
-        return model_arrays(gmsh, path)
+        arrays = model_arrays(gmsh, path)
+        return arrays, model_groups(gmsh, arrays[0])
+
+
+def model_groups(gmsh, node_tags: np.ndarray) -> tuple[np.ndarray | None, tuple | None, dict]:
+    """The physical groups of the current model on the mesh :func:`model_arrays` makes.
+
+    Args:
+        gmsh: The gmsh module, with the model current.
+        node_tags: The sorted gmsh node tags of the mesh's nodes (:func:`model_arrays`' first).
+
+    Returns:
+        ``(cells, facets, groups)``: the 2D physical tag of each cell (-1: none; gmsh's physical
+        tags are positive), or None without 2D groups; ``(vertices, values)``, the facets of
+        the 1D groups as two rows of the mesh's node array and their tags, or None without 1D
+        groups; the named physical groups ``{name: (dim, tag)}``. An element in several groups
+        of its dimension has the lowest tag.
+    """
+    import dolfinx.io.gmsh
+
+    physical = sorted(gmsh.model.getPhysicalGroups(), key=lambda group: group[1])
+    groups, found = {}, {1: [], 2: []}
+    for dim, tag in physical:
+        name = gmsh.model.getPhysicalName(dim, tag)
+        if name:
+            groups[name] = dolfinx.io.gmsh.PhysicalGroup(int(dim), int(tag))
+        for entity in gmsh.model.getEntitiesForPhysicalGroup(dim, tag) if dim in found else []:
+            types, elements, nodes = gmsh.model.mesh.getElements(dim, int(entity))
+            for gmsh_type, ids, enodes in zip(types, elements, nodes, strict=True):
+                count = gmsh.model.mesh.getElementProperties(gmsh_type)[3]
+                found[dim].append((ids, enodes.reshape(-1, count)[:, :2], tag))
+    ids, values, nodes = {}, {}, {}
+    for dim, pieces in found.items():
+        ids[dim], first = np.unique(  # groups in tag order: the first, lowest, tag wins
+            np.concatenate([p[0] for p in pieces] or [np.empty(0, dtype=np.uint64)]),
+            return_index=True)
+        values[dim] = np.concatenate([np.full(len(p[0]), p[2], dtype=np.int32) for p in pieces]
+                                     or [np.empty(0, dtype=np.int32)])[first]
+        nodes[dim] = np.concatenate([p[1] for p in pieces]
+                                    or [np.empty((0, 2), dtype=np.uint64)])[first]
+    cells = None
+    if any(d == 2 for d, _ in physical):
+        _, (all_ids, *_), _ = gmsh.model.mesh.getElements(dim=2)  # model_arrays' cell order
+        order = np.argsort(all_ids)
+        where = np.minimum(np.searchsorted(all_ids, ids[2], sorter=order), len(order) - 1)
+        ours = all_ids[order[where]] == ids[2]
+        cells = np.full(len(all_ids), -1, dtype=np.int32)
+        cells[order[where[ours]]] = values[2][ours]
+    facets = None
+    if any(d == 1 for d, _ in physical):
+        rows = np.minimum(np.searchsorted(node_tags, nodes[1]), len(node_tags) - 1)
+        known = np.all(node_tags[rows] == nodes[1], axis=1)  # not a 1D element off the cells
+        facets = (rows[known].astype(np.int64), values[1][known])
+    return cells, facets, groups
 
 
 def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
@@ -114,14 +189,46 @@ def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMes
     error = comm.bcast(error, root=0)
     if error:
         raise MeshFileError(error)
-    header = comm.bcast(None if data is None else data[3:], root=0)
-    cell, degree = header
+    arrays, (cell_values, facets, groups) = data if comm.rank == 0 else (None, (None,) * 3)
+    cell, degree, groups, has_cells, has_facets = comm.bcast(
+        None if data is None else (*arrays[3:], groups, cell_values is not None,
+                                   facets is not None), root=0
+    )
     if comm.rank == 0:
-        tags, x, cells = data[:3]
+        tags, x, cells = arrays[:3]
     else:
         tags, x, cells = None, np.empty((0, 2)), np.empty((0, 0), dtype=np.int64)
+        facets = (np.empty((0, 2), dtype=np.int64), np.empty(0, dtype=np.int32))
     mesh = create_mesh(comm, cells, x, cell, degree)
-    return MshMesh(mesh, tags, path)
+    cell_tags = _scatter_cell_tags(mesh, cell_values) if has_cells else None
+    facet_tags = _distribute_facet_tags(mesh, *facets) if has_facets else None
+    return MshMesh(mesh, tags, path, cell_tags, facet_tags, groups)
+
+
+def _scatter_cell_tags(mesh: dolfinx.mesh.Mesh, values: np.ndarray | None) -> dolfinx.mesh.MeshTags:
+    """Tags of the local cells (ghosts too) from rank 0's value per input cell (-1: none)."""
+    index = mesh.topology.original_cell_index
+    pieces = mesh.comm.gather(index, root=0)
+    local = mesh.comm.scatter(None if values is None else [values[i] for i in pieces], root=0)
+    cells = np.flatnonzero(local != -1).astype(np.int32)
+    tags = dolfinx.mesh.meshtags(mesh, 2, cells, local[cells])
+    tags.name = TAG_NAMES[2]
+    return tags
+
+
+def _distribute_facet_tags(mesh: dolfinx.mesh.Mesh, vertices: np.ndarray,
+                           values: np.ndarray) -> dolfinx.mesh.MeshTags:
+    """Tags of facets given by two rows of the mesh's input nodes, on their owners."""
+    import dolfinx.graph
+    import dolfinx.io
+
+    mesh.topology.create_connectivity(1, 2)
+    local, local_values = dolfinx.io.distribute_entity_data(mesh, 1, vertices, values)
+    tags = dolfinx.mesh.meshtags_from_entities(
+        mesh, 1, dolfinx.graph.adjacencylist(local), local_values.astype(np.int32, copy=False)
+    )
+    tags.name = TAG_NAMES[1]
+    return tags
 
 
 def gather_coordinates(mesh: dolfinx.mesh.Mesh, num_nodes: int | None = None) -> np.ndarray | None:
