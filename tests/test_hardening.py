@@ -273,3 +273,15 @@ def test_write_failure_on_rank_zero_raises_on_every_rank(suffix):
     assert run.returncode == 0, run.stderr
     assert sorted(re.findall(r"rank (\d) raised: ", run.stdout)) == ["0", "1"], run.stdout
     assert run.stdout.count("output folder does not exist") == 2, run.stdout
+
+
+@pytest.mark.mpi
+def test_chain_rule_pattern_invariant_is_checked(monkeypatch):
+    """Without the target map's own-cell zeros, a Q2 Jacobian does not fit: a clear error."""
+    from ufl_smooth import target
+
+    empty = ([np.empty(0, np.int64)], [np.empty(0, np.int64)], [np.empty(0)])
+    monkeypatch.setattr(target, "own_cell_pattern", lambda *args: empty)
+    with pytest.raises(RuntimeError, match="pattern does not cover"):
+        smoothing_problem(gallery.perturbed_square(7, "quadrilateral", order=2))
+    assert leftover_options("test_") == []

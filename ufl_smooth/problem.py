@@ -145,8 +145,8 @@ def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
     C = B.matMult(M)
     C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
     K.assemble()
-    try:
-        C.axpy(0.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+    try:  # (with 0.0 PETSc skips the addition; C's values are overwritten at every Jacobian)
+        C.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
     except PETSc.Error:
         C.destroy()
         raise RuntimeError("the target map's pattern does not cover the Picard matrix's "
