@@ -184,11 +184,16 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     for source in ("result", "input") if contract else ("result",):
         if source == "input":
             X.x.array[:] = x_input
+        start_figures, start_x = meter(), X.x.array.copy()
         start = time.perf_counter()
         record = improve(X, bcs, orientation, rtol=POLISH_RTOL,
                          petsc_options_prefix=f"{prefix}improve_")
         figures = meter()
-        stages.append(_stage(f"polish from the {source}", start, record, figures))
+        # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315).
+        undone = figures.worst_shape < start_figures.worst_shape
+        if undone:
+            X.x.array[:], figures = start_x, start_figures
+        stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone))
         if not contract or not shortfalls(figures, before):
             return run, stages
     start = time.perf_counter()
