@@ -356,17 +356,18 @@ def test_no_options_left_after_an_exception_in_a_callback(monkeypatch):
 
     X, bc, orientation = setup(gallery.perturbed_square(7, amplitude=0.4))
     calls = {"n": 0}
-    original = module.count_inverted
+    original = module._InversionCheck.__call__  # the check of the trial points
 
     def failing(*args):
         calls["n"] += 1
-        if calls["n"] > 2:  # after the entry checks, i.e. inside the solve
+        if calls["n"] > 2:  # inside the solve (the entry check is quality.count_inverted)
             raise RuntimeError("boom")
         return original(*args)
 
-    monkeypatch.setattr(module, "count_inverted", failing)
+    monkeypatch.setattr(module._InversionCheck, "__call__", failing)
     with pytest.raises(Exception, match="boom|error"):
         improve(X, [bc], orientation, petsc_options_prefix="test_untangle_failing_")
+    assert calls["n"] == 3
     assert leftover_options("test_untangle_failing_") == []
     assert leftover_options("ufl_smooth_improve_") == []
 
@@ -441,6 +442,29 @@ def test_krylov_gives_the_result_of_lu(monkeypatch, mesh_factory, folded, tolera
     assert polished_by("lu", mesh_factory, folded)[2].linear_solver == "lu-mumps"
     assert leftover_options("ufl_smooth_untangle_") == []
     assert leftover_options("ufl_smooth_improve_") == []
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("mesh_factory", [
+    lambda: gallery.swan(13),
+    lambda: gallery.perturbed_square(9, "triangle", amplitude=0.45),
+    lambda: gallery.swan(7, order=2),
+    lambda: gallery.perturbed_square(5, amplitude=0.45, order=2),
+], ids=["Q1-swan", "P1", "Q2-swan", "Q2"])
+def test_the_fast_inversion_check_counts_like_quality(mesh_factory):
+    """``_InversionCheck`` (the trial points' check) agrees with ``quality.count_inverted``."""
+    import ufl_smooth.untangle as module
+
+    X, bc, orientation = setup(mesh_factory())
+    check = module._InversionCheck(X, orientation)
+    rng = np.random.default_rng(7)
+    x0 = X.x.array.copy()
+    counts = []
+    for scale in [0.0, 0.02, 0.05, 0.1]:  # ghosts may disagree: both read the same array
+        X.x.array[:] = x0 + scale * rng.uniform(-1, 1, x0.shape)
+        counts.append(count_inverted(X, orientation))
+        assert check(X) == counts[-1]
+    assert len(set(counts)) > 1
 
 
 def test_an_unknown_linear_solver_is_refused():

@@ -2,7 +2,10 @@
 
 Both energies are written once in UFL (``forms/shape_energy.py``); the residual and Newton's
 matrix are UFL's exact first and second derivatives, solved by PETSc SNES through dolfinx's
-``NonlinearProblem`` with MUMPS LU. Boundary nodes are held by the Dirichlet conditions.
+``NonlinearProblem`` with MUMPS LU, or above ``KRYLOV_THRESHOLD`` unknowns by inexact Newton
+(CG + GAMG, whose set-up and solve grow like N where LU's grow like N^1.4; on a folded
+80,000-triangle square the untangling fell from 141 LU Newton steps, 209 s, to 10, 2.6 s:
+``benchmarks/bench_robust.py``). Boundary nodes are held by the Dirichlet conditions.
 
 * :func:`untangle`: Garanzha et al.'s regularised barrier (Foldover-free maps in 50 lines of
   code, 2021) minimised for a decreasing sequence of eps until no cell is inverted.
@@ -33,7 +36,7 @@ from ufl_smooth.forms.shape_energy import (
 )
 from ufl_smooth.options import options_scope
 from ufl_smooth.orientation import facet_neighbours
-from ufl_smooth.quality import count_inverted, jacobian_determinants
+from ufl_smooth.quality import _jacobian_tables, count_inverted, jacobian_determinants
 
 LU_OPTIONS = {
     "snes_type": "newtonls",
@@ -189,6 +192,39 @@ def _assign(x: PETSc.Vec, X: dolfinx.fem.Function) -> None:
     dolfinx.fem.petsc.assign(x, X)
 
 
+class _InversionCheck:
+    """``quality.count_inverted`` made for many calls on one X (collective).
+
+    The owned cells' dof indices and the derivative tables of ``quality`` (at its points, each
+    distinct point once: a P1 cell's three are one) are set up once, and det J at all points
+    of all cells is one matrix product: the same values, 3 times faster at 2e5 triangles
+    (20 ms against 60) and more with the repeated points dropped.
+    """
+
+    def __init__(self, X: dolfinx.fem.Function, orientation: np.ndarray):
+        V = X.function_space
+        mesh = V.mesh
+        num_owned = mesh.topology.index_map(2).size_local
+        tables = _jacobian_tables(mesh.basix_cell(), mesh.geometry.cmaps[0].degree)
+        rows = tables.transpose(1, 0, 2).reshape(tables.shape[1], -1)
+        tables = tables[:, np.sort(np.unique(rows, axis=0, return_index=True)[1])]
+        points, nodes = tables.shape[1:]
+        dofs = V.dofmap.list[:num_owned]
+        # x[c, 2 j + k] @ product[2 j + k, (a, p, i)] = sum_j dphi_j/dxi_a(p) x_j,i  (k = i)
+        self.index = (2 * dofs[:, :, None] + np.arange(2)).reshape(num_owned, 2 * nodes)
+        self.product = np.einsum("apj,ik->jkapi", tables, np.eye(2)).reshape(
+            2 * nodes, 4 * points)
+        self.orientation = np.reshape(orientation, (-1, 1))
+        self.comm = mesh.comm
+
+    def __call__(self, X: dolfinx.fem.Function) -> int:
+        """Global number of inverted cells of X."""
+        J = (X.x.array[self.index] @ self.product).reshape(len(self.index), 2, -1, 2)
+        det = J[:, 0, :, 0] * J[:, 1, :, 1] - J[:, 1, :, 0] * J[:, 0, :, 1]
+        local = int(np.count_nonzero(np.any(det * self.orientation <= 0.0, axis=1)))
+        return self.comm.allreduce(local, op=MPI.SUM)
+
+
 class _Point:
     """The validity and energies of the point X holds, each computed once per point.
 
@@ -203,6 +239,7 @@ class _Point:
                  valid: bool | None = None):
         self.X, self.orientation = X, orientation
         self.comm = X.function_space.mesh.comm
+        self._count_inverted = _InversionCheck(X, orientation)
         self._x = X.x.array.copy()
         self._valid = valid  # at X now, if the caller knows it
         self._energies: dict[int, float] = {}
@@ -219,10 +256,10 @@ class _Point:
             self._energies = {}
 
     def valid(self) -> bool:
-        """No cell inverted (``quality.count_inverted``; collective)."""
+        """No cell inverted (as ``quality.count_inverted`` says; collective)."""
         self._here()
         if self._valid is None:
-            self._valid = count_inverted(self.X, self.orientation) == 0
+            self._valid = self._count_inverted(self.X) == 0
         return self._valid
 
     def energy(self, form: dolfinx.fem.Form) -> float:
@@ -339,7 +376,8 @@ def untangle(
 
     The energy is ``forms.shape_energy.untangling_energy`` with a target determinant lam per
     cell (:meth:`_Energy.target_sizes`: the input's local size) and eps in units of lam.
-    Each solve is at most ``max_it`` Newton steps (MUMPS LU, backtracking on the energy;
+    Each solve is at most ``max_it`` Newton steps (MUMPS LU or CG + GAMG, see
+    ``linear_solver``; backtracking on the energy;
     after a failed line search the next solve's Hessian is shifted, see
     :func:`_shifted_jacobian`); between solves eps
     follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, 1/10) and
@@ -499,9 +537,9 @@ def improve(
 
     ``w = |F|^2 / (2 D)`` (``forms.shape_energy.polish_density``) is 1 on the ideal cell and
     infinite on a flat one; a large p weights the worst cells. Newton's method (exact UFL
-    Hessian, MUMPS LU) with a backtracking line search on the energy; a trial point with a
-    cell inverted anywhere it is checked is a SNES domain error (and infinite energy), so the
-    line search shortens the step.
+    Hessian, MUMPS LU or CG + GAMG) with a backtracking line search on the energy; a trial
+    point with a cell inverted anywhere it is checked is a SNES domain error (and infinite
+    energy), so the line search shortens the step.
 
     Straight from a poor mesh, Newton on w^8 is dominated by the worst cell and its Hessian
     is indefinite there: steps fold at once and the line search creeps (a perturbed 21 x 21
