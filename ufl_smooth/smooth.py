@@ -190,7 +190,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                          petsc_options_prefix=f"{prefix}improve_")
         figures = meter()
         # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315).
-        undone = figures.worst_shape < start_figures.worst_shape
+        undone = bool(figures.worst_shape < start_figures.worst_shape)
         if undone:
             X.x.array[:], figures = start_x, start_figures
         stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone))
