@@ -33,7 +33,7 @@ from ufl_smooth.coordinates import (
 )
 from ufl_smooth.harmonic import HarmonicRun, solve_harmonic
 from ufl_smooth.options import SOLVERS
-from ufl_smooth.parallel import raise_if_any
+from ufl_smooth.parallel import any_rank, raise_if_any
 from ufl_smooth.quality import collapsed_cells, gather_points, inverted_locations
 from ufl_smooth.target import (
     RENAMED_TARGETS,
@@ -189,8 +189,9 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         record = improve(X, bcs, orientation, rtol=POLISH_RTOL,
                          petsc_options_prefix=f"{prefix}improve_")
         figures = meter()
-        # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315).
-        undone = bool(figures.worst_shape < start_figures.worst_shape)
+        # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315);
+        # from the input, the back-off below keeps what it can.
+        undone = source == "result" and bool(figures.worst_shape < start_figures.worst_shape)
         if undone:
             X.x.array[:], figures = start_x, start_figures
         stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone))
@@ -309,7 +310,8 @@ def smooth(
     after = meter()
     missing = shortfalls(after, before) if contract and method == "robust" else (
         [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-    if stages and stages[-1].get("step") == 0.0:
+    if contract and method == "robust" and not any_rank(
+            mesh.comm, np.any(X.x.array != x_input)):
         missing = ["no placement better than the input was found; the input is returned"]
     valid = after.inverted_cells == 0
     converged = valid and not missing and (method == "robust" or run.converged)
