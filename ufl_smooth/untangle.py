@@ -4,8 +4,9 @@ Both energies are written once in UFL (``forms/shape_energy.py``); the residual 
 matrix are UFL's exact first and second derivatives, solved by PETSc SNES through dolfinx's
 ``NonlinearProblem`` with MUMPS LU, or above ``KRYLOV_THRESHOLD`` unknowns by inexact Newton
 (CG + GAMG, whose set-up and solve grow like N where LU's grow like N^1.4; on a folded
-80,000-triangle square the untangling fell from 141 LU Newton steps, 209 s, to 10, 2.6 s:
-``benchmarks/bench_robust.py``). Boundary nodes are held by the Dirichlet conditions.
+square of 80,000 triangles the untangling fell from 141 LU Newton steps, 91 s, to 10, 2.9 s,
+of 200,000 from 133 steps, 255 s, to 38, 25 s: ``benchmarks/bench_robust.py``). Boundary
+nodes are held by the Dirichlet conditions.
 
 * :func:`untangle`: Garanzha et al.'s regularised barrier (Foldover-free maps in 50 lines of
   code, 2021) minimised for a decreasing sequence of eps until no cell is inverted.
@@ -45,7 +46,9 @@ LU_OPTIONS = {
     "pc_factor_mat_solver_type": "mumps",
 }
 # Above this many unknowns (global, boundary included) the Newton systems are solved by
-# KRYLOV_OPTIONS instead of LU (``linear_solver="auto"``).
+# KRYLOV_OPTIONS instead of LU (``linear_solver="auto"``). Measured on perturbed squares:
+# a tie at 5,000, the polish 1.5 times faster at 10,000 and 20,000; the gmsh corpus (at most
+# 8,152 unknowns) stays on LU.
 KRYLOV_THRESHOLD = 10_000
 # Inexact Newton: CG preconditioned by aggregation AMG (2 x 2 blocks, near null space the rigid
 # motions, see :func:`_near_null_space`) to a relative 1e-2. A CG stopped early (at its
