@@ -58,11 +58,17 @@ def test_smooth_file_keeps_structure(swan_msh):
 
 @pytest.mark.serial
 def test_parallel_command_matches_serial(swan_msh):
+    """The command's parallel read, solve and write give the serial file, to round-off.
+
+    With the paper's method: its Newton iterations agree to round-off. The robust method's
+    stop at their own tolerances, so its agreement is tested to 1e-8 (tests/test_contract.py).
+    """
     serial, parallel = swan_msh.with_name("s.msh"), swan_msh.with_name("p.msh")
-    subprocess.run([str(EXE), str(swan_msh), "-o", str(serial), "-q"], check=True)
+    paper = ["--method", "paper", "-q"]
+    subprocess.run([str(EXE), str(swan_msh), "-o", str(serial), *paper], check=True)
     mpiexec = pathlib.Path(sys.executable).parent / "mpiexec"
-    subprocess.run([str(mpiexec), "-n", "2", str(EXE), str(swan_msh), "-o", str(parallel), "-q"],
-                   check=True, timeout=300)
+    subprocess.run([str(mpiexec), "-n", "2", str(EXE), str(swan_msh), "-o", str(parallel),
+                    *paper], check=True, timeout=300)
     assert np.abs(_read(serial)[1] - _read(parallel)[1]).max() <= 1e-10
 
 

@@ -33,7 +33,7 @@ from ufl_smooth.coordinates import (
 )
 from ufl_smooth.harmonic import HarmonicRun, solve_harmonic
 from ufl_smooth.options import SOLVERS
-from ufl_smooth.parallel import any_rank, raise_if_any
+from ufl_smooth.parallel import raise_if_any
 from ufl_smooth.quality import collapsed_cells, gather_points, inverted_locations
 from ufl_smooth.target import (
     RENAMED_TARGETS,
@@ -310,8 +310,7 @@ def smooth(
     after = meter()
     missing = shortfalls(after, before) if contract and method == "robust" else (
         [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-    if contract and method == "robust" and not any_rank(
-            mesh.comm, np.any(X.x.array != x_input)):
+    if stages and stages[-1].get("step") == 0.0:  # the back-off found nothing but the input
         missing = ["no placement better than the input was found; the input is returned"]
     valid = after.inverted_cells == 0
     converged = valid and not missing and (method == "robust" or run.converged)
