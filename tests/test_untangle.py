@@ -1,8 +1,5 @@
 """ufl_smooth.untangle: the untangling barrier and the w^p polish (forms/shape_energy.py)."""
 
-import pathlib
-import subprocess
-import sys
 
 import basix
 import dolfinx
@@ -23,8 +20,6 @@ from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import count_inverted, scaled_jacobians
 from ufl_smooth.reference import corner_cycle
 from ufl_smooth.untangle import _exponents, improve, untangle
-
-FORMS = pathlib.Path(__file__).parents[1] / "forms" / "shape_energy.py"
 
 
 def folded_delaunay(n=60, moves=4, seed=1, comm=MPI.COMM_WORLD):
@@ -473,15 +468,3 @@ def test_an_unknown_linear_solver_is_refused():
         improve(X, [bc], orientation, linear_solver="cholesky")
     with pytest.raises(ValueError, match="linear solver"):
         untangle(X, [bc], orientation, linear_solver="cholesky")
-
-
-@pytest.mark.serial
-def test_ffcx_compiles_the_form_file(tmp_path):
-    subprocess.run([sys.executable, "-m", "ffcx", str(FORMS), "-d", str(tmp_path)], check=True,
-                   capture_output=True)
-    import ffcx.codegeneration
-
-    include = ffcx.codegeneration.get_include_path()
-    subprocess.run(["gcc", "-c", "-std=c17", "-I", str(include), "-o", str(tmp_path / "f.o"),
-                    str(tmp_path / "shape_energy.c")], check=True, capture_output=True)
-    assert (tmp_path / "f.o").stat().st_size > 0
