@@ -8,9 +8,11 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
    Garanzha et al.'s regularised barrier, until no cell is inverted;
 2. the paper's method from there; its result is kept only if it converged unfolded;
 3. polish: minimise the sum of w^p (Eq. 45's density to a power, with a barrier), which
-   cannot fold a cell and lifts the worst ones;
+   cannot fold a cell and lifts the worst ones; a polish that lowers the worst cell after
+   all is undone;
 4. check the contract (:mod:`ufl_smooth.contract`) against a valid input: if the result is
-   worse anywhere, the polish is tried from the input itself.
+   worse anywhere, the polish is tried from the input itself, and then X steps back along
+   the line to the input until it is no worse (:func:`back_off`).
 """
 
 import dataclasses
