@@ -50,6 +50,10 @@ METHODS = ("robust", "paper")
 # The polish serves the worst cells, not an exact minimiser: a loose stop (fewer Newton steps
 # at the same worst cell on the random Delaunay, horseshoe and annulus grids).
 POLISH_RTOL = 1e-3
+# The polish's exponent: p = 16 beat p = 8 on every corpus mesh tried (worst cell of the
+# two-surface Delaunay mesh 0.758 -> 0.788, t11 0.501 -> 0.532, recombined channel 0.639 ->
+# 0.686); p = 32 was worse on quadrilaterals (t11 0.407, U grid 0.533).
+POLISH_P = 16.0
 
 
 class SmoothingError(RuntimeError):
@@ -188,7 +192,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             X.x.array[:] = x_input
         start_figures, start_x = meter(), X.x.array.copy()
         start = time.perf_counter()
-        record = improve(X, bcs, orientation, rtol=POLISH_RTOL,
+        record = improve(X, bcs, orientation, p=POLISH_P, rtol=POLISH_RTOL,
                          petsc_options_prefix=f"{prefix}improve_")
         figures = meter()
         # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315);
