@@ -211,3 +211,20 @@ def test_another_topology_is_written_without_tags(files):
     with dolfinx.io.XDMFFile(MPI.COMM_WORLD, str(out), "r") as xdmf:
         assert xdmf.read_mesh().topology.index_map(2).size_global == 18
     assert "cell_tags" not in out.read_text()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", ["squares", "quadratic"])
+def test_xdmf_to_msh_carries_the_tags_as_physical_groups(files, name):
+    """An .xdmf input written as .msh (a new file): its tags become physical groups."""
+    size = MPI.COMM_WORLD.size
+    first = files.path / f"to-msh-{name}{size}.xdmf"
+    second = files.path / f"to-msh-{name}{size}.msh"
+    assert main([str(files.path / f"{name}.msh"), "-o", str(first), "-q"]) == 0
+    assert main([str(first), "-o", str(second), "-q"]) == 0
+    again = read_mesh(second)
+    counts = files.counts[name]
+    assert _counts(again.cell_tags, again.mesh) == _expected(counts, CELLS.values())
+    assert _counts(again.facet_tags, again.mesh) == _expected(counts, FACETS.values())
+    lengths = [_measure(again.mesh, again.facet_tags, FACETS[n]) for n in OUTER]
+    assert lengths == pytest.approx([2.0, 2.0, 1.0, 1.0], abs=1e-12)

@@ -72,4 +72,5 @@ def write_mesh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike
     elif source.node_tags is not None or source.path.suffix == ".msh":
         write_msh(source, mesh, path)
     else:
-        write_new_msh(mesh, path)
+        tags = carried_tags(source, mesh)
+        write_new_msh(mesh, path, cell_tags=tags.get(2), facet_tags=tags.get(1))

@@ -275,31 +275,75 @@ def write_msh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike)
     on_rank_zero(mesh.comm, write)
 
 
-def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: int = 1) -> None:
-    """Write a dolfinx mesh as a new .msh file (one discrete surface, one physical group)."""
+def _gathered_entities(mesh: dolfinx.mesh.Mesh, dim: int, tags, default: int | None = None):
+    """(input node indices, tag values) of owned entities of ``dim``, gathered on rank 0.
+
+    With ``default``, every owned entity, the untagged ones with that value; without, the
+    tagged ones only.
+    """
+    size = mesh.topology.index_map(dim).size_local
+    owned = np.flatnonzero(tags.indices < size) if tags is not None else np.empty(0, int)
+    if default is None:
+        entities, values = tags.indices[owned], tags.values[owned]
+    else:
+        entities, values = np.arange(size, dtype=np.int32), np.full(size, default, np.int32)
+        if tags is not None:
+            values[tags.indices[owned]] = tags.values[owned]
+    nodes = dolfinx.mesh.entities_to_geometry(mesh, dim, entities)
+    pieces = mesh.comm.gather((mesh.geometry.input_global_indices[nodes], values), root=0)
+    if mesh.comm.rank != 0:
+        return None, None
+    return (np.concatenate([n for n, _ in pieces]).reshape(-1, nodes.shape[1]),
+            np.concatenate([v for _, v in pieces]))
+
+
+def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: int = 1,
+                  cell_tags=None, facet_tags=None) -> None:
+    """Write a dolfinx mesh as a new .msh file.
+
+    Without tags: one discrete surface in the physical group ``physical``. With ``cell_tags``
+    (and ``facet_tags``), one discrete surface (curve) per tag value, each its physical group
+    of that value; untagged cells go into the group ``physical``.
+    """
     import dolfinx.io.gmsh
 
     x = gather_coordinates(mesh)
-    topology = mesh.geometry.dofmaps[0][: mesh.topology.index_map(2).size_local]
-    cells = mesh.geometry.input_global_indices[topology]
-    cells = mesh.comm.gather(cells, root=0)
+    cells, cell_values = _gathered_entities(mesh, 2, cell_tags, default=physical)
+    facets = (None, None)
+    if facet_tags is not None:
+        mesh.topology.create_connectivity(1, 2)
+        facets = _gathered_entities(mesh, 1, facet_tags)
 
     def write() -> None:
-        nonlocal cells
-        cells = np.concatenate(cells)
         cell, degree = mesh.basix_cell().name, mesh.geometry.cmaps[0].degree
         gmsh_type = {v: k for k, v in GMSH_CELLS.items()}[(cell, degree)]
         perm = dolfinx.io.gmsh.cell_perm_array(dolfinx.mesh.to_type(cell), cells.shape[1])
         inverse = np.argsort(perm)
+        groups = {int(v): cells[cell_values == v] for v in np.unique(cell_values)}
         with atomic_path(pathlib.Path(path)) as tmp, gmsh_session() as gmsh:
             gmsh.model.add("ufl-smooth")
-            surface = gmsh.model.addDiscreteEntity(2)
-            tags = np.arange(1, len(x) + 1)
-            gmsh.model.mesh.addNodes(2, surface, tags, np.column_stack([x, 0 * x[:, 0]]).ravel())
-            gmsh.model.mesh.addElementsByType(
-                surface, gmsh_type, np.arange(1, len(cells) + 1), (cells[:, inverse] + 1).ravel()
-            )
-            gmsh.model.addPhysicalGroup(2, [surface], physical)
+            node_tags = np.arange(1, len(x) + 1)
+            next_element = 1
+            for value, group in groups.items():
+                surface = gmsh.model.addDiscreteEntity(2)
+                if next_element == 1:  # every node on the first surface; elements anywhere
+                    gmsh.model.mesh.addNodes(2, surface, node_tags,
+                                             np.column_stack([x, 0 * x[:, 0]]).ravel())
+                elements = np.arange(next_element, next_element + len(group))
+                next_element += len(group)
+                gmsh.model.mesh.addElementsByType(surface, gmsh_type, elements,
+                                                  (group[:, inverse] + 1).ravel())
+                gmsh.model.addPhysicalGroup(2, [surface], int(value))
+            if facets[0] is not None:
+                line_type = 1 if degree == 1 else 8  # 2- and 3-node lines, vertices first
+                for value in np.unique(facets[1]):
+                    curve = gmsh.model.addDiscreteEntity(1)
+                    group = facets[0][facets[1] == value]
+                    elements = np.arange(next_element, next_element + len(group))
+                    next_element += len(group)
+                    gmsh.model.mesh.addElementsByType(curve, line_type, elements,
+                                                      (group + 1).ravel())
+                    gmsh.model.addPhysicalGroup(1, [curve], int(value))
             gmsh.write(str(tmp))
 
     on_rank_zero(mesh.comm, write)
