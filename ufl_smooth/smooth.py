@@ -172,25 +172,30 @@ def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> d
 
 
 def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,
-            harmonic: dict, prefix: str) -> tuple[HarmonicRun | None, list]:
-    """Stages 1-4 of the robust method (module docstring); X holds the result."""
-    stages = []
-    if meter().inverted_cells:
+            harmonic: dict, prefix: str) -> tuple[HarmonicRun | None, list, MeshQuality]:
+    """Stages 1-4 of the robust method (module docstring); X holds the result.
+
+    Returns the paper's run (``None`` if untangling failed), the stages and X's figures.
+    """
+    stages, figures = [], meter()  # ``figures`` always measures the X of the moment
+    if figures.inverted_cells:
         start = time.perf_counter()
         record = untangle(X, bcs, orientation, petsc_options_prefix=f"{prefix}untangle_")
-        stages.append(_stage("untangle", start, record, meter(), solves=record.solves))
+        figures = meter()
+        stages.append(_stage("untangle", start, record, figures, solves=record.solves))
         if record.inverted_cells:
-            return None, stages
-    valid = X.x.array.copy()
+            return None, stages, figures
+    valid, valid_figures = X.x.array.copy(), figures
     start = time.perf_counter()
     run = solve_harmonic(X, bcs, orientation, petsc_options_prefix=prefix, **harmonic)
-    stages.append(_stage("paper", start, run, meter(), kept=run.converged))
+    figures = meter()
+    stages.append(_stage("paper", start, run, figures, kept=run.converged))
     if not run.converged:
-        X.x.array[:] = valid
+        X.x.array[:], figures = valid, valid_figures
     for source in ("result", "input") if contract else ("result",):
-        if source == "input":
-            X.x.array[:] = x_input
-        start_figures, start_x = meter(), X.x.array.copy()
+        if source == "input":  # only with the contract: the input is valid and unmoved
+            X.x.array[:], figures = x_input, before
+        start_figures, start_x = figures, X.x.array.copy()
         start = time.perf_counter()
         record = improve(X, bcs, orientation, p=POLISH_P, rtol=POLISH_RTOL,
                          petsc_options_prefix=f"{prefix}improve_")
@@ -202,12 +207,13 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             X.x.array[:], figures = start_x, start_figures
         stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone))
         if not contract or not shortfalls(figures, before):
-            return run, stages
+            return run, stages, figures
     start = time.perf_counter()
     step = back_off(X, x_input, meter, before)
+    figures = meter()
     stages.append({"stage": "back off towards the input", "time_s": time.perf_counter() - start,
-                   "converged": step > 0, "iterations": 0, "step": step, **meter().as_dict()})
-    return run, stages
+                   "converged": step > 0, "iterations": 0, "step": step, **figures.as_dict()})
+    return run, stages, figures
 
 
 def back_off(X, x_input: np.ndarray, meter: QualityMeter, before: MeshQuality) -> float:
@@ -309,11 +315,10 @@ def smooth(
     if method == "paper":
         run = solve_harmonic(X, bcs, orientation, petsc_options_prefix=petsc_options_prefix,
                              **harmonic)
-        stages = []
+        stages, after = [], meter()
     else:
-        run, stages = _robust(X, bcs, orientation, meter, before, x_input, contract, harmonic,
-                              petsc_options_prefix)
-    after = meter()
+        run, stages, after = _robust(X, bcs, orientation, meter, before, x_input, contract,
+                                     harmonic, petsc_options_prefix)
     missing = shortfalls(after, before) if contract and method == "robust" else (
         [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
     if stages and stages[-1].get("step") == 0.0:  # the back-off found nothing but the input
