@@ -35,6 +35,10 @@ class MeshFileError(ValueError):
     """A mesh file that cannot be read as a 2D triangle or quadrilateral mesh."""
 
 
+class MixedCellsError(MeshFileError):
+    """Both triangles and quadrilaterals: read by :mod:`ufl_smooth.io.mixed_msh` instead."""
+
+
 @dataclasses.dataclass
 class MshMesh:
     """A mesh read from a file, the gmsh node tag of each input node (rank 0) and its tags.
@@ -146,7 +150,8 @@ def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
     if len(gmsh.model.mesh.getElements(dim=3)[0]) > 0:
         raise MeshFileError(f"{path}: a 3D mesh; ufl-smooth smooths 2D meshes")
     if len(types) > 1:
-        raise MeshFileError(f"{path}: mixed cell types {list(types)} are not supported")
+        raise MixedCellsError(f"{path}: mixed cell types {list(types)}; read it with "
+                              "ufl_smooth.io.mixed_msh.read_mixed_msh")
     gmsh_type, nodes = int(types[0]), nodes[0]
     if gmsh_type not in GMSH_CELLS:
         name = gmsh.model.mesh.getElementProperties(gmsh_type)[0]
@@ -172,9 +177,13 @@ def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
 
 
 def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMesh:
-    """Read every 2D cell of a gmsh .msh file into a ghosted dolfinx mesh."""
+    """Read every 2D cell of a gmsh .msh file into a ghosted dolfinx mesh.
+
+    A file with both triangles and quadrilaterals is read by
+    :func:`ufl_smooth.io.mixed_msh.read_mixed_msh` (its ``mesh`` is a ``MixedMesh``).
+    """
     path = pathlib.Path(path)
-    data, error = None, None
+    data, error, mixed = None, None, False
     if comm.rank == 0:
         try:
             if not path.is_file():
@@ -182,13 +191,19 @@ def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMes
             if path.stat().st_size == 0:
                 raise MeshFileError(f"{path}: the file is empty")
             data = _read_rank0(path)
+        except MixedCellsError:
+            mixed = True
         except MeshFileError as exc:
             error = str(exc)
         except Exception as exc:  # keep the other ranks from waiting on a crashed reader
             error = f"{path}: cannot read the mesh ({type(exc).__name__}: {exc})"
-    error = comm.bcast(error, root=0)
+    error, mixed = comm.bcast((error, mixed), root=0)
     if error:
         raise MeshFileError(error)
+    if mixed:
+        from ufl_smooth.io.mixed_msh import read_mixed_msh
+
+        return read_mixed_msh(path, comm)
     arrays, (cell_values, facets, groups) = data if comm.rank == 0 else (None, (None,) * 3)
     cell, degree, groups, has_cells, has_facets = comm.bcast(
         None if data is None else (*arrays[3:], groups, cell_values is not None,
@@ -259,6 +274,12 @@ def _msh_format(path: pathlib.Path) -> tuple[float, bool]:
 def write_msh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike) -> None:
     """Write ``mesh`` (same topology as ``source.mesh``) as the input file with moved nodes."""
     x = gather_coordinates(mesh, None if source.node_tags is None else len(source.node_tags))
+    write_positions(source, x, mesh.comm, path)
+
+
+def write_positions(source: MshMesh, x: np.ndarray | None, comm: MPI.Comm,
+                    path: str | os.PathLike) -> None:
+    """Write the input file ``source.path`` with its nodes at ``x`` (rank 0; NaN: unmoved)."""
 
     def write() -> None:
         version, binary = _msh_format(source.path)
@@ -272,7 +293,7 @@ def write_msh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike)
             gmsh.option.setNumber("Mesh.SaveAll", 1)
             gmsh.write(str(tmp))
 
-    on_rank_zero(mesh.comm, write)
+    on_rank_zero(comm, write)
 
 
 def _gathered_entities(mesh: dolfinx.mesh.Mesh, dim: int, tags, default: int | None = None):

@@ -1,0 +1,130 @@
+"""gmsh .msh files with both triangles and quadrilaterals, in and out.
+
+Read: every 2D cell, one dolfinx mesh per cell type (:class:`~ufl_smooth.mixed.MixedMesh`),
+both made from the file's nodes (sorted by gmsh tag; nodes of no cell left out). Written: the
+input file itself with its nodes moved (:func:`~ufl_smooth.io.msh.write_positions`), so its
+nodes, elements, numbering, physical groups and .msh version are the input's. Cell and facet
+tags are not made into dolfinx MeshTags for mixed meshes (the .msh output keeps the groups).
+"""
+
+import dataclasses
+import os
+import pathlib
+
+import numpy as np
+from mpi4py import MPI
+
+from ufl_smooth.io.msh import GMSH_CELLS, MeshFileError, gmsh_session, write_positions
+from ufl_smooth.mixed import MixedMesh, create_mixed_mesh
+
+
+@dataclasses.dataclass
+class MixedMshMesh:
+    """A mixed mesh read from a .msh file (``MshMesh``'s fields that apply).
+
+    Attributes:
+        mesh: the mixed mesh.
+        node_tags: the gmsh tag of each node of the common numbering (rank 0; else None).
+        path: the file read.
+        physical_groups: the named physical groups ``{name: (dim, tag)}``.
+    """
+
+    mesh: MixedMesh
+    node_tags: np.ndarray | None
+    path: pathlib.Path
+    physical_groups: dict = dataclasses.field(default_factory=dict)
+    cell_tags: None = None
+    facet_tags: None = None
+
+
+def mixed_model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
+    """(node tags, nodes, {cell name: cells in gmsh numbering}, degree) of the current model."""
+    tags, coords, _ = gmsh.model.mesh.getNodes()
+    types, _, nodes = gmsh.model.mesh.getElements(dim=2)
+    if len(gmsh.model.mesh.getElements(dim=3)[0]) > 0:
+        raise MeshFileError(f"{path}: a 3D mesh; ufl-smooth smooths 2D meshes")
+    coords = coords.reshape(-1, 3)
+    if not np.all(np.isfinite(coords)):
+        raise MeshFileError(f"{path}: node coordinates contain NaN or infinity")
+    if np.ptp(coords[:, 2]) > 0.0:
+        raise MeshFileError(f"{path}: nodes are not in a plane z = const; a 2D mesh is needed")
+    order = np.argsort(tags)
+    tags = tags[order]
+    cells, degrees = {}, set()
+    for gmsh_type, block in zip(types, nodes, strict=True):
+        if int(gmsh_type) not in GMSH_CELLS:
+            name = gmsh.model.mesh.getElementProperties(int(gmsh_type))[0]
+            raise MeshFileError(f"{path}: unsupported cell type '{name}' (gmsh type "
+                                f"{int(gmsh_type)})")
+        name, degree = GMSH_CELLS[int(gmsh_type)]
+        degrees.add(degree)
+        count = gmsh.model.mesh.getElementProperties(int(gmsh_type))[3]
+        block = block.reshape(-1, count)
+        index = np.searchsorted(tags, block)
+        if np.any(index >= len(tags)) or np.any(tags[np.minimum(index, len(tags) - 1)] != block):
+            raise MeshFileError(f"{path}: cells refer to missing nodes")
+        cells[name] = index
+    if len(degrees) > 1:
+        raise MeshFileError(f"{path}: cells of degrees {sorted(degrees)} in one mesh are not "
+                            "supported")
+    used = np.unique(np.concatenate([c.ravel() for c in cells.values()]))
+    renumber = np.full(len(tags), -1, dtype=np.int64)
+    renumber[used] = np.arange(len(used))
+    cells = {name: renumber[c] for name, c in cells.items()}
+    return tags[used], coords[order][used, :2], cells, degrees.pop()
+
+
+def read_mixed_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MixedMshMesh:
+    """Read a .msh file of triangles and quadrilaterals (collective; ValueError on all ranks)."""
+    from ufl_smooth.io.msh import model_groups
+
+    path = pathlib.Path(path)
+    data, error = None, None
+    if comm.rank == 0:
+        try:
+            with gmsh_session() as gmsh:
+                try:
+                    gmsh.open(str(path))
+                except Exception as exc:
+                    raise MeshFileError(f"{path}: not a readable gmsh mesh ({exc})") from None
+                data = mixed_model_arrays(gmsh, path)
+                groups = model_groups(gmsh, data[0])[2]
+        except MeshFileError as exc:
+            error = str(exc)
+        except Exception as exc:  # keep the other ranks from waiting on a crashed reader
+            error = f"{path}: cannot read the mesh ({type(exc).__name__}: {exc})"
+    error = comm.bcast(error, root=0)
+    if error:
+        raise MeshFileError(error)
+    tags, x, cells, degree = data if comm.rank == 0 else (None, None, None, None)
+    degree, groups = comm.bcast((degree, groups if comm.rank == 0 else None), root=0)
+    try:
+        mesh = create_mixed_mesh(comm, x, cells, degree)
+    except ValueError as exc:
+        raise MeshFileError(f"{path}: {exc}") from None
+    return MixedMshMesh(mesh, tags, path, groups)
+
+
+def gather_mixed_coordinates(mesh: MixedMesh) -> np.ndarray | None:
+    """The node positions on rank 0 in the common numbering (from every part's owned nodes)."""
+    pieces = []
+    for part in mesh.parts:
+        geometry = part.geometry
+        owned = geometry.index_map().size_local
+        pieces.append((geometry.input_global_indices[:owned], geometry.x[:owned, :2]))
+    gathered = mesh.comm.gather(pieces, root=0)
+    if mesh.comm.rank != 0:
+        return None
+    x = np.full((mesh.num_nodes, 2), np.nan)
+    for rank in gathered:
+        for indices, values in rank:
+            x[indices] = values
+    return x
+
+
+def write_mixed_msh(source: MixedMshMesh, mesh: MixedMesh, path: str | os.PathLike) -> None:
+    """Write ``mesh`` (``source.mesh``'s topology) as the input file with moved nodes."""
+    path = pathlib.Path(path)
+    if path.suffix != ".msh":
+        raise ValueError(f"{path}: mixed meshes are written as .msh only")
+    write_positions(source, gather_mixed_coordinates(mesh), mesh.comm, path)
