@@ -35,7 +35,7 @@ from ufl_smooth.coordinates import (
 )
 from ufl_smooth.harmonic import HarmonicRun, solve_harmonic
 from ufl_smooth.options import SOLVERS
-from ufl_smooth.parallel import raise_if_any
+from ufl_smooth.parallel import any_rank, raise_if_any
 from ufl_smooth.quality import collapsed_cells, gather_points, inverted_locations
 from ufl_smooth.target import (
     RENAMED_TARGETS,
@@ -172,37 +172,50 @@ def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> d
 
 
 def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,
-            harmonic: dict, prefix: str) -> tuple[HarmonicRun | None, list, MeshQuality]:
+            harmonic: dict | None, prefix: str, energies: tuple = (untangle, improve),
+            ) -> tuple[HarmonicRun | None, list, MeshQuality]:
     """Stages 1-4 of the robust method (module docstring); X holds the result.
 
-    Returns the paper's run (``None`` if untangling failed), the stages and X's figures.
+    ``energies`` are the untangle and polish solvers (``ufl_smooth.mixed_energy``'s for a
+    mixed mesh, whose X is a ``MixedField``); ``harmonic=None`` skips the paper's stage.
+    Returns the paper's run (``None`` if untangling failed or it was skipped), the stages
+    and X's figures.
     """
+    untangle_stage, improve_stage = energies
     stages, figures = [], meter()  # ``figures`` always measures the X of the moment
+    run = None
     if figures.inverted_cells:
         start = time.perf_counter()
-        record = untangle(X, bcs, orientation, petsc_options_prefix=f"{prefix}untangle_")
+        record = untangle_stage(X, bcs, orientation,
+                                petsc_options_prefix=f"{prefix}untangle_")
         figures = meter()
         stages.append(_stage("untangle", start, record, figures, solves=record.solves))
         if record.inverted_cells:
             return None, stages, figures
-    valid, valid_figures = X.x.array.copy(), figures
-    start = time.perf_counter()
-    run = solve_harmonic(X, bcs, orientation, petsc_options_prefix=prefix, **harmonic)
-    figures = meter()
-    stages.append(_stage("paper", start, run, figures, kept=run.converged))
-    if not run.converged:
-        X.x.array[:], figures = valid, valid_figures
-    for source in ("result", "input") if contract else ("result",):
+    if harmonic is not None:
+        valid, valid_figures = X.x.array.copy(), figures
+        start = time.perf_counter()
+        run = solve_harmonic(X, bcs, orientation, petsc_options_prefix=prefix, **harmonic)
+        figures = meter()
+        stages.append(_stage("paper", start, run, figures, kept=run.converged))
+        if not run.converged:
+            X.x.array[:], figures = valid, valid_figures
+    # Where no stage has moved X, the polish from the result is the polish from the input:
+    # it is not undone (that would hand back the input as a success), nor run twice.
+    comm = X.comm if hasattr(X, "comm") else X.function_space.mesh.comm
+    from_input = contract and not any_rank(comm, not np.array_equal(X.x.array, x_input))
+    for source in ("result", "input") if contract and not from_input else ("result",):
         if source == "input":  # only with the contract: the input is valid and unmoved
             X.x.array[:], figures = x_input, before
         start_figures, start_x = figures, X.x.array.copy()
         start = time.perf_counter()
-        record = improve(X, bcs, orientation, p=POLISH_P, rtol=POLISH_RTOL,
-                         petsc_options_prefix=f"{prefix}improve_")
+        record = improve_stage(X, bcs, orientation, p=POLISH_P, rtol=POLISH_RTOL,
+                               petsc_options_prefix=f"{prefix}improve_")
         figures = meter()
         # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315);
         # from the input, the back-off below keeps what it can.
-        undone = source == "result" and bool(figures.worst_shape < start_figures.worst_shape)
+        undone = (source == "result" and not from_input
+                  and bool(figures.worst_shape < start_figures.worst_shape))
         if undone:
             X.x.array[:], figures = start_x, start_figures
         stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone))
@@ -232,6 +245,12 @@ def back_off(X, x_input: np.ndarray, meter: QualityMeter, before: MeshQuality) -
     return 0.0
 
 
+def _is_mixed(mesh) -> bool:
+    from ufl_smooth.mixed import MixedMesh
+
+    return isinstance(getattr(mesh, "mesh", mesh), MixedMesh)
+
+
 def smooth(
     mesh,
     *,
@@ -257,8 +276,10 @@ def smooth(
 
     Args:
         mesh: a triangle or quadrilateral mesh (any degree) or a gmsh ``MeshData``, gdim 2 or
-            gdim 3 with all z equal, ghosted by shared facets in parallel. It is not modified
-            unless ``in_place``.
+            gdim 3 with all z equal, ghosted by shared facets in parallel; or a mixed
+            triangle/quadrilateral ``ufl_smooth.mixed.MixedMesh`` (robust method only, see
+            :func:`ufl_smooth.mixed_smooth.smooth_mixed`). It is not modified unless
+            ``in_place``.
         method: ``robust`` (untangle, the paper's method, polish, no-worse check) or
             ``paper`` (the paper's method alone).
         target: the paper's target rule: ``auto``, ``neighbour``, ``paper-triangle``,
@@ -286,6 +307,12 @@ def smooth(
         boundary: the old name of ``ghost`` (deprecated).
     """
     start = time.perf_counter()
+    if _is_mixed(mesh):  # triangles and quadrilaterals: ufl_smooth.mixed_smooth
+        from ufl_smooth.mixed_smooth import smooth_mixed
+
+        return smooth_mixed(mesh, method=method, boundary_displacement=boundary_displacement,
+                            in_place=in_place, petsc_options_prefix=petsc_options_prefix,
+                            strict=strict)
     if boundary is not None:
         warnings.warn("smooth(boundary=...) is now smooth(ghost=...)", DeprecationWarning,
                       stacklevel=2)
@@ -357,8 +384,9 @@ def failure_message(result: SmoothResult) -> str:
         why.append(f"{result.inverted_cells_after} inverted cells remain, at {where}")
     if result.shortfalls and not result.inverted_cells_after:
         why.append("worse than the input: " + "; ".join(result.shortfalls))
-    return (f"not converged after {result.iterations} iterations ({'; '.join(why)}, "
-            f"|F|/|F0| = {last:.2e})")
+    residual = f", |F|/|F0| = {last:.2e}" if history else ""  # no paper stage: no residual
+    return (f"not converged after {result.iterations} iterations ({'; '.join(why)}"
+            f"{residual})")
 
 
 def _report_failure(result: SmoothResult, strict: bool) -> None:

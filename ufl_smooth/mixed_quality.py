@@ -1,0 +1,83 @@
+"""Quality of mixed meshes: each part measured by :mod:`ufl_smooth.quality`, then combined.
+
+Inverted cells (det J at nodes and quadrature points) and the smoothness functional are
+summed over the parts; the worst shape (mean ratio of triangles, min corner scaled Jacobian of
+quadrilaterals) and the angles are the extremes over the parts.
+"""
+
+import numpy as np
+from mpi4py import MPI
+
+from ufl_smooth.contract import MeshQuality
+from ufl_smooth.mixed import MixedField
+from ufl_smooth.quality import (
+    SmoothnessFunctional,
+    corner_angles,
+    count_inverted,
+    inverted_locations,
+    scaled_jacobians,
+    worst_cells,
+    worst_shapes,
+)
+
+
+def _extreme(comm: MPI.Comm, values: list[np.ndarray], op) -> float:
+    local = [v.min(initial=np.inf) if op is MPI.MIN else v.max(initial=-np.inf)
+             for v in values]
+    pick = min if op is MPI.MIN else max
+    return comm.allreduce(float(pick(local)), op=op)
+
+
+class MixedQualityMeter:
+    """:class:`~ufl_smooth.contract.QualityMeter` for a mixed field (collective).
+
+    Measures the global vector's values (they are copied into the parts first).
+    """
+
+    def __init__(self, field: MixedField, equilateral: bool = True):
+        self.field = field
+        self._smoothness = [SmoothnessFunctional(X, equilateral=equilateral)
+                            for X in field.parts]
+
+    def pairs(self):
+        """(X, orientation) of each part."""
+        return zip(self.field.parts, self.field.orientations, strict=True)
+
+    def __call__(self) -> MeshQuality:
+        """The figures of the field now."""
+        self.field.to_parts()
+        comm = self.field.comm
+        return MeshQuality(
+            inverted_cells=sum(count_inverted(X, o) for X, o in self.pairs()),
+            nsf=sum(s.value() for s in self._smoothness),
+            worst_shape=_extreme(comm, [worst_shapes(X, o) for X, o in self.pairs()], MPI.MIN),
+            min_angle_deg=_extreme(comm, [corner_angles(X) for X, _ in self.pairs()], MPI.MIN),
+        )
+
+    def summary(self) -> dict:
+        """``quality.summary``'s figures, and the worst shape per cell type."""
+        self.field.to_parts()
+        comm = self.field.comm
+        angles = [corner_angles(X) for X, _ in self.pairs()]
+        figures = {
+            "inverted_cells": sum(count_inverted(X, o) for X, o in self.pairs()),
+            "min_angle_deg": _extreme(comm, angles, MPI.MIN),
+            "max_angle_deg": _extreme(comm, angles, MPI.MAX),
+            "min_scaled_jacobian": _extreme(
+                comm, [scaled_jacobians(X, o) for X, o in self.pairs()], MPI.MIN),
+        }
+        for X, o in self.pairs():
+            name = X.function_space.mesh.basix_cell().name
+            figures[f"worst_shape_{name}"] = _extreme(comm, [worst_shapes(X, o)], MPI.MIN)
+        return figures
+
+    def inverted_locations(self, count: int = 5) -> list:
+        """Centres of up to ``count`` inverted cells over all parts and ranks."""
+        self.field.to_parts()
+        found = [xy for X, o in self.pairs() for xy in inverted_locations(X, o, count)]
+        return found[:count]
+
+    def worst_cells(self, count: int = 5) -> list:
+        """(scaled Jacobian, x, y) of the ``count`` worst cells over all parts, worst first."""
+        self.field.to_parts()
+        return sorted(sum((worst_cells(X, o, count) for X, o in self.pairs()), []))[:count]
