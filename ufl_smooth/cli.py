@@ -168,6 +168,14 @@ def _check_plot_options(args) -> None:
                        f"{args.dpi or 120} dpi is over {MAX_PLOT_PIXELS} pixels a side")
 
 
+def _check_mixed_options(args, output: pathlib.Path) -> None:
+    """What mixed meshes do not have yet: other output formats than .msh, --plot."""
+    if output.suffix != ".msh":
+        raise CliError(f"{output}: mixed triangle/quadrilateral meshes are written as .msh only")
+    if args.plot is not None:
+        raise CliError("--plot is not available for mixed triangle/quadrilateral meshes yet")
+
+
 def _write_json(path: pathlib.Path, data: dict) -> None:
     from ufl_smooth.io import atomic_path
 
@@ -187,6 +195,8 @@ def run_smooth(argv: list[str]) -> int:
         raise CliError("--rtol must be positive and --max-it at least 1")
     _check_plot_options(args)
     source = read_mesh(args.input)
+    if hasattr(source.mesh, "parts"):  # a mixed triangle/quadrilateral mesh
+        _check_mixed_options(args, output)
     with warnings.catch_warnings():  # the CLI reports a failure itself
         warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
         warnings.simplefilter("ignore", DeprecationWarning)
@@ -237,6 +247,10 @@ def run_quality(argv: list[str]) -> int:
     if args.worst < 0:
         raise CliError("ufl-smooth quality: --worst must be 0 or more")
     mesh = read_mesh(args.input).mesh
+    if hasattr(mesh, "parts"):  # a mixed triangle/quadrilateral mesh
+        from ufl_smooth.mixed_quality import print_quality
+
+        return print_quality(args.input, mesh, args.worst)
     check_mesh(mesh)
     X = coordinate_function(mesh)
     orientation = mesh_orientation(X)

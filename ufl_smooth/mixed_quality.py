@@ -81,3 +81,36 @@ class MixedQualityMeter:
         """(scaled Jacobian, x, y) of the ``count`` worst cells over all parts, worst first."""
         self.field.to_parts()
         return sorted(sum((worst_cells(X, o, count) for X, o in self.pairs()), []))[:count]
+
+
+def print_quality(path, mesh, worst: int = 5) -> int:
+    """``ufl-smooth quality`` for a mixed mesh: print the figures (rank 0); the exit status."""
+    field = MixedField(mesh)
+    try:
+        meter = MixedQualityMeter(field, equilateral=False)
+        plain = meter().nsf
+        equilateral = MixedQualityMeter(field)().nsf
+        figures = meter.summary()
+        cells = meter.worst_cells(worst)
+        inverted = meter.inverted_locations(worst)
+    finally:
+        field.destroy()
+    if mesh.comm.rank == 0:
+        counts = ", ".join(f"{part.topology.index_map(2).size_global} {name}"
+                           for part, name in zip(mesh.parts, mesh.cell_names(), strict=True))
+        print(f"{path}: {mesh.num_cells()} cells ({counts}), degree {mesh.degree}")
+        print(f"smoothness functional (Eq. 45): {plain:.6g} (equilateral reference: "
+              f"{equilateral:.6g})")
+        left_out = figures["inverted_cells"] - len(inverted)
+        print(f"inverted cells: {figures['inverted_cells']}"
+              + "".join(f"\n  inverted at ({x:.6g}, {y:.6g})" for x, y in inverted)
+              + (f"\n  ... and {left_out} more" if left_out > 0 else ""))
+        print(f"angles: min {figures['min_angle_deg']:.2f} deg, "
+              f"max {figures['max_angle_deg']:.2f} deg")
+        print(f"worst shape: triangles (mean ratio) {figures['worst_shape_triangle']:.4f}, "
+              f"quadrilaterals (min scaled Jacobian) "
+              f"{figures['worst_shape_quadrilateral']:.4f}")
+        print(f"scaled Jacobian: min {figures['min_scaled_jacobian']:.4f}; worst cells:")
+        for value, x, y in cells:
+            print(f"  {value:8.4f} at ({x:.6g}, {y:.6g})")
+    return 3 if figures["inverted_cells"] > 0 else 0

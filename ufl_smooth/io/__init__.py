@@ -67,7 +67,11 @@ def write_mesh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike
     path = pathlib.Path(path)
     if path.suffix not in SUFFIXES:
         raise ValueError(f"{path}: unknown output format (use {', '.join(SUFFIXES)})")
-    if path.suffix != ".msh":
+    if hasattr(source.mesh, "parts"):  # a mixed triangle/quadrilateral mesh: .msh only
+        from ufl_smooth.io.mixed_msh import write_mixed_msh
+
+        write_mixed_msh(source, mesh, path)
+    elif path.suffix != ".msh":
         write_xdmf_or_vtx(mesh, path, carried_tags(source, mesh))
     elif source.node_tags is not None or source.path.suffix == ".msh":
         write_msh(source, mesh, path)

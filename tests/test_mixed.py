@@ -1,0 +1,308 @@
+"""Mixed triangle/quadrilateral meshes: .msh in and out, quality, the robust method, MPI.
+
+The meshes are gmsh's own (``ufl_smooth.corpus``): the DFG channel recombined with leftover
+triangles, a transfinite quad block next to an unstructured triangle block with a hole, the
+cylinder's boundary layer (quads) in triangles, and the recombined channel at order 2 (built
+here: curved on the cylinder); each clean and with interior nodes pushed across a neighbour.
+"""
+
+import pathlib
+import subprocess
+import sys
+import warnings
+
+import dolfinx
+import numpy as np
+import pytest
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import ufl_smooth
+from ufl_smooth import corpus
+from ufl_smooth.contract import MeshQuality, shortfalls
+from ufl_smooth.forms.shape_energy import polish_energy, untangling_energy
+from ufl_smooth.io import gmsh_session, read_mesh, write_mesh
+from ufl_smooth.io.mixed_msh import MixedMshMesh
+from ufl_smooth.mixed import GlobalSystem, MixedField, MixedMesh
+from ufl_smooth.mixed_energy import _MixedEnergy
+from ufl_smooth.mixed_quality import MixedQualityMeter
+
+CASES = ["dfg-mixed", "tfi-unstructured-mixed", "boundary-layer", "dfg-mixed-p2"]
+PARALLEL = {"dfg-mixed", "dfg-mixed-p2"}
+
+
+def _build_p2(folder: pathlib.Path) -> tuple:
+    """The recombined DFG channel (leftover triangles) at order 2, clean and folded."""
+    with gmsh_session() as gmsh:
+        gmsh.model.add("dfg-mixed-p2")
+        meta = corpus.dfg_mixed(gmsh, h=0.08)
+        gmsh.model.mesh.setOrder(2)
+        clean = corpus._record(gmsh, "dfg-mixed-p2", folder / "dfg-mixed-p2.msh", False,
+                               "order 2", (), meta)
+        moved = corpus._fold(gmsh)
+        folded = corpus._record(gmsh, "dfg-mixed-p2-folded", folder /
+                                "dfg-mixed-p2-folded.msh", True, "order 2, folded", moved, meta)
+    return clean, folded
+
+
+@pytest.fixture(scope="module")
+def meshes(tmp_path_factory):
+    """Every case clean and folded: name -> (clean record, folded record)."""
+    name = str(tmp_path_factory.mktemp("mixed")) if MPI.COMM_WORLD.rank == 0 else None
+    folder = pathlib.Path(MPI.COMM_WORLD.bcast(name))
+    records = {}
+    for case in CASES[:-1]:
+        records[case] = corpus.build_pair(case, folder, **corpus.SMALL[case])
+    records["dfg-mixed-p2"] = corpus._on_rank0(MPI.COMM_WORLD, _build_p2, folder)
+    return records
+
+
+def _marks(names):
+    return [pytest.param(n, marks=pytest.mark.mpi) if n in PARALLEL else n for n in names]
+
+
+def all_nodes(mesh: MixedMesh) -> np.ndarray:
+    """Every node position in the common numbering, on every rank."""
+    pieces = []
+    for part in mesh.parts:
+        geometry = part.geometry
+        owned = geometry.index_map().size_local
+        pieces.append((geometry.input_global_indices[:owned], geometry.x[:owned, :2]))
+    x = np.full((mesh.num_nodes, 2), np.nan)
+    for rank in mesh.comm.allgather(pieces):
+        for indices, values in rank:
+            x[indices] = values
+    return x
+
+
+def _smooth(path, comm=MPI.COMM_WORLD, **kwargs):
+    source = read_mesh(path, comm)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
+        result = ufl_smooth.smooth(source, **kwargs)
+    x0, x1 = all_nodes(source.mesh), all_nodes(result.mesh)
+    fixed = source.mesh.fixed
+    assert np.abs(x1[fixed] - x0[fixed]).max() <= 1e-12  # the boundary stays put
+    return source, result
+
+
+def _gmsh_mesh(path) -> dict:
+    """Node tags and positions, elements by type and physical groups of a .msh file."""
+    with gmsh_session() as gmsh:
+        gmsh.open(str(path))
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        order = np.argsort(tags)
+        types, elements, nodes = gmsh.model.mesh.getElements()
+        groups = {(d, t): (gmsh.model.getPhysicalName(d, t),
+                           sorted(gmsh.model.getEntitiesForPhysicalGroup(d, t)))
+                  for d, t in gmsh.model.getPhysicalGroups()}
+        return {"tags": tags[order], "x": coords.reshape(-1, 3)[order],
+                "elements": {int(k): (e, n) for k, e, n in zip(types, elements, nodes,
+                                                               strict=True)},
+                "groups": groups}
+
+
+def test_reader_makes_one_mesh_per_cell_type(meshes):
+    for case, (clean, folded) in meshes.items():
+        for record in (clean, folded):
+            source = read_mesh(record.path)
+            assert isinstance(source, MixedMshMesh)
+            mesh = source.mesh
+            assert mesh.cell_names() == ["quadrilateral", "triangle"], case
+            assert mesh.num_cells() == record.cells and mesh.num_nodes == record.nodes
+            assert mesh.degree == record.order
+            # the boundary: gmsh's own node tags on edges of one cell (the corpus' count)
+            if MPI.COMM_WORLD.rank == 0:
+                with gmsh_session() as gmsh:
+                    gmsh.open(str(record.path))
+                    boundary = corpus.boundary_node_tags(gmsh)
+                assert np.array_equal(np.sort(source.node_tags[mesh.fixed]), boundary)
+
+
+@pytest.mark.parametrize("case", _marks(CASES))
+def test_inverted_cells_agree_with_gmsh_count(meshes, case):
+    """Our inverted-cell count (dolfinx, per part) equals the corpus' count (gmsh's basis)."""
+    for record in meshes[case]:
+        field = MixedField(read_mesh(record.path).mesh)
+        figures = MixedQualityMeter(field)()
+        assert figures.inverted_cells == record.inverted
+        field.destroy()
+
+
+@pytest.mark.mpi
+def test_quality_is_the_extreme_over_the_cell_types(meshes):
+    field = MixedField(read_mesh(meshes["dfg-mixed"][0].path).mesh)
+    meter = MixedQualityMeter(field)
+    figures, summary = meter(), meter.summary()
+    shapes = [summary["worst_shape_triangle"], summary["worst_shape_quadrilateral"]]
+    assert figures.worst_shape == min(shapes)
+    assert 0.0 < summary["min_scaled_jacobian"] <= summary["worst_shape_quadrilateral"]
+    assert summary["min_angle_deg"] == figures.min_angle_deg < 90 < summary["max_angle_deg"]
+    field.destroy()
+
+
+def _taylor(field: MixedField, energies, h0: float) -> tuple[np.ndarray, np.ndarray]:
+    """Convergence orders of the energy's residual and of the residual's Jacobian."""
+    setup = _MixedEnergy(field)
+    E, F, H = setup.forms(energies(setup))
+    system = GlobalSystem(field, F, H)
+    x0 = field.vector.copy()
+    rng = np.random.default_rng(7 + field.comm.rank)
+    dx = x0.duplicate()
+    dx.array[:] = rng.uniform(-1.0, 1.0, len(dx.array)) * h0
+    dx.array[field.fixed_local] = 0.0
+
+    def energy(x):
+        field.to_parts(x)
+        return field.comm.allreduce(sum(dolfinx.fem.assemble_scalar(e) for e in E))
+
+    b0, bh, Jdx, xh = x0.duplicate(), x0.duplicate(), x0.duplicate(), x0.duplicate()
+    system.residual(x0, b0)
+    system.jacobian(x0, system.A)
+    system.A.mult(dx, Jdx)
+    e0, g = energy(x0), b0.dot(dx)
+    first, second = [], []
+    for h in 0.5 ** np.arange(1, 6):
+        x0.copy(xh)
+        xh.axpy(h, dx)
+        first.append(abs(energy(xh) - e0 - h * g))
+        system.residual(xh, bh)
+        bh.axpy(-1.0, b0)
+        bh.axpy(-h, Jdx)
+        second.append(bh.norm())
+    for v in (x0, dx, b0, bh, Jdx, xh):
+        v.destroy()
+    system.destroy()
+    return np.log2(np.array(first[:-1]) / first[1:]), np.log2(np.array(second[:-1]) / second[1:])
+
+
+@pytest.mark.parametrize("case", _marks(["dfg-mixed", "dfg-mixed-p2"]))
+@pytest.mark.parametrize("energy", ["polish", "untangle"])
+def test_taylor_global_jacobian(meshes, case, energy):
+    """The global residual and Hessian are the energy's exact derivatives (order 2)."""
+    field = MixedField(read_mesh(meshes[case][1 if energy == "untangle" else 0].path).mesh)
+
+    def energies(setup):
+        if energy == "polish":
+            p = setup.constants(4.0)
+            return [polish_energy(X, s.o, q, s.cellname, s.degree, s.interior)
+                    for X, s, q in zip(field.parts, setup.parts, p, strict=True)]
+        lams = [s.target_sizes(X) for s, X in zip(setup.parts, field.parts, strict=True)]
+        eps, theta = setup.constants(0.3), setup.constants(1 / 128)
+        return [untangling_energy(X, s.o, lam, e, t, s.cellname, s.degree, s.interior)
+                for X, s, lam, e, t in zip(field.parts, setup.parts, lams, eps, theta,
+                                           strict=True)]
+
+    first, second = _taylor(field, energies, 2e-3)
+    field.destroy()
+    assert np.all(first[-2:] >= 1.9), first
+    assert np.all(second[-2:] >= 1.9), second
+
+
+@pytest.mark.parametrize("case", _marks(CASES))
+def test_clean_mixed_mesh_comes_out_valid_and_no_worse(meshes, case):
+    _, result = _smooth(meshes[case][0].path)
+    assert result.converged, result.shortfalls
+    assert result.inverted_cells_after == 0
+    before, after = (MeshQuality(**q) for q in (result.quality_before, result.quality_after))
+    assert not shortfalls(after, before)
+    assert after.nsf < before.nsf  # smoothed, not handed back unchanged
+
+
+@pytest.mark.parametrize("case", _marks(CASES))
+def test_folded_mixed_mesh_comes_out_valid(meshes, case):
+    source, result = _smooth(meshes[case][1].path)
+    assert result.inverted_cells_before > 0
+    assert result.converged and result.inverted_cells_after == 0
+    assert result.stages[0]["stage"] == "untangle"
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("case", ["dfg-mixed", "dfg-mixed-p2"])
+def test_serial_equals_parallel(meshes, case):
+    """All ranks together give the nodes that one rank alone gives."""
+    path = meshes[case][1].path
+    _, world = _smooth(path)
+    _, alone = _smooth(path, MPI.COMM_SELF, petsc_options_prefix=f"self{MPI.COMM_WORLD.rank}_")
+    assert world.converged and alone.converged
+    assert np.abs(all_nodes(world.mesh) - all_nodes(alone.mesh)).max() <= 1e-10
+
+
+@pytest.mark.mpi
+def test_msh_round_trip_keeps_nodes_elements_and_groups(meshes, tmp_path_factory):
+    record = meshes["dfg-mixed-p2"][1]
+    name = str(tmp_path_factory.mktemp("out")) if MPI.COMM_WORLD.rank == 0 else None
+    folder = pathlib.Path(MPI.COMM_WORLD.bcast(name))
+    source, result = _smooth(record.path)
+    write_mesh(source, source.mesh, folder / "same.msh")
+    write_mesh(source, result.mesh, folder / "smoothed.msh")
+    if MPI.COMM_WORLD.rank == 0:
+        original = _gmsh_mesh(record.path)
+        for name in ("same.msh", "smoothed.msh"):
+            copy = _gmsh_mesh(folder / name)
+            assert np.array_equal(copy["tags"], original["tags"])
+            assert copy["groups"] == original["groups"]
+            assert copy["elements"].keys() == original["elements"].keys()
+            for kind, (elements, nodes) in original["elements"].items():
+                assert np.array_equal(copy["elements"][kind][0], elements)
+                assert np.array_equal(copy["elements"][kind][1], nodes)
+        assert np.array_equal(_gmsh_mesh(folder / "same.msh")["x"], original["x"])
+        moved = _gmsh_mesh(folder / "smoothed.msh")["x"][:, :2]
+        x = np.full((len(original["tags"]), 2), np.nan)
+        used = np.searchsorted(original["tags"], source.node_tags)
+        x[used] = all_nodes(result.mesh)
+        assert np.abs(moved[used] - x[used]).max() <= 1e-12
+    else:
+        all_nodes(result.mesh)
+    # read back: the same mesh, valid
+    again = read_mesh(folder / "smoothed.msh")
+    assert np.abs(all_nodes(again.mesh) - all_nodes(result.mesh)).max() <= 1e-12
+    field = MixedField(again.mesh)
+    assert MixedQualityMeter(field)().inverted_cells == 0
+    field.destroy()
+
+
+@pytest.mark.mpi
+def test_paper_method_is_refused_on_mixed_meshes(meshes):
+    source = read_mesh(meshes["dfg-mixed"][0].path)
+    with pytest.raises(ValueError, match="not available on mixed"):
+        ufl_smooth.smooth(source, method="paper")
+    with pytest.raises(ValueError, match="not supported on mixed"):
+        ufl_smooth.smooth(source, boundary_displacement=lambda x: 0 * x[:2])
+
+
+def test_in_place_moves_the_input_mesh(meshes):
+    source = read_mesh(meshes["tfi-unstructured-mixed"][1].path)
+    result = ufl_smooth.smooth(source, in_place=True)
+    assert result.converged
+    assert np.abs(all_nodes(source.mesh) - all_nodes(result.mesh)).max() == 0.0
+
+
+def test_no_petsc_options_left_behind(meshes):
+    from ufl_smooth.options import leftover_options
+
+    _smooth(meshes["dfg-mixed"][1].path, petsc_options_prefix="mixedleft_")
+    assert leftover_options("mixedleft_") == []
+    assert PETSc.Options().getAll() is not None
+
+
+@pytest.mark.serial
+def test_cli_smooths_and_reports_mixed_meshes(meshes, tmp_path):
+    clean, folded = meshes["tfi-unstructured-mixed"]
+    command = [sys.executable, "-m", "ufl_smooth"]
+    out = tmp_path / "out.msh"
+    run = subprocess.run([*command, str(folded.path), "-o", str(out), "--report",
+                          str(tmp_path / "r.json")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "0 inverted cells" in run.stderr and out.is_file()
+    quality = subprocess.run([*command, "quality", str(out)], capture_output=True, text=True)
+    assert quality.returncode == 0, quality.stderr
+    assert "quadrilateral" in quality.stdout and "inverted cells: 0" in quality.stdout
+    folded_quality = subprocess.run([*command, "quality", str(folded.path)],
+                                    capture_output=True, text=True)
+    assert folded_quality.returncode == 3
+    assert f"inverted cells: {folded.inverted}" in folded_quality.stdout
+    paper = subprocess.run([*command, str(clean.path), "-o", str(tmp_path / "p.msh"),
+                            "--method", "paper"], capture_output=True, text=True)
+    assert paper.returncode == 1 and len(paper.stderr.strip().splitlines()) == 1
+    assert "not available on mixed" in paper.stderr
