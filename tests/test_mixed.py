@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 from petsc4py import PETSc
+from ufl_smooth.forms.shape_energy import polish_energy, untangling_energy
 
 import ufl_smooth
 from ufl_smooth import corpus
 from ufl_smooth.contract import MeshQuality, shortfalls
-from ufl_smooth.forms.shape_energy import polish_energy, untangling_energy
 from ufl_smooth.io import gmsh_session, read_mesh, write_mesh
 from ufl_smooth.io.mixed_msh import MixedMshMesh
 from ufl_smooth.mixed import GlobalSystem, MixedField, MixedMesh

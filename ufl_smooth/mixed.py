@@ -276,7 +276,7 @@ class GlobalSystem:
         self.b = field.vector.duplicate()
 
     def residual(self, x: PETSc.Vec, b: PETSc.Vec) -> None:
-        """b = dE/dX at x (zero at the held nodes)."""
+        """Set b to dE/dX at x (zero at the held nodes)."""
         self.field.to_parts(x)
         b.zeroEntries()
         for k, form in enumerate(self.residuals):
@@ -287,7 +287,7 @@ class GlobalSystem:
         b.array[self.field.fixed_local] = 0.0
 
     def jacobian(self, x: PETSc.Vec, A: PETSc.Mat) -> None:
-        """A = d2E/dX2 at x (identity rows and columns at the held nodes)."""
+        """Set A to d2E/dX2 at x (identity rows and columns at the held nodes)."""
         self.field.to_parts(x)
         A.zeroEntries()
         for rows, form in zip(self.sets, self.hessians, strict=True):
