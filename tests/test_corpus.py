@@ -8,7 +8,7 @@ from mpi4py import MPI
 
 from ufl_smooth import corpus
 from ufl_smooth.coordinates import coordinate_function
-from ufl_smooth.io import MeshFileError, gmsh_session, read_msh
+from ufl_smooth.io import gmsh_session, read_msh
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import cell_centres, corner_angles, count_inverted, scaled_jacobians
 
@@ -130,10 +130,11 @@ def test_mixed_cases_have_triangles_and_quads(meshes):
 
 
 @pytest.mark.mpi
-def test_reader_refuses_mixed_cases(meshes):
+def test_reader_reads_mixed_cases_as_one_mesh_per_cell_type(meshes):
     for m in _select(meshes, mixed=True):
-        with pytest.raises(MeshFileError, match="mixed cell types"):
-            read_msh(m.path)
+        mesh = read_msh(m.path).mesh  # a ufl_smooth.mixed.MixedMesh (tests/test_mixed.py)
+        assert mesh.cell_names() == ["quadrilateral", "triangle"]
+        assert mesh.num_cells() == m.cells and mesh.num_nodes == m.nodes
 
 
 def test_order_two_boundary_nodes_on_the_circle(meshes):

@@ -30,9 +30,13 @@ class GmshOptimizeResult:
     optimize_time_s: float
 
 
-def _boundary_loops(cells: np.ndarray) -> list[list[int]]:
-    """Closed chains of the boundary edges (edges used by one cell), from corner cycles."""
-    edges = np.stack([cells, np.roll(cells, -1, axis=1)], axis=-1).reshape(-1, 2)
+def _boundary_loops(cells: np.ndarray | list) -> list[list[int]]:
+    """Closed chains of the boundary edges (edges used by one cell), from corner cycles.
+
+    ``cells``: one array of corner cycles, or a list of them (one per cell type).
+    """
+    edges = np.concatenate([np.stack([c, np.roll(c, -1, axis=1)], axis=-1).reshape(-1, 2)
+                            for c in (cells if isinstance(cells, list) else [cells])])
     _, inverse, counts = np.unique(
         np.sort(edges, axis=1), axis=0, return_inverse=True, return_counts=True
     )
@@ -48,7 +52,10 @@ def _boundary_loops(cells: np.ndarray) -> list[list[int]]:
 
 
 def _optimize_rank0(x, corners, cells, gmsh_type, method, niter):
-    """Node positions after gmsh's ``method`` (input order) and gmsh's time."""
+    """Node positions after gmsh's ``method`` (input order) and gmsh's time.
+
+    For a mixed mesh ``corners``, ``cells`` and ``gmsh_type`` are lists, one per cell type.
+    """
     with gmsh_session() as gmsh:
         geo = gmsh.model.geo
         loops = _boundary_loops(corners)
@@ -73,17 +80,21 @@ def _optimize_rank0(x, corners, cells, gmsh_type, method, niter):
         gmsh.model.mesh.addNodes(
             2, surface, node[free], xyz, gmsh.model.getParametrization(2, surface, xyz)
         )
-        gmsh.model.mesh.addElementsByType(surface, gmsh_type, [], node[cells].ravel())
+        blocks = list(zip(gmsh_type, cells, strict=True)) if isinstance(cells, list) else [
+            (gmsh_type, cells)]  # a mixed mesh: one block per cell type
+        for kind, block in blocks:
+            gmsh.model.mesh.addElementsByType(surface, kind, [], node[block].ravel())
         start = time.perf_counter()
         gmsh.model.mesh.optimize(method, niter=niter)
         elapsed = time.perf_counter() - start
         tags, coords, _ = gmsh.model.mesh.getNodes()
-        element_tags, element_nodes = gmsh.model.mesh.getElementsByType(gmsh_type)
+        found = [gmsh.model.mesh.getElementsByType(kind) for kind, _ in blocks]
     position = np.empty((int(tags.max()) + 1, 2))
     position[tags.astype(np.int64)] = coords.reshape(-1, 3)[:, :2]
-    element_nodes = element_nodes.reshape(len(cells), -1)[np.argsort(element_tags)]
     y = np.empty_like(x)
-    y[cells.ravel()] = position[element_nodes.astype(np.int64).ravel()]
+    for (_, block), (element_tags, element_nodes) in zip(blocks, found, strict=True):
+        element_nodes = element_nodes.reshape(len(block), -1)[np.argsort(element_tags)]
+        y[block.ravel()] = position[element_nodes.astype(np.int64).ravel()]
     return y, elapsed
 
 
