@@ -312,3 +312,49 @@ def test_cli_smooths_and_reports_mixed_meshes(meshes, tmp_path):
                             "--method", "paper"], capture_output=True, text=True)
     assert paper.returncode == 1 and len(paper.stderr.strip().splitlines()) == 1
     assert "not available on mixed" in paper.stderr
+
+
+def _write_model(path: pathlib.Path, blocks: list) -> None:
+    """A one-surface .msh file of unit-square nodes with the given (gmsh type, cells)."""
+    x = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [2, 0], [0.5, 0], [1, 0.5], [0.5, 1],
+                  [0, 0.5], [0.5, 0.5], [1.5, 0], [1.5, 0.5]], dtype=float)
+    with gmsh_session() as gmsh:
+        gmsh.model.add("bad")
+        surface = gmsh.model.addDiscreteEntity(2)
+        gmsh.model.mesh.addNodes(2, surface, np.arange(1, len(x) + 1),
+                                 np.column_stack([x, 0 * x[:, 0]]).ravel())
+        for kind, cells in blocks:
+            gmsh.model.mesh.addElementsByType(surface, kind, [], np.ravel(cells))
+        gmsh.write(str(path))
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize(("blocks", "message"), [
+    # a 9-node quad beside a 3-node triangle
+    ([(10, [1, 2, 3, 4, 6, 7, 8, 9, 10]), (2, [2, 5, 3])], "degrees"),
+    # the triangle runs the shared edge the same way as the quad
+    ([(3, [1, 2, 3, 4]), (2, [2, 3, 5])], "both ways round"),
+])
+def test_bad_mixed_files_are_refused_in_one_line(tmp_path, blocks, message):
+    from ufl_smooth.io import MeshFileError
+
+    path = tmp_path / "bad.msh"
+    _write_model(path, blocks)
+    with pytest.raises(MeshFileError, match=message) as error:
+        read_mesh(path)
+    assert "\n" not in str(error.value)
+    run = subprocess.run([sys.executable, "-m", "ufl_smooth", "quality", str(path)],
+                         capture_output=True, text=True)
+    assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.serial
+def test_cli_refuses_other_formats_and_plots_for_mixed(meshes, tmp_path):
+    path = meshes["dfg-mixed"][0].path
+    command = [sys.executable, "-m", "ufl_smooth", str(path)]
+    for extra in (["-o", str(tmp_path / "out.xdmf")],
+                  ["-o", str(tmp_path / "out.msh"), "--plot", str(tmp_path / "p.png")]):
+        run = subprocess.run([*command, *extra], capture_output=True, text=True)
+        assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1, run.stderr
+        assert "mixed" in run.stderr
+    assert not list(tmp_path.iterdir())
