@@ -275,6 +275,8 @@ def test_paper_method_is_refused_on_mixed_meshes(meshes):
         ufl_smooth.smooth(source, method="paper")
     with pytest.raises(ValueError, match="not supported on mixed"):
         ufl_smooth.smooth(source, boundary_displacement=lambda x: 0 * x[:2])
+    with pytest.raises(ValueError, match="target, max_it: options of the paper's stage"):
+        ufl_smooth.smooth(source, target="neighbour", max_it=10)
 
 
 def test_in_place_moves_the_input_mesh(meshes):

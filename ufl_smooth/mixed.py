@@ -128,6 +128,9 @@ def create_mixed_mesh(comm: MPI.Comm, x: np.ndarray | None, cells: dict | None,
     error, data = None, None
     if comm.rank == 0:
         try:
+            used = np.unique(np.concatenate([c.ravel() for c in cells.values()]))
+            if len(used) != len(x):
+                raise ValueError(f"{len(x) - len(used)} nodes are in no cell")
             fixed = boundary_nodes(cells, len(x))
             data = (sorted(cells), len(x), fixed, orientation_sign(cells, x))
         except ValueError as exc:

@@ -186,10 +186,11 @@ def untangle_mixed(field: MixedField, bcs=None, orientation=None, *, max_solves:
     options = LU_OPTIONS | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
                             "snes_rtol": 1e-6, "snes_atol": 0.0, "snes_stol": 0.0,
                             "snes_max_funcs": 100 * max_it}
-    system = GlobalSystem(field, F, H)
     point, shift = _Point(setup), [0.0]
-    snes = _snes(system, point, E, petsc_options_prefix, options, shift, check=False)
+    system = snes = None
     try:
+        system = GlobalSystem(field, F, H)
+        snes = _snes(system, point, E, petsc_options_prefix, options, shift, check=False)
         record.min_det_history[-1] = d
         for _ in range(max_solves):
             for e in eps:
@@ -215,8 +216,7 @@ def untangle_mixed(field: MixedField, bcs=None, orientation=None, *, max_solves:
             sigma = max(1.0 - E_now / E_prev, 0.1) if E_prev > 0 else 0.1
             eps_value = _next_eps(eps_value, d, sigma)
     finally:
-        snes.destroy()
-        system.destroy()
+        _destroy(snes, system)
         field.to_parts()
     record.inverted_cells = inverted
     record.converged = inverted == 0
@@ -316,11 +316,12 @@ def improve_mixed(field: MixedField, bcs=None, orientation=None, *, p: float = 8
     record.energy_history.append(track.best_value)
     options = LU_OPTIONS | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
                             "snes_max_funcs": 100 * max_it}
-    system = GlobalSystem(field, F, H)
     shift = [0.0]
-    snes = _snes(system, point, stage_E, petsc_options_prefix, options, shift, check=True)
-    snes.setConvergenceTest(track.converged)
+    system = snes = None
     try:
+        system = GlobalSystem(field, F, H)
+        snes = _snes(system, point, stage_E, petsc_options_prefix, options, shift, check=True)
+        snes.setConvergenceTest(track.converged)
         for q in _exponents(p):
             for c in stage_p:
                 c.value = q
@@ -338,13 +339,19 @@ def improve_mixed(field: MixedField, bcs=None, orientation=None, *, p: float = 8
                     break
         record.converged = record.reasons[-1] > 0
     finally:
-        snes.destroy()
-        system.destroy()
+        _destroy(snes, system)
         record.energy_history.extend(track.history)
         track.restore_best()
     record.inverted_cells = setup.count_inverted()
     record.wall_time_s = time.perf_counter() - start
     return record
+
+
+def _destroy(*objects) -> None:
+    """Free the PETSc objects that were made (None: not made)."""
+    for item in objects:
+        if item is not None:
+            item.destroy()
 
 
 __all__ = ["improve_mixed", "untangle_mixed"]

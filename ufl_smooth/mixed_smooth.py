@@ -8,6 +8,7 @@ on mixed meshes: ``method="paper"`` is refused, and the robust method skips that
 """
 
 import dataclasses
+import inspect
 import time
 
 from mpi4py import MPI
@@ -63,7 +64,7 @@ class MixedSmoothResult:
 
 def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
                  in_place: bool = False, petsc_options_prefix: str = "ufl_smooth_",
-                 strict: bool = False) -> MixedSmoothResult:
+                 strict: bool = False, paper_options: dict | None = None) -> MixedSmoothResult:
     """Untangle and polish a mixed triangle/quadrilateral mesh, boundary nodes fixed.
 
     Collective. The contract is ``smooth``'s: a valid input comes out valid and no worse
@@ -79,8 +80,10 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         in_place: on success, write the result into the parts' ``geometry.x``.
         petsc_options_prefix: options prefix of the stages' SNES.
         strict: raise instead of warning when the run fails.
+        paper_options: ``smooth``'s options of the paper's stage, which does not run here:
+            ValueError if any differs from its default (it would have no effect).
     """
-    from ufl_smooth.smooth import METHODS, _report_failure, _robust, check_coordinates
+    from ufl_smooth.smooth import METHODS, _report_failure, _robust, check_coordinates, smooth
 
     start = time.perf_counter()
     user = getattr(mesh, "mesh", mesh)
@@ -92,6 +95,12 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
                          "method='robust'")
     if boundary_displacement is not None:
         raise ValueError("boundary_displacement is not supported on mixed meshes yet")
+    defaults = inspect.signature(smooth).parameters
+    given = [name for name, value in (paper_options or {}).items()
+             if not _is_default(value, defaults[name].default)]
+    if given:
+        raise ValueError(f"{', '.join(given)}: options of the paper's stage, which does not "
+                         "run on mixed triangle/quadrilateral meshes")
     field = MixedField(user)
     try:
         for X in field.parts:
@@ -127,3 +136,7 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
             part.geometry.x[:, :2] = new.geometry.x[:, :2]
     return result
 
+
+def _is_default(value, default) -> bool:
+    """Whether an option has its default value (a Function target never has)."""
+    return value is default or (isinstance(value, str | int | float) and value == default)

@@ -312,7 +312,11 @@ def smooth(
 
         return smooth_mixed(mesh, method=method, boundary_displacement=boundary_displacement,
                             in_place=in_place, petsc_options_prefix=petsc_options_prefix,
-                            strict=strict)
+                            strict=strict, paper_options={
+                                "target": target, "ghost": ghost, "solver": solver,
+                                "linear_solver": linear_solver, "rtol": rtol,
+                                "max_it": max_it, "delta": delta,
+                                "petsc_options": petsc_options, "boundary": boundary})
     if boundary is not None:
         warnings.warn("smooth(boundary=...) is now smooth(ghost=...)", DeprecationWarning,
                       stacklevel=2)
