@@ -537,6 +537,7 @@ def improve(
     rtol: float = 1e-8,
     linear_solver: str = "auto",
     petsc_options_prefix: str = "ufl_smooth_improve_",
+    sliding=None,
 ) -> EnergyResult:
     """Polish the worst cells of a valid mesh: minimise sum of w^p (X updated in place).
 
@@ -567,6 +568,8 @@ def improve(
         linear_solver: ``auto`` (MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, inexact
             Newton with CG + GAMG above), ``lu`` or ``krylov``.
         petsc_options_prefix: options prefix of the SNES.
+        sliding: a :class:`~ufl_smooth.sliding.SlidingBoundary`: its nodes slide along the
+            boundary curve (``bcs`` then holds only its fixed nodes, ``sliding.bcs``).
 
     Returns:
         The record of the run: ``solves`` is the number of SNES solves (stages and their
@@ -604,6 +607,7 @@ def improve(
         "snes_max_it": max_it,
         "snes_max_funcs": 100 * max_it,
     }
+    constrained = None
     problem = dolfinx.fem.petsc.NonlinearProblem(
         residual, X, bcs=bcs, J=hessian, petsc_options_prefix=petsc_options_prefix)
     try:
@@ -614,10 +618,13 @@ def improve(
         snes.setConvergenceTest(track.converged)
         shift = [0.0]
         _shifted_jacobian(problem, X, bcs, shift)
+        constrained = sliding.attach(snes) if sliding is not None else None
         for q in _exponents(p):
             stage_p.value = q
             for _ in range(1 + STAGE_RETRIES):
                 track.start_stage()
+                if constrained is not None:
+                    constrained.rebase()  # the chart at the stage's start
                 problem.solve()
                 track.finish_stage()  # X <- the stage's best iterate
                 record.solves += 1
@@ -630,6 +637,8 @@ def improve(
                     break
         record.converged = record.reasons[-1] > 0
     finally:
+        if constrained is not None:
+            constrained.destroy()
         del problem
         record.energy_history.extend(track.history)
         track.restore_best()
