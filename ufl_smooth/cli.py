@@ -97,6 +97,9 @@ def smooth_parser() -> argparse.ArgumentParser:
     parser.add_argument("--solver", choices=SOLVERS, default="auto")
     parser.add_argument("--linear-solver", choices=LINEAR_SOLVERS, default="auto",
                         help="auto: MUMPS LU for small meshes, Krylov for large ones")
+    parser.add_argument("--sliding", action="store_true",
+                        help="boundary nodes slide along the boundary (corners and physical "
+                             "group junctions stay)")
     parser.add_argument("--rtol", type=float, default=1e-6)
     parser.add_argument("--max-it", type=int, default=50)
     parser.add_argument("--report", type=pathlib.Path, help="write a JSON report here")
@@ -195,6 +198,7 @@ def run_smooth(argv: list[str]) -> int:
             delta=args.delta,
             solver=args.solver, linear_solver=args.linear_solver, rtol=args.rtol,
             max_it=args.max_it, monitor=None if args.quiet else _progress,
+            sliding=args.sliding, facet_tags=source.facet_tags,
         )
     if args.report is not None:
         on_rank_zero(MPI.COMM_WORLD, lambda: _write_json(args.report, result.report()))

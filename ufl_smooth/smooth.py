@@ -37,6 +37,7 @@ from ufl_smooth.harmonic import HarmonicRun, solve_harmonic
 from ufl_smooth.options import SOLVERS
 from ufl_smooth.parallel import raise_if_any
 from ufl_smooth.quality import collapsed_cells, gather_points, inverted_locations
+from ufl_smooth.sliding import SlidingBoundary
 from ufl_smooth.target import (
     RENAMED_TARGETS,
     canonical_name,
@@ -134,6 +135,17 @@ def check_arguments(method: str, solver: str, rtol: float, max_it: int) -> None:
         raise ValueError(f"max_it must be an integer of at least 1, got {max_it}")
 
 
+def check_sliding(sliding, method: str, facet_tags) -> None:
+    """ValueError for a sliding request the solvers cannot serve."""
+    if not isinstance(sliding, bool | np.bool_):
+        raise ValueError(f"sliding must be True or False, got {sliding!r}")
+    if sliding and method != "robust":
+        raise ValueError("sliding=True needs method='robust' (the paper's method alone holds "
+                         "the boundary)")
+    if facet_tags is not None and getattr(facet_tags, "dim", None) != 1:
+        raise ValueError("facet_tags must be a MeshTags of the mesh's facets (dimension 1)")
+
+
 def check_coordinates(X: dolfinx.fem.Function) -> None:
     """ValueError on every rank for NaN or infinite nodes, or cells of zero area on any rank."""
     comm = X.function_space.mesh.comm
@@ -172,11 +184,16 @@ def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> d
 
 
 def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,
-            harmonic: dict, prefix: str) -> tuple[HarmonicRun | None, list, MeshQuality]:
+            harmonic: dict, prefix: str, sliding: SlidingBoundary | None = None,
+            ) -> tuple[HarmonicRun | None, list, MeshQuality]:
     """Stages 1-4 of the robust method (module docstring); X holds the result.
 
-    Returns the paper's run (``None`` if untangling failed), the stages and X's figures.
+    With ``sliding``, the polish and the back-off move the boundary nodes along the boundary
+    (the untangling and the paper's stage hold them). Returns the paper's run (``None`` if
+    untangling failed), the stages and X's figures.
     """
+    polish_bcs = bcs if sliding is None else sliding.bcs
+    slid = {} if sliding is None else {"sliding_nodes": sliding.num_sliding}
     stages, figures = [], meter()  # ``figures`` always measures the X of the moment
     if figures.inverted_cells:
         start = time.perf_counter()
@@ -197,35 +214,38 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             X.x.array[:], figures = x_input, before
         start_figures, start_x = figures, X.x.array.copy()
         start = time.perf_counter()
-        record = improve(X, bcs, orientation, p=POLISH_P, rtol=POLISH_RTOL,
-                         petsc_options_prefix=f"{prefix}improve_")
+        record = improve(X, polish_bcs, orientation, p=POLISH_P, rtol=POLISH_RTOL,
+                         petsc_options_prefix=f"{prefix}improve_", sliding=sliding)
         figures = meter()
         # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315);
         # from the input, the back-off below keeps what it can.
         undone = source == "result" and bool(figures.worst_shape < start_figures.worst_shape)
         if undone:
             X.x.array[:], figures = start_x, start_figures
-        stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone))
+        stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone,
+                             **slid))
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
     start = time.perf_counter()
-    step = back_off(X, x_input, meter, before)
+    step = back_off(X, x_input, meter, before, sliding)
     figures = meter()
     stages.append({"stage": "back off towards the input", "time_s": time.perf_counter() - start,
                    "converged": step > 0, "iterations": 0, "step": step, **figures.as_dict()})
     return run, stages, figures
 
 
-def back_off(X, x_input: np.ndarray, meter: QualityMeter, before: MeshQuality) -> float:
+def back_off(X, x_input: np.ndarray, meter: QualityMeter, before: MeshQuality,
+             sliding: SlidingBoundary | None = None) -> float:
     """Put X at input + t (X - input) for the largest t = 2^-k (k < 20) that is no worse.
 
     The figures of the contract are continuous in t and the input itself is no worse, so a
     small enough step is found unless the input is at a kink of a figure (returned as t = 0,
-    X = input).
+    X = input). Sliding nodes step along their curve (``SlidingBoundary.blend``).
     """
-    step = X.x.array - x_input
+    result = X.x.array.copy()
     for k in range(1, 20):
-        X.x.array[:] = x_input + 0.5**k * step
+        X.x.array[:] = (x_input + 0.5**k * (result - x_input) if sliding is None
+                        else sliding.blend(x_input, result, 0.5**k))
         if not shortfalls(meter(), before):
             return 0.5**k
     X.x.array[:] = x_input
@@ -244,6 +264,8 @@ def smooth(
     max_it: int = 50,
     delta: float | None = None,
     boundary_displacement=None,
+    sliding: bool = False,
+    facet_tags=None,
     in_place: bool = False,
     petsc_options: dict | None = None,
     petsc_options_prefix: str = "ufl_smooth_",
@@ -274,6 +296,11 @@ def smooth(
         delta: ghost spacing for ``ghost="spacing"`` (default: mean boundary cell width).
         boundary_displacement: move the boundary nodes by u(x) first (a callable of x with
             shape (3, N) returning (2, N), or a vector Function); they then stay there.
+        sliding: boundary nodes slide along the boundary curve in the polish (``robust``
+            only): corners (turn > ``sliding.CORNER_ANGLE_DEG``) and nodes where two facet
+            tags meet stay fixed (:mod:`ufl_smooth.sliding`).
+        facet_tags: the facet MeshTags whose junctions ``sliding`` keeps fixed (default: a
+            ``MeshData``'s ``facet_tags``).
         in_place: on success, write the result into ``mesh.geometry.x``.
         petsc_options: PETSc options of the paper's method's SNES, its KSP and PC; they
             override ours key by key, and replace the automatic linear solver if they name a
@@ -291,9 +318,11 @@ def smooth(
                       stacklevel=2)
         ghost = boundary
     user_mesh = getattr(mesh, "mesh", mesh)
+    facet_tags = facet_tags if facet_tags is not None else getattr(mesh, "facet_tags", None)
     mesh = planar_mesh(mesh)
     check_mesh(mesh)
     check_arguments(method, solver, rtol, max_it)
+    check_sliding(sliding, method, facet_tags)
     ghost = resolve_ghost(ghost)
     if isinstance(target, str):
         target = canonical_name(target, RENAMED_TARGETS, "target")
@@ -307,6 +336,7 @@ def smooth(
     if boundary_displacement is not None:
         displace_boundary(X, boundary_displacement)
     bcs = [boundary_condition(X)]
+    slide = SlidingBoundary(X, facet_tags) if sliding else None
     harmonic = {"target": target, "ghost": ghost, "delta": delta, "solver": solver,
                 "linear_solver": linear_solver, "rtol": rtol, "max_it": max_it,
                 "petsc_options": petsc_options, "monitor": monitor}
@@ -318,7 +348,7 @@ def smooth(
         stages, after = [], meter()
     else:
         run, stages, after = _robust(X, bcs, orientation, meter, before, x_input, contract,
-                                     harmonic, petsc_options_prefix)
+                                     harmonic, petsc_options_prefix, slide)
     missing = shortfalls(after, before) if contract and method == "robust" else (
         [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
     if stages and stages[-1].get("step") == 0.0:  # the back-off found nothing but the input

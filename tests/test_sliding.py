@@ -1,0 +1,226 @@
+"""ufl_smooth.sliding: boundary nodes that slide along the boundary (smooth(..., sliding=True))."""
+
+import dolfinx
+import dolfinx.fem.petsc
+import numpy as np
+import pytest
+import ufl
+from helpers import nodes_by_input_index
+from mpi4py import MPI
+from ufl_smooth.forms.shape_energy import polish_energy
+
+import ufl_smooth
+from ufl_smooth import gallery
+from ufl_smooth.coordinates import boundary_condition, coordinate_function
+from ufl_smooth.meshes import with_planar_geometry
+from ufl_smooth.orientation import mesh_orientation
+from ufl_smooth.quality import worst_shapes
+from ufl_smooth.sliding import SlidingBoundary, build_chains
+from ufl_smooth.untangle import _Energy
+
+pytestmark = pytest.mark.mpi
+
+
+def bunched_square(n=9, cell="triangle", comm=MPI.COMM_WORLD):
+    """The unit square's uniform grid under x -> x^(1 + 1.5 y): the walls stay, the nodes of
+    the top wall are bunched at x = 0 (those of the bottom wall stay uniform)."""
+    mesh = gallery.uniform_square(n, cell, comm=comm)
+    x = mesh.geometry.x[:, :2].copy()
+    x[:, 0] = x[:, 0] ** (1 + 1.5 * x[:, 1])
+    return with_planar_geometry(mesh, x)
+
+
+def bunched_annulus(order=1, comm=MPI.COMM_WORLD):
+    """gmsh's annulus (radii 0.5, 1) turned by theta -> theta + 0.6 sin(theta): on both circles
+    the nodes are bunched at theta = pi and spread at theta = 0 (order 2: still on the circles)."""
+    mesh = gallery.annulus(6, order, "triangle", comm=comm)
+    x = mesh.geometry.x[:, :2]
+    r, theta = np.hypot(x[:, 0], x[:, 1]), np.arctan2(x[:, 1], x[:, 0])
+    theta = theta + 0.6 * np.sin(theta)
+    return with_planar_geometry(mesh, np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1))
+
+
+def wall_tags(mesh, x_junction):
+    """Facet tags: the boundary facets left of x_junction are group 1, the others group 2."""
+    mesh.topology.create_connectivity(1, 2)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    midpoints = dolfinx.mesh.compute_midpoints(mesh, 1, facets)
+    values = np.where(midpoints[:, 0] < x_junction, 1, 2).astype(np.int32)
+    return dolfinx.mesh.meshtags(mesh, 1, facets, values)
+
+
+def worst_boundary_cell(mesh_or_result) -> float:
+    """The worst shape over the cells with a node on the boundary (global)."""
+    mesh = getattr(mesh_or_result, "mesh", mesh_or_result)
+    X = coordinate_function(mesh)
+    mesh.topology.create_connectivity(1, 2)
+    mesh.topology.create_connectivity(0, 2)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    vertices = dolfinx.mesh.compute_incident_entities(mesh.topology, facets, 1, 0)
+    cells = dolfinx.mesh.compute_incident_entities(mesh.topology, vertices, 0, 2)
+    cells = cells[cells < mesh.topology.index_map(2).size_local]
+    shapes = worst_shapes(X, mesh_orientation(X))
+    return mesh.comm.allreduce(float(shapes[cells].min(initial=np.inf)), op=MPI.MIN)
+
+
+def boundary_nodes(mesh) -> np.ndarray:
+    """Local geometry nodes on the boundary (mid-edge nodes included)."""
+    mesh.topology.create_connectivity(1, 2)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    return np.unique(dolfinx.mesh.entities_to_geometry(mesh, 1, facets))
+
+
+@pytest.mark.parametrize("cell", ["triangle", "quadrilateral"])
+def test_straight_walls(cell):
+    """Nodes slide along the walls (to 1e-12), corners and a group junction stay (to 1e-12),
+    the worst boundary cell improves over the fixed boundary, and the contract holds."""
+    mesh = bunched_square(9, cell)  # 8 edges a side
+    x_junction = 0.25  # a bottom-wall node: tags 1 left of it, 2 right of it
+    tags = wall_tags(mesh, x_junction)
+    fixed = ufl_smooth.smooth(mesh)
+    sliding = ufl_smooth.smooth(mesh, sliding=True, facet_tags=tags)
+    assert fixed.converged and sliding.converged and not sliding.shortfalls
+    assert worst_boundary_cell(sliding) > worst_boundary_cell(fixed) + 0.02
+    assert sliding.quality_after["worst_shape"] >= fixed.quality_after["worst_shape"]
+    x0, x1 = mesh.geometry.x[:, :2], sliding.mesh.geometry.x[:, :2]
+    nodes = boundary_nodes(mesh)
+    wall = np.isclose(x0[nodes], 0.0, atol=1e-14) | np.isclose(x0[nodes], 1.0, atol=1e-14)
+    # each boundary node keeps the coordinate that puts it on its wall
+    assert np.all(np.abs(x1[nodes] - x0[nodes])[wall] <= 1e-12)
+    moved = np.linalg.norm(x1[nodes] - x0[nodes], axis=1)
+    assert MPI.COMM_WORLD.allreduce(float(moved.max(initial=0.0)), op=MPI.MAX) > 0.02
+    held = np.all(wall, axis=1) | np.all(np.isclose(x0[nodes], [x_junction, 0.0], atol=1e-14),
+                                          axis=1)
+    assert MPI.COMM_WORLD.allreduce(int(held.sum())) >= 4  # the four corners and the junction
+    assert np.all(moved[held] <= 1e-12)
+    assert MPI.COMM_WORLD.allreduce(int(np.any(np.all(np.isclose(
+        x0[nodes], [x_junction, 0.0], atol=1e-14), axis=1)))) >= 1
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_curved_boundary(order):
+    """On the annulus the nodes stay on the input's boundary curve (polyline for order 1, the
+    order-2 edge curves for order 2) to 1e-12, and the worst boundary cell improves."""
+    mesh = bunched_annulus(order)
+    fixed = ufl_smooth.smooth(mesh)
+    sliding = ufl_smooth.smooth(mesh, sliding=True)
+    assert fixed.converged and sliding.converged and not sliding.shortfalls
+    assert worst_boundary_cell(sliding) > worst_boundary_cell(fixed) + 0.01
+    curve = SlidingBoundary(coordinate_function(mesh))  # the input's curve
+    assert curve.num_fixed == 0 and curve.num_sliding > 0  # two closed circles: no corners
+    X = coordinate_function(sliding.mesh)
+    assert curve.distance_to_curve(X) <= 1e-12
+    x1 = X.x.array.reshape(-1, 2)[curve.nodes]
+    x0 = curve.X.x.array.reshape(-1, 2)[curve.nodes]
+    moved = float(np.linalg.norm(x1 - x0, axis=1).max(initial=0.0))
+    assert MPI.COMM_WORLD.allreduce(moved, op=MPI.MAX) > 0.05
+    radius = np.hypot(x1[:, 0], x1[:, 1])  # and near the circles (the curve is their chord
+    assert np.all(np.minimum(abs(radius - 1), abs(radius - 0.5)) < 0.02)  # or P2 curve)
+
+
+def test_corner_threshold():
+    """A turn above CORNER_ANGLE_DEG is a corner, below it is not (chains of a polyline)."""
+    # a closed square with a 20-degree kink on its bottom side: four corners, the kink slides
+    kink = [1 + np.cos(np.radians(20)), np.sin(np.radians(20))]
+    points = np.array([[0, 0], [1, 0], kink, [kink[0], 2], [0, 2]], float)
+    ids = np.array([[i, (i + 1) % 5] for i in range(5)])
+    x = np.stack([points[ids[:, 0]], points[ids[:, 1]]], axis=1)
+    _, where, fixed = build_chains(ids, x, np.zeros(5, int), 1, 30.0)
+    assert fixed == {0, 2, 3, 4} and set(where) == {1}
+    _, where, fixed = build_chains(ids, x, np.zeros(5, int), 1, 10.0)
+    assert fixed == {0, 1, 2, 3, 4} and not where
+    _, where, fixed = build_chains(ids, x, np.array([1, 2, 2, 2, 2]), 1, 30.0)
+    assert 1 in fixed  # a junction of two groups
+
+
+def constrained_polish(mesh, p=4.0):
+    """The polish's SNES on X constrained by the sliding boundary: (X, wrapper, boundary)."""
+    X = coordinate_function(mesh)
+    orientation = mesh_orientation(X)
+    setup = _Energy(X, orientation)
+    E = polish_energy(X, setup.o, dolfinx.fem.Constant(mesh, p), setup.cellname, setup.degree,
+                      setup.interior)
+    V = X.function_space
+    residual = ufl.derivative(E, X, ufl.TestFunction(V))
+    boundary = SlidingBoundary(X)
+    problem = dolfinx.fem.petsc.NonlinearProblem(
+        residual, X, bcs=boundary.bcs, J=ufl.derivative(residual, X, ufl.TrialFunction(V)),
+        petsc_options_prefix="test_sliding_", petsc_options={"ksp_type": "preonly",
+                                                             "pc_type": "lu"})
+    return X, boundary, problem
+
+
+def slide_off_the_vertices(X, boundary):
+    """Move the sliding nodes a third of an edge along the curve (inside the edges) and the
+    interior nodes a little, so the base point is not at the input's nodes."""
+    x = X.x.array.reshape(-1, 2)
+    interior = np.ones(len(x), bool)
+    interior[boundary_condition(X).dof_indices()[0] // 2] = False
+    x[interior] += 0.002 * np.column_stack([np.sin(7 * x[interior, 0] + 3 * x[interior, 1]),
+                                           np.cos(5 * x[interior, 0] - 4 * x[interior, 1])])
+    x[boundary.nodes] = boundary.chains.evaluate(boundary.chain, boundary.s + 0.3)[0]
+    X.x.scatter_forward()
+
+
+@pytest.mark.parametrize("case", ["square", "annulus-P1", "annulus-P2"])
+def test_taylor_constrained_jacobian(case):
+    """|G(x + h dx) - G(x) - h A dx| = O(h^2): the constrained residual's exact Jacobian
+    (P^T J P plus the curvature term on the order-2 curves)."""
+    mesh = {"square": lambda: bunched_square(6),
+            "annulus-P1": lambda: bunched_annulus(1),
+            "annulus-P2": lambda: bunched_annulus(2)}[case]()
+    X, boundary, problem = constrained_polish(mesh)
+    slide_off_the_vertices(X, boundary)
+    snes = problem.solver
+    wrapper = boundary.attach(snes)
+    try:
+        wrapper.rebase()
+        x0 = X.x.petsc_vec.copy()
+        G0, G, Adx, dx = x0.duplicate(), x0.duplicate(), x0.duplicate(), x0.duplicate()
+        snes.computeFunction(x0, G0)
+        snes.computeJacobian(x0, wrapper.A)
+        with dx.localForm() as local:
+            x = X.x.array.reshape(-1, 2)
+            direction = np.column_stack([np.cos(3 * x[:, 0] - 2 * x[:, 1]),
+                                         np.sin(4 * x[:, 0] + 5 * x[:, 1])])
+            direction[boundary.fixed_nodes] = 0.0
+            local.array[:] = direction.ravel()
+        wrapper.A.mult(dx, Adx)
+        remainders = []
+        for h in [1e-4 / 2**k for k in range(5)]:
+            x = x0.copy()
+            x.axpy(h, dx)
+            snes.computeFunction(x, G)
+            G.axpy(-1.0, G0)
+            G.axpy(-h, Adx)
+            remainders.append(G.norm())
+            x.destroy()
+        orders = np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
+        assert np.all(orders >= 1.9), (remainders, orders)
+    finally:
+        wrapper.destroy()
+
+
+@pytest.mark.parametrize("build", [lambda comm: bunched_square(8, comm=comm),
+                                   lambda comm: bunched_annulus(2, comm=comm)],
+                         ids=["square", "annulus-P2"])
+def test_serial_equals_parallel(build):
+    """With sliding, all ranks give the nodes of one rank (to 1e-8)."""
+    world = ufl_smooth.smooth(build(MPI.COMM_WORLD), sliding=True)
+    alone = ufl_smooth.smooth(build(MPI.COMM_SELF), sliding=True,
+                              petsc_options_prefix=f"self{MPI.COMM_WORLD.rank}_")
+    assert world.converged and alone.converged
+    x_world = nodes_by_input_index(world.mesh)
+    x_alone = alone.mesh.geometry.x[:, :2][np.argsort(alone.mesh.geometry.input_global_indices)]
+    assert np.abs(x_world - x_alone).max() <= 1e-8
+
+
+def test_bad_arguments():
+    mesh = bunched_square(4)
+    with pytest.raises(ValueError, match="method='robust'"):
+        ufl_smooth.smooth(mesh, sliding=True, method="paper")
+    with pytest.raises(ValueError, match="sliding must be"):
+        ufl_smooth.smooth(mesh, sliding="yes")
+    cells = dolfinx.mesh.meshtags(mesh, 2, np.zeros(0, np.int32), np.zeros(0, np.int32))
+    with pytest.raises(ValueError, match="facet_tags"):
+        ufl_smooth.smooth(mesh, sliding=True, facet_tags=cells)
