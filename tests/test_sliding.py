@@ -1,5 +1,7 @@
 """ufl_smooth.sliding: boundary nodes that slide along the boundary (smooth(..., sliding=True))."""
 
+import pathlib
+
 import dolfinx
 import dolfinx.fem.petsc
 import numpy as np
@@ -224,3 +226,49 @@ def test_bad_arguments():
     cells = dolfinx.mesh.meshtags(mesh, 2, np.zeros(0, np.int32), np.zeros(0, np.int32))
     with pytest.raises(ValueError, match="facet_tags"):
         ufl_smooth.smooth(mesh, sliding=True, facet_tags=cells)
+
+
+def test_groups_choose_what_slides():
+    """sliding=(2,): the nodes of group 1's facets stay, group 2's slide."""
+    mesh = bunched_square(9)
+    tags = wall_tags(mesh, 0.25)
+    result = ufl_smooth.smooth(mesh, sliding=(2,), facet_tags=tags)
+    assert result.converged
+    x0, x1 = mesh.geometry.x[:, :2], result.mesh.geometry.x[:, :2]
+    group1 = np.unique(dolfinx.mesh.entities_to_geometry(mesh, 1, tags.find(1)))
+    group2 = np.setdiff1d(boundary_nodes(mesh), group1)
+    assert np.abs(x1[group1] - x0[group1]).max(initial=0.0) <= 1e-12
+    moved = np.abs(x1[group2] - x0[group2]).max(initial=0.0)
+    assert MPI.COMM_WORLD.allreduce(moved, op=MPI.MAX) > 0.02
+
+
+def test_command_line_sliding(tmp_path_factory):
+    """ufl-smooth --sliding reads the .msh physical groups: their junction stays."""
+    from ufl_smooth.cli import main
+    from ufl_smooth.io import read_mesh, write_new_msh
+
+    comm = MPI.COMM_WORLD
+    folder = pathlib.Path(comm.bcast(str(tmp_path_factory.mktemp("sliding")) if comm.rank == 0
+                                     else None))
+    mesh = bunched_square(9)
+    path = folder / "bunched.msh"
+    write_new_msh(mesh, path, facet_tags=wall_tags(mesh, 0.25))
+    runs = {}
+    for name, flags in [("fixed", []), ("sliding", ["--sliding"]),
+                        ("groups", ["--sliding-groups", "2"])]:
+        out = folder / f"{name}{comm.size}.msh"
+        assert main([str(path), "-o", str(out), "-q", *flags]) == 0
+        runs[name] = nodes_by_input_index(read_mesh(out).mesh)
+    source = read_mesh(path)
+    x0 = nodes_by_input_index(source.mesh)
+    on_wall = np.isclose(x0, 0.0, atol=1e-14) | np.isclose(x0, 1.0, atol=1e-14)
+    boundary = np.any(on_wall, axis=1)
+    junction = np.all(np.isclose(x0, [0.25, 0.0], atol=1e-14), axis=1)
+    assert junction.sum() == 1
+    for name in ("sliding", "groups"):
+        assert np.abs(runs[name] - x0)[on_wall].max() <= 1e-12
+        assert np.abs(runs[name] - x0)[junction].max() <= 1e-12
+        assert np.abs(runs[name] - x0)[boundary].max() > 0.02
+    assert np.abs(runs["fixed"] - x0)[boundary].max() <= 1e-12
+    left = boundary & (x0[:, 1] == 0.0) & (x0[:, 0] < 0.25)  # group 1: held with "groups"
+    assert np.abs(runs["groups"] - x0)[left].max() <= 1e-12

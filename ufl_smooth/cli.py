@@ -63,6 +63,15 @@ def _plot_size(text: str) -> tuple[float, float]:
     return float(match[1]), float(match[2])
 
 
+def _groups(text: str) -> tuple[int, ...]:
+    """``3,4``: physical group tags."""
+    try:
+        groups = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}': give physical group tags, e.g. 3,4") from None
+    return groups
+
+
 def smooth_parser() -> argparse.ArgumentParser:
     """Options of ``ufl-smooth INPUT -o OUTPUT``."""
     import ufl_smooth
@@ -100,6 +109,8 @@ def smooth_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sliding", action="store_true",
                         help="boundary nodes slide along the boundary (corners and physical "
                              "group junctions stay)")
+    parser.add_argument("--sliding-groups", type=_groups, metavar="TAGS",
+                        help="slide only the nodes of these 1D physical groups (e.g. 3,4)")
     parser.add_argument("--rtol", type=float, default=1e-6)
     parser.add_argument("--max-it", type=int, default=50)
     parser.add_argument("--report", type=pathlib.Path, help="write a JSON report here")
@@ -198,7 +209,8 @@ def run_smooth(argv: list[str]) -> int:
             delta=args.delta,
             solver=args.solver, linear_solver=args.linear_solver, rtol=args.rtol,
             max_it=args.max_it, monitor=None if args.quiet else _progress,
-            sliding=args.sliding, facet_tags=source.facet_tags,
+            sliding=args.sliding_groups or args.sliding,
+            facet_tags=source.facet_tags,
         )
     if args.report is not None:
         on_rank_zero(MPI.COMM_WORLD, lambda: _write_json(args.report, result.report()))

@@ -145,8 +145,13 @@ def _leaving(v, w, m, degree: int) -> np.ndarray:
     return w - v if degree == 1 else 4 * m - 3 * v - w
 
 
-def build_chains(ids, x, tags, degree: int, corner_angle: float) -> tuple[Chains, dict, set]:
-    """Chains from the gathered edges; (chains, {input id: (chain, s)}, fixed input ids)."""
+def build_chains(ids, x, tags, degree: int, corner_angle: float,
+                 groups=None) -> tuple[Chains, dict, set]:
+    """Chains from the gathered edges; (chains, {input id: (chain, s)}, fixed input ids).
+
+    With ``groups`` (tag values), only the edges of those groups slide; the nodes of the
+    others (mid nodes included) are fixed.
+    """
     pairs = np.sort(ids[:, :2], axis=1)
     _, first = np.unique(pairs, axis=0, return_index=True)
     first = np.sort(first)
@@ -164,7 +169,9 @@ def build_chains(ids, x, tags, degree: int, corner_angle: float) -> tuple[Chains
         w = int(ids[e, 1] if ids[e, 0] == v else ids[e, 0])
         return _leaving(position[v], position[w], mid[e], degree)
 
-    fixed = set()
+    held = (np.zeros(len(ids), dtype=bool) if groups is None
+            else ~np.isin(tags, np.fromiter(groups, dtype=np.int64)))
+    fixed = {int(i) for i in np.unique(ids[held])}
     cos_limit = np.cos(np.radians(corner_angle))
     for v, edges in incident.items():
         if len(edges) != 2 or tags[edges[0]] != tags[edges[1]]:
@@ -174,7 +181,7 @@ def build_chains(ids, x, tags, degree: int, corner_angle: float) -> tuple[Chains
         if d1 @ d2 < cos_limit * np.linalg.norm(d1) * np.linalg.norm(d2):
             fixed.add(v)
 
-    seen = np.zeros(len(ids), dtype=bool)
+    seen = held.copy()
     rows_a, rows_b, rows_m, start, count, closed = [], [], [], [], [], []
     where: dict[int, tuple[int, float]] = {}
 
@@ -218,13 +225,14 @@ def build_chains(ids, x, tags, degree: int, corner_angle: float) -> tuple[Chains
 class SlidingBoundary:
     """Boundary nodes that slide along the input's boundary curve (module docstring).
 
-    Built from X (the node positions that define the curve; collective). ``bcs`` holds the
-    fixed boundary nodes (corners, junctions) for the solvers; :meth:`attach` constrains a
+    Built from X (the node positions that define the curve; collective). With ``groups``
+    (facet tag values of ``facet_tags``) only those groups' nodes slide. ``bcs`` holds the
+    fixed boundary nodes (corners, junctions, other groups) for the solvers; :meth:`attach` constrains a
     SNES on X; :meth:`distance_to_curve` measures how far the sliding nodes are from it.
     """
 
     def __init__(self, X: dolfinx.fem.Function, facet_tags=None,
-                 corner_angle: float = CORNER_ANGLE_DEG):
+                 corner_angle: float = CORNER_ANGLE_DEG, groups=None):
         V = X.function_space
         mesh = V.mesh
         self.X, self.comm = X, mesh.comm
@@ -232,7 +240,7 @@ class SlidingBoundary:
         if degree > 2:
             raise ValueError(f"sliding supports geometry of order 1 and 2, got {degree}")
         ids, x, tags = _gather_boundary(X, facet_tags)
-        self.chains, where, fixed = build_chains(ids, x, tags, degree, corner_angle)
+        self.chains, where, fixed = build_chains(ids, x, tags, degree, corner_angle, groups)
         # local dof nodes (owned and ghost) that slide, with their chain and parameter
         to_dof = geometry_to_dof(X)
         input_ids = mesh.geometry.input_global_indices

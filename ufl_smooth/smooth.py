@@ -18,7 +18,7 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
 import dataclasses
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 
 import dolfinx
 import numpy as np
@@ -137,9 +137,14 @@ def check_arguments(method: str, solver: str, rtol: float, max_it: int) -> None:
 
 def check_sliding(sliding, method: str, facet_tags) -> None:
     """ValueError for a sliding request the solvers cannot serve."""
-    if not isinstance(sliding, bool | np.bool_):
-        raise ValueError(f"sliding must be True or False, got {sliding!r}")
-    if sliding and method != "robust":
+    if isinstance(sliding, str) or not isinstance(sliding, bool | np.bool_ | Collection):
+        raise ValueError(f"sliding must be True, False or facet tag values, got {sliding!r}")
+    if isinstance(sliding, Collection) and facet_tags is None:
+        raise ValueError("sliding by facet tag values needs facet_tags")
+    if isinstance(sliding, Collection) and not all(
+            isinstance(v, int | np.integer) for v in sliding):
+        raise ValueError(f"sliding's facet tag values must be integers, got {sliding!r}")
+    if sliding is not False and method != "robust":
         raise ValueError("sliding=True needs method='robust' (the paper's method alone holds "
                          "the boundary)")
     if facet_tags is not None and getattr(facet_tags, "dim", None) != 1:
@@ -264,7 +269,7 @@ def smooth(
     max_it: int = 50,
     delta: float | None = None,
     boundary_displacement=None,
-    sliding: bool = False,
+    sliding: bool | Collection[int] = False,
     facet_tags=None,
     in_place: bool = False,
     petsc_options: dict | None = None,
@@ -298,7 +303,8 @@ def smooth(
             shape (3, N) returning (2, N), or a vector Function); they then stay there.
         sliding: boundary nodes slide along the boundary curve in the polish (``robust``
             only): corners (turn > ``sliding.CORNER_ANGLE_DEG``) and nodes where two facet
-            tags meet stay fixed (:mod:`ufl_smooth.sliding`).
+            tags meet stay fixed (:mod:`ufl_smooth.sliding`). ``True``: all boundary nodes;
+            a collection of facet tag values: only those groups' nodes.
         facet_tags: the facet MeshTags whose junctions ``sliding`` keeps fixed (default: a
             ``MeshData``'s ``facet_tags``).
         in_place: on success, write the result into ``mesh.geometry.x``.
@@ -323,6 +329,7 @@ def smooth(
     check_mesh(mesh)
     check_arguments(method, solver, rtol, max_it)
     check_sliding(sliding, method, facet_tags)
+    sliding = bool(sliding) if isinstance(sliding, bool | np.bool_) else tuple(sliding)
     ghost = resolve_ghost(ghost)
     if isinstance(target, str):
         target = canonical_name(target, RENAMED_TARGETS, "target")
@@ -336,7 +343,8 @@ def smooth(
     if boundary_displacement is not None:
         displace_boundary(X, boundary_displacement)
     bcs = [boundary_condition(X)]
-    slide = SlidingBoundary(X, facet_tags) if sliding else None
+    slide = None if sliding is False else SlidingBoundary(
+        X, facet_tags, groups=None if sliding is True else set(sliding))
     harmonic = {"target": target, "ghost": ghost, "delta": delta, "solver": solver,
                 "linear_solver": linear_solver, "rtol": rtol, "max_it": max_it,
                 "petsc_options": petsc_options, "monitor": monitor}
