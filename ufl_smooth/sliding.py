@@ -227,8 +227,9 @@ class SlidingBoundary:
 
     Built from X (the node positions that define the curve; collective). With ``groups``
     (facet tag values of ``facet_tags``) only those groups' nodes slide. ``bcs`` holds the
-    fixed boundary nodes (corners, junctions, other groups) for the solvers; :meth:`attach` constrains a
-    SNES on X; :meth:`distance_to_curve` measures how far the sliding nodes are from it.
+    fixed boundary nodes (corners, junctions, other groups) for the solvers; :meth:`attach`
+    constrains a SNES on X; :meth:`distance_to_curve` measures how far the sliding nodes are
+    from it.
     """
 
     def __init__(self, X: dolfinx.fem.Function, facet_tags=None,
