@@ -11,7 +11,9 @@
 #
 # What this is and is not: the obstacle's nodes are moved rigidly (each keeps its place on
 # the ellipse), the channel walls, inlet and outlet are fixed, and the mesh topology never
-# changes. Nodes do not slide along a boundary: that is not implemented in ufl-smooth.
+# changes. Then the same motion again, with the nodes of the channel's walls, inlet and
+# outlet sliding along them (`sliding=(WALLS, INLET, OUTLET)`): the cells round the obstacle
+# can then pull the outer boundary nodes with them.
 #
 # What we measured (serial; the coarse run gives the same figures under `mpiexec -n 2`). At full
 # size (N = 25: 12850 triangles, 6 steps of 15 degrees) the gmsh mesh has worst shape (mean ratio)
@@ -53,6 +55,7 @@ from matplotlib.tri import Triangulation
 
 from ufl_smooth.coordinates import coordinate_function, mesh_with_coordinates
 from ufl_smooth.io import gmsh_session, write_new_msh
+from ufl_smooth.meshes import with_planar_geometry
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.plot import draw
 from ufl_smooth.quality import count_inverted
@@ -237,33 +240,43 @@ def picture(title, mesh, orientation=None):
 picture("0 degrees (gmsh)", mesh)
 increment = 90.0 / STEPS
 middle = (STEPS + 1) // 2
-rows = []
-for step in range(1, STEPS + 1):
-    angle = step * increment
-    u = rotation(increment)
-    start_mesh, folded, orientation = displaced(mesh, u)
-    if step in (1, STEPS):
-        picture(f"{angle:g} degrees: obstacle moved, interior not", start_mesh, orientation)
-    start = time.perf_counter()
-    result = ufl_smooth.smooth(mesh, boundary_displacement=u, in_place=True)
-    seconds = time.perf_counter() - start
-    assert result.converged, f"step {step}: {result.shortfalls}"
-    assert (result.stages[0]["stage"] == "untangle") == (folded > 0)
-    phi, figures = flow()
-    if step == 1:
-        log(f"the gmsh mesh: worst shape {result.quality_before['worst_shape']:.3f}, "
-            f"min angle {result.quality_before['min_angle_deg']:.1f}")
-    after = result.quality_after
-    rows.append({"step": step, "angle": angle, "folded": folded, "time_s": seconds,
-                 "worst_shape": after["worst_shape"], "min_angle": after["min_angle_deg"],
-                 "stages": [s["stage"] for s in result.stages], **figures})
-    log(f"step {step}: {angle:4.0f} deg  folded {folded:3d}  "
-        f"stages {' / '.join(rows[-1]['stages'])}  worst shape {after['worst_shape']:.3f}  "
-        f"min angle {after['min_angle_deg']:.1f}  {seconds:.1f} s  "
-        f"| perimeter {figures['perimeter']:.6f}  outflow {figures['outflow']:.4f}  "
-        f"max speed {figures['max_speed']:.3f}")
-    if step in (1, middle, STEPS):
-        picture(f"{angle:g} degrees: smoothed", mesh)
+x_gmsh = mesh.geometry.x.copy()  # the gmsh positions, for the run with sliding nodes below
+
+
+def turn(sliding=False, pictures=True):
+    """Turn the obstacle through 90 degrees in STEPS steps, smoothing in place; the rows."""
+    rows = []
+    for step in range(1, STEPS + 1):
+        angle = step * increment
+        u = rotation(increment)
+        start_mesh, folded, orientation = displaced(mesh, u)
+        if pictures and step in (1, STEPS):
+            picture(f"{angle:g} degrees: obstacle moved, interior not", start_mesh, orientation)
+        start = time.perf_counter()
+        result = ufl_smooth.smooth(mesh, boundary_displacement=u, in_place=True,
+                                   sliding=sliding, facet_tags=data.facet_tags)
+        seconds = time.perf_counter() - start
+        assert result.converged, f"step {step}: {result.shortfalls}"
+        assert (result.stages[0]["stage"] == "untangle") == (folded > 0)
+        phi, figures = flow()
+        if step == 1 and pictures:
+            log(f"the gmsh mesh: worst shape {result.quality_before['worst_shape']:.3f}, "
+                f"min angle {result.quality_before['min_angle_deg']:.1f}")
+        after = result.quality_after
+        rows.append({"step": step, "angle": angle, "folded": folded, "time_s": seconds,
+                     "worst_shape": after["worst_shape"], "min_angle": after["min_angle_deg"],
+                     "stages": [s["stage"] for s in result.stages], **figures})
+        log(f"step {step}: {angle:4.0f} deg  folded {folded:3d}  "
+            f"stages {' / '.join(rows[-1]['stages'])}  worst shape {after['worst_shape']:.3f}  "
+            f"min angle {after['min_angle_deg']:.1f}  {seconds:.1f} s  "
+            f"| perimeter {figures['perimeter']:.6f}  outflow {figures['outflow']:.4f}  "
+            f"max speed {figures['max_speed']:.3f}")
+        if pictures and step in (1, middle, STEPS):
+            picture(f"{angle:g} degrees: smoothed", mesh)
+    return phi, rows
+
+
+phi, rows = turn()
 # -
 
 # The obstacle's boundary nodes are where the rotations put them: on the ellipse turned by
@@ -319,4 +332,57 @@ msh = out / "mesh_motion_90.msh"
 write_new_msh(mesh, msh)
 log(f"wrote {mesh_png}, {flow_png} and {msh}")
 log(f"total smoothing time {sum(r['time_s'] for r in rows):.1f} s over {STEPS} steps")
+# -
+
+# ## The same with sliding nodes along the walls
+#
+# The channel's walls, inlet and outlet are straight: their nodes may slide along them
+# (`sliding=(WALLS, INLET, OUTLET)`, with the gmsh facet tags), while the obstacle's nodes
+# still follow the rotation exactly. The corners of the channel (90 degrees) and the
+# junctions of the physical groups stay fixed; the polish stage moves the other outer
+# boundary nodes along their wall. We start again from the gmsh mesh and turn the obstacle
+# in the same steps.
+
+# +
+x_fixed = mesh.geometry.x.copy()
+fixed_rows = rows
+mesh.geometry.x[:] = x_gmsh
+log("same motion, nodes sliding along the walls, inlet and outlet:")
+phi, rows = turn(sliding=(WALLS, INLET, OUTLET), pictures=False)
+for fixed_row, row in zip(fixed_rows, rows, strict=True):
+    log(f"{row['angle']:4.0f} deg: worst shape {fixed_row['worst_shape']:.3f} (walls fixed) -> "
+        f"{row['worst_shape']:.3f} (sliding), min angle {fixed_row['min_angle']:.1f} -> "
+        f"{row['min_angle']:.1f} degrees")
+
+# The wall nodes moved along the walls and not off them; the corners did not move.
+outer = dolfinx.mesh.entities_to_geometry(mesh, 1, np.concatenate(
+    [data.facet_tags.find(tag) for tag in (WALLS, INLET, OUTLET)])).ravel()
+x_now, x_start = mesh.geometry.x[outer, :2], x_gmsh[outer, :2]
+on_wall = np.isclose(x_start, 0.0, atol=1e-12) | np.isclose(x_start, [LENGTH, HEIGHT],
+                                                             atol=1e-12)
+off_wall = comm.allreduce(np.abs(x_now - x_start)[on_wall].max(initial=0.0), op=MPI.MAX)
+slid = comm.allreduce(np.abs(x_now - x_start).max(initial=0.0), op=MPI.MAX)
+log(f"outer boundary nodes: moved up to {slid:.3g} along the walls, off them by {off_wall:.1e}")
+assert off_wall <= 1e-12 and slid > 0.0
+assert rows[-1]["worst_shape"] >= fixed_rows[-1]["worst_shape"]
+
+if comm.rank == 0:
+    figure = Figure(figsize=(12, 4.4), layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(1, 2).ravel().tolist()
+else:
+    axes = [None] * 2
+axes_iter = iter(axes)
+WIDE = (0.0, 0.7, 0.0, HEIGHT)
+for title, x in (("90 degrees, walls fixed", x_fixed),
+                 ("90 degrees, nodes sliding along the walls", mesh.geometry.x)):
+    ax = next(axes_iter)
+    draw(ax, with_planar_geometry(mesh, x), title, colour=True)  # collective
+    if ax is not None:
+        ax.set_xlim(*WIDE[:2])
+        ax.set_ylim(*WIDE[2:])
+sliding_png = out / "mesh_motion_sliding.png"
+if comm.rank == 0:
+    figure.savefig(sliding_png, dpi=100)
+log(f"wrote {sliding_png}; smoothing time with sliding {sum(r['time_s'] for r in rows):.1f} s")
 # -

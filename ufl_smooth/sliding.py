@@ -64,14 +64,16 @@ class Chains:
     closed: np.ndarray
     degree: int
 
-    def evaluate(self, chain: np.ndarray, s: np.ndarray):
+    def evaluate(self, chain: np.ndarray, s: np.ndarray, backward: np.ndarray | None = None):
         """c(s), c'(s), c''(s) on the given chains (arrays of shape (n, 2)).
 
-        At a vertex (integer s) the edge that starts there is used; beyond the ends of an open
-        chain its end edges are extended.
+        At a vertex (integer s) the edge that starts there is used, or where ``backward`` the
+        edge that ends there; beyond the ends of an open chain its end edges are extended.
         """
         n = self.count[chain]
         floor = np.floor(s)
+        if backward is not None:
+            floor = np.where(backward & (s == floor), floor - 1, floor)
         closed = self.closed[chain]
         k = np.where(closed, np.mod(floor, n), np.clip(floor, 0, n - 1)).astype(np.int64)
         xi = (s - np.where(closed, floor, k))[:, None]
@@ -270,10 +272,15 @@ class SlidingBoundary:
         self._rebase_at(self.s)
 
     # --- the chart ------------------------------------------------------------------------
-    def _rebase_at(self, s: np.ndarray) -> None:
-        """Make the points c(s) of the sliding nodes the base of the chart."""
+    def _rebase_at(self, s: np.ndarray, backward: np.ndarray | None = None) -> None:
+        """Make the points c(s) of the sliding nodes the base of the chart.
+
+        ``backward``: at a vertex, the chart follows the edge that ends there.
+        """
         self.s = np.asarray(s, dtype=float).copy()
-        c, d1, d2 = self.chains.evaluate(self.chain, self.s)
+        self.backward = (np.zeros(len(self.s), dtype=bool) if backward is None
+                         else np.asarray(backward, dtype=bool))
+        c, d1, d2 = self.chains.evaluate(self.chain, self.s, self.backward)
         speed = np.linalg.norm(d1, axis=1)
         self.x_base = c
         self.tangent = d1 / speed[:, None]
@@ -296,7 +303,7 @@ class SlidingBoundary:
         nodal = array.reshape(-1, 2)
         s = self.s + self.alpha * self.coordinate(nodal)
         out = array.copy()
-        out.reshape(-1, 2)[self.nodes] = self.chains.evaluate(self.chain, s)[0]
+        out.reshape(-1, 2)[self.nodes] = self.chains.evaluate(self.chain, s, self.backward)[0]
         return out, s
 
     def blend(self, x0: np.ndarray, x1: np.ndarray, t: float) -> np.ndarray:
@@ -402,22 +409,19 @@ class ConstrainedSNES:
         mapped, _ = self._onto_curve(x)
         args, kargs = self._fargs
         self._function(snes, mapped, b, *args, **kargs)
+        # the ghosts too: ranks then take the same decisions on a node (see jacobian)
+        b.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
         bd = self.boundary
-        own = bd.owned
-        local_nodes = bd.nodes[own]  # owned nodes: their entries are the first in b
-        with b.localForm() as local:
+        with b.localForm() as local, x.localForm() as xl:
             nodal = local.array.reshape(-1, 2)
-            full = nodal[local_nodes].copy()
-            with x.localForm() as xl:
-                xn = xl.array_r.reshape(-1, 2)[local_nodes]
-            # g = dX/du . F = alpha c'(s) . F: c'(s) at the mapped point
-            s = bd.s[own] + bd.alpha[own] * np.sum(bd.tangent[own] * (xn - bd.x_base[own]),
-                                                   axis=1)
-            d1 = bd.chains.evaluate(bd.chain[own], s)[1]
-            g = bd.alpha[own] * np.sum(d1 * full, axis=1)
-            normal = np.sum(bd.normal[own] * (xn - bd.x_base[own]), axis=1)
-            nodal[local_nodes] = g[:, None] * bd.tangent[own] + normal[:, None] * bd.normal[own]
-        with x.localForm() as xl:
+            full = nodal[bd.nodes].copy()
+            xn = xl.array_r.reshape(-1, 2)[bd.nodes]
+            # g = dX/du . F = alpha c'(s) . F, with c'(s) at the mapped point
+            s = bd.s + bd.alpha * np.sum(bd.tangent * (xn - bd.x_base), axis=1)
+            d1 = bd.chains.evaluate(bd.chain, s, bd.backward)[1]
+            g = bd.alpha * np.sum(d1 * full, axis=1)
+            normal = np.sum(bd.normal * (xn - bd.x_base), axis=1)
+            nodal[bd.nodes] = g[:, None] * bd.tangent + normal[:, None] * bd.normal
             self._last = (xl.array_r.copy(), full)
 
     def objective(self, snes, x) -> float:
@@ -433,16 +437,25 @@ class ConstrainedSNES:
         if self._last is None or not np.array_equal(self._last[0], here):
             self.function(snes, x, self.full)  # the curvature term needs F at x
         full = self._last[1]
+        bd = self.boundary
+        # At a vertex c' jumps: the chart follows the edge on the side that -F (the descent
+        # direction of an energy) points to, and SNES gets the residual in that chart.
+        forward = bd.chains.evaluate(bd.chain, bd.s)[1]
+        backward = (bd.s == np.floor(bd.s)) & (np.sum(forward * full, axis=1) > 0)
+        if bd.comm.allreduce(not np.array_equal(backward, bd.backward), op=MPI.LOR):
+            bd._rebase_at(bd.s, backward)
+            self._fill_projector(self.Q)
+            self.function(snes, x, self.F)
+            full = self._last[1]
         mapped, _ = self._onto_curve(x)
         args, kargs = self._jargs
         self._jacobian(snes, mapped, self.J, self.P, *args, **kargs)
         self.J.PtAP(self.Q, result=self.A)
-        bd = self.boundary
         own = bd.owned
         index_map = bd.X.function_space.dofmap.index_map
         offset = index_map.local_range[0]
         t, n = bd.tangent[own], bd.normal[own]
-        kappa = np.sum(bd.bend[own] * full, axis=1)
+        kappa = np.sum(bd.bend[own] * full[own], axis=1)
         blocks = (n[:, :, None] * n[:, None, :]
                   + kappa[:, None, None] * t[:, :, None] * t[:, None, :])
         rows = (2 * (offset + bd.nodes[own])[:, None] + np.arange(2)).astype(PETSc.IntType)
