@@ -12,34 +12,13 @@ from mpi4py import MPI
 from ufl_smooth.forms.shape_energy import polish_energy
 
 import ufl_smooth
-from ufl_smooth import gallery
 from ufl_smooth.coordinates import boundary_condition, coordinate_function
-from ufl_smooth.meshes import with_planar_geometry
+from ufl_smooth.gallery import bunched_annulus, bunched_square
 from ufl_smooth.orientation import mesh_orientation
-from ufl_smooth.quality import worst_shapes
-from ufl_smooth.sliding import SlidingBoundary, build_chains
+from ufl_smooth.sliding import SlidingBoundary, build_chains, worst_boundary_cell
 from ufl_smooth.untangle import _Energy
 
 pytestmark = pytest.mark.mpi
-
-
-def bunched_square(n=9, cell="triangle", comm=MPI.COMM_WORLD):
-    """The unit square's uniform grid under x -> x^(1 + 1.5 y): the walls stay, the nodes of
-    the top wall are bunched at x = 0 (those of the bottom wall stay uniform)."""
-    mesh = gallery.uniform_square(n, cell, comm=comm)
-    x = mesh.geometry.x[:, :2].copy()
-    x[:, 0] = x[:, 0] ** (1 + 1.5 * x[:, 1])
-    return with_planar_geometry(mesh, x)
-
-
-def bunched_annulus(order=1, comm=MPI.COMM_WORLD):
-    """gmsh's annulus (radii 0.5, 1) turned by theta -> theta + 0.6 sin(theta): on both circles
-    the nodes are bunched at theta = pi and spread at theta = 0 (order 2: still on the circles)."""
-    mesh = gallery.annulus(6, order, "triangle", comm=comm)
-    x = mesh.geometry.x[:, :2]
-    r, theta = np.hypot(x[:, 0], x[:, 1]), np.arctan2(x[:, 1], x[:, 0])
-    theta = theta + 0.6 * np.sin(theta)
-    return with_planar_geometry(mesh, np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1))
 
 
 def wall_tags(mesh, x_junction):
@@ -49,20 +28,6 @@ def wall_tags(mesh, x_junction):
     midpoints = dolfinx.mesh.compute_midpoints(mesh, 1, facets)
     values = np.where(midpoints[:, 0] < x_junction, 1, 2).astype(np.int32)
     return dolfinx.mesh.meshtags(mesh, 1, facets, values)
-
-
-def worst_boundary_cell(mesh_or_result) -> float:
-    """The worst shape over the cells with a node on the boundary (global)."""
-    mesh = getattr(mesh_or_result, "mesh", mesh_or_result)
-    X = coordinate_function(mesh)
-    mesh.topology.create_connectivity(1, 2)
-    mesh.topology.create_connectivity(0, 2)
-    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
-    vertices = dolfinx.mesh.compute_incident_entities(mesh.topology, facets, 1, 0)
-    cells = dolfinx.mesh.compute_incident_entities(mesh.topology, vertices, 0, 2)
-    cells = cells[cells < mesh.topology.index_map(2).size_local]
-    shapes = worst_shapes(X, mesh_orientation(X))
-    return mesh.comm.allreduce(float(shapes[cells].min(initial=np.inf)), op=MPI.MIN)
 
 
 def boundary_nodes(mesh) -> np.ndarray:
@@ -82,7 +47,7 @@ def test_straight_walls(cell):
     fixed = ufl_smooth.smooth(mesh)
     sliding = ufl_smooth.smooth(mesh, sliding=True, facet_tags=tags)
     assert fixed.converged and sliding.converged and not sliding.shortfalls
-    assert worst_boundary_cell(sliding) > worst_boundary_cell(fixed) + 0.02
+    assert worst_boundary_cell(sliding.mesh) > worst_boundary_cell(fixed.mesh) + 0.02
     assert sliding.quality_after["worst_shape"] >= fixed.quality_after["worst_shape"]
     x0, x1 = mesh.geometry.x[:, :2], sliding.mesh.geometry.x[:, :2]
     nodes = boundary_nodes(mesh)
@@ -103,11 +68,11 @@ def test_straight_walls(cell):
 def test_curved_boundary(order):
     """On the annulus the nodes stay on the input's boundary curve (polyline for order 1, the
     order-2 edge curves for order 2) to 1e-12, and the worst boundary cell improves."""
-    mesh = bunched_annulus(order)
+    mesh = bunched_annulus(order=order)
     fixed = ufl_smooth.smooth(mesh)
     sliding = ufl_smooth.smooth(mesh, sliding=True)
     assert fixed.converged and sliding.converged and not sliding.shortfalls
-    assert worst_boundary_cell(sliding) > worst_boundary_cell(fixed) + 0.01
+    assert worst_boundary_cell(sliding.mesh) > worst_boundary_cell(fixed.mesh) + 0.01
     curve = SlidingBoundary(coordinate_function(mesh))  # the input's curve
     assert curve.num_fixed == 0 and curve.num_sliding > 0  # two closed circles: no corners
     X = coordinate_function(sliding.mesh)
@@ -164,13 +129,13 @@ def slide_off_the_vertices(X, boundary):
     X.x.scatter_forward()
 
 
-@pytest.mark.parametrize("case", ["square", "annulus-P1", "annulus-P2"])
-def test_taylor_constrained_jacobian(case):
-    """|G(x + h dx) - G(x) - h A dx| = O(h^2): the constrained residual's exact Jacobian
-    (P^T J P plus the curvature term on the order-2 curves)."""
-    mesh = {"square": lambda: bunched_square(6),
-            "annulus-P1": lambda: bunched_annulus(1),
-            "annulus-P2": lambda: bunched_annulus(2)}[case]()
+TAYLOR_MESHES = {"square": lambda: bunched_square(6),
+                 "annulus-P1": lambda: bunched_annulus(order=1),
+                 "annulus-P2": lambda: bunched_annulus(order=2)}
+
+
+def taylor_orders(mesh) -> np.ndarray:
+    """Observed orders of |G(x + h dx) - G(x) - h A dx| over h = 1e-4 / 2^k, k = 0..4."""
     X, boundary, problem = constrained_polish(mesh)
     slide_off_the_vertices(X, boundary)
     snes = problem.solver
@@ -197,14 +162,34 @@ def test_taylor_constrained_jacobian(case):
             G.axpy(-h, Adx)
             remainders.append(G.norm())
             x.destroy()
-        orders = np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
-        assert np.all(orders >= 1.9), (remainders, orders)
+        return np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
     finally:
         wrapper.destroy()
 
 
+@pytest.mark.parametrize("case", list(TAYLOR_MESHES))
+def test_taylor_constrained_jacobian(case):
+    """|G(x + h dx) - G(x) - h A dx| = O(h^2): the constrained residual's exact Jacobian
+    (P^T J P plus the curvature term on the order-2 curves)."""
+    orders = taylor_orders(TAYLOR_MESHES[case]())
+    assert np.all(orders >= 1.9), orders
+
+
+def test_taylor_test_sees_the_curvature_term(monkeypatch):
+    """Without the curvature term the order-2 annulus fails the Taylor test (order -> 1)."""
+    rebase = SlidingBoundary._rebase_at
+
+    def without_curvature(self, s, backward=None):
+        rebase(self, s, backward)
+        self.bend[:] = 0.0
+
+    monkeypatch.setattr(SlidingBoundary, "_rebase_at", without_curvature)
+    orders = taylor_orders(TAYLOR_MESHES["annulus-P2"]())
+    assert orders[-1] < 1.5, orders
+
+
 @pytest.mark.parametrize("build", [lambda comm: bunched_square(8, comm=comm),
-                                   lambda comm: bunched_annulus(2, comm=comm)],
+                                   lambda comm: bunched_annulus(order=2, comm=comm)],
                          ids=["square", "annulus-P2"])
 def test_serial_equals_parallel(build):
     """With sliding, all ranks give the nodes of one rank (to 1e-8)."""

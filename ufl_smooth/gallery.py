@@ -19,6 +19,7 @@ from ufl_smooth.meshes import (
     split_quads,
     structured_quads,
     transfinite,
+    with_planar_geometry,
 )
 
 
@@ -394,3 +395,28 @@ BUILDERS = {
     "annulus": lambda n=8, order=1: annulus(n, order),
     "annulus-quads": lambda n=8, order=1: annulus(n, order, "quadrilateral"),
 }
+
+
+def bunched_square(n: int = 9, cell: str = "triangle", comm: MPI.Comm = MPI.COMM_WORLD):
+    """The unit square's uniform n x n-node grid under x -> x^(1 + 1.5 y).
+
+    The walls stay; the top wall's nodes are bunched at x = 0, the bottom wall's stay
+    uniform (a test of sliding boundary nodes).
+    """
+    mesh = uniform_square(n, cell, comm=comm)
+    x = mesh.geometry.x[:, :2].copy()
+    x[:, 0] = x[:, 0] ** (1 + 1.5 * x[:, 1])
+    return with_planar_geometry(mesh, x)
+
+
+def bunched_annulus(n: int = 6, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The annulus of :func:`annulus` (triangles) under theta -> theta + 0.6 sin(theta).
+
+    On both circles the nodes are bunched at theta = pi and spread at theta = 0; the order-2
+    nodes stay on the circles (a test of sliding boundary nodes).
+    """
+    mesh = annulus(n, order, "triangle", comm=comm)
+    x = mesh.geometry.x[:, :2]
+    r, theta = np.hypot(x[:, 0], x[:, 1]), np.arctan2(x[:, 1], x[:, 0])
+    theta = theta + 0.6 * np.sin(theta)
+    return with_planar_geometry(mesh, np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1))

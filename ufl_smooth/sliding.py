@@ -40,6 +40,10 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from ufl_smooth.coordinates import coordinate_function
+from ufl_smooth.orientation import mesh_orientation
+from ufl_smooth.quality import worst_shapes
+
 # A boundary vertex where the curve's direction turns by more than this is a corner and stays
 # fixed. 30 degrees keeps the corners of squares, L- and U-shapes, hexagons (60 degrees) and
 # polygons of up to 12 sides, and lets nodes slide round a circle meshed with 12 or more edges.
@@ -222,6 +226,22 @@ def build_chains(ids, x, tags, degree: int, corner_angle: float,
                     np.array(rows_m or empty), np.array(start, dtype=np.int64),
                     np.array(count, dtype=np.int64), np.array(closed, dtype=bool), degree)
     return chains, where, fixed
+
+
+def worst_boundary_cell(mesh: dolfinx.mesh.Mesh) -> float:
+    """The worst cell shape over the cells with a node on the boundary (global).
+
+    ``quality.worst_shapes`` on those cells: the figure that sliding improves.
+    """
+    X = coordinate_function(mesh)
+    mesh.topology.create_connectivity(1, 2)
+    mesh.topology.create_connectivity(0, 2)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    vertices = dolfinx.mesh.compute_incident_entities(mesh.topology, facets, 1, 0)
+    cells = dolfinx.mesh.compute_incident_entities(mesh.topology, vertices, 0, 2)
+    cells = cells[cells < mesh.topology.index_map(2).size_local]
+    shapes = worst_shapes(X, mesh_orientation(X))
+    return mesh.comm.allreduce(float(shapes[cells].min(initial=np.inf)), op=MPI.MIN)
 
 
 class SlidingBoundary:
