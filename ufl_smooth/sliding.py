@@ -371,6 +371,7 @@ class ConstrainedSNES:
         self.full = X.x.petsc_vec.duplicate()
         self._last = None  # (point, full residual at the sliding nodes) of the last evaluation
         self.Q = self._projector(V)
+        self.D = self._block_diagonal(V)  # the normal and curvature blocks
         # PtAP's pattern is fixed at its first product: J must hold its values' pattern then
         X.x.petsc_vec.copy(self.work)
         self._jacobian(snes, self.work, self.J, self.P, *jargs, **jkargs)
@@ -384,31 +385,36 @@ class ConstrainedSNES:
             snes.setObjective(self.objective)
         snes.setConvergenceTest(self.converged)
 
-    def _projector(self, V) -> PETSc.Mat:
-        """Q: block-diagonal, t t^T at the sliding nodes and I elsewhere (owned rows)."""
+    def _block_diagonal(self, V) -> PETSc.Mat:
+        """A matrix of X's layout with a full 2 x 2 block per node (set by :meth:`_set`)."""
         index_map = V.dofmap.index_map
         n = index_map.size_local
-        Q = PETSc.Mat().createAIJ(((2 * n, 2 * index_map.size_global),) * 2, bsize=2,
+        M = PETSc.Mat().createAIJ(((2 * n, 2 * index_map.size_global),) * 2, bsize=2,
                                   nnz=2, comm=V.mesh.comm)
         offset = index_map.local_range[0]
-        # every owned node's full 2 x 2 block (explicit zeros kept: the pattern never changes)
         columns = 2 * (offset + np.arange(n))[:, None, None] + np.zeros((1, 2, 1), int)
-        columns = (columns + np.arange(2)).reshape(-1).astype(PETSc.IntType)
-        values = np.tile(np.eye(2), (n, 1, 1)).reshape(-1)
-        Q.setValuesCSR(np.arange(0, 4 * n + 1, 2, dtype=PETSc.IntType), columns, values)
-        Q.assemble()
+        self._csr = (np.arange(0, 4 * n + 1, 2, dtype=PETSc.IntType),
+                     (columns + np.arange(2)).reshape(-1).astype(PETSc.IntType))
+        return M
+
+    def _set(self, M: PETSc.Mat, blocks: np.ndarray) -> None:
+        """M's owned node blocks (n, 2, 2); explicit zeros are kept (the pattern is fixed)."""
+        M.setValuesCSR(*self._csr, blocks.reshape(-1))
+        M.assemble()
+
+    def _projector(self, V) -> PETSc.Mat:
+        """Q: block-diagonal, t t^T at the sliding nodes and I elsewhere (owned rows)."""
+        Q = self._block_diagonal(V)
         self._fill_projector(Q)
         return Q
 
     def _fill_projector(self, Q: PETSc.Mat) -> None:
         """The sliding nodes' blocks t t^T at the current base."""
         b = self.boundary
-        offset = b.X.function_space.dofmap.index_map.local_range[0]
+        blocks = np.tile(np.eye(2), (b.X.function_space.dofmap.index_map.size_local, 1, 1))
         t = b.tangent[b.owned]
-        rows = (2 * (offset + b.nodes[b.owned])[:, None] + np.arange(2)).astype(PETSc.IntType)
-        for row, tk in zip(rows, t, strict=True):
-            Q.setValues(row, row, np.outer(tk, tk).ravel())
-        Q.assemble()
+        blocks[b.nodes[b.owned]] = t[:, :, None] * t[:, None, :]
+        self._set(Q, blocks)
 
     def rebase(self) -> None:
         """Re-locate the chart's base at X (call before each solve that starts from X)."""
@@ -472,16 +478,13 @@ class ConstrainedSNES:
         self._jacobian(snes, mapped, self.J, self.P, *args, **kargs)
         self.J.PtAP(self.Q, result=self.A)
         own = bd.owned
-        index_map = bd.X.function_space.dofmap.index_map
-        offset = index_map.local_range[0]
         t, n = bd.tangent[own], bd.normal[own]
         kappa = np.sum(bd.bend[own] * full[own], axis=1)
-        blocks = (n[:, :, None] * n[:, None, :]
-                  + kappa[:, None, None] * t[:, :, None] * t[:, None, :])
-        rows = (2 * (offset + bd.nodes[own])[:, None] + np.arange(2)).astype(PETSc.IntType)
-        for row, block in zip(rows, blocks, strict=True):
-            self.A.setValues(row, row, block.ravel(), addv=PETSc.InsertMode.ADD_VALUES)
-        self.A.assemble()
+        blocks = np.zeros((bd.X.function_space.dofmap.index_map.size_local, 2, 2))
+        blocks[bd.nodes[own]] = (n[:, :, None] * n[:, None, :]
+                                 + kappa[:, None, None] * t[:, :, None] * t[:, None, :])
+        self._set(self.D, blocks)
+        self.A.axpy(1.0, self.D, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
 
     def converged(self, snes, it, norms):
         """Move the accepted iterate onto the curve, re-base there, then the wrapped test."""
@@ -514,5 +517,5 @@ class ConstrainedSNES:
 
     def destroy(self) -> None:
         """Free the matrices and vectors of the wrapper."""
-        for obj in (self.A, self.Q, self.work, self.full):
+        for obj in (self.A, self.Q, self.D, self.work, self.full):
             obj.destroy()
