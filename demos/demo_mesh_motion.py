@@ -15,20 +15,24 @@
 # outlet sliding along them (`sliding=(WALLS, INLET, OUTLET)`): the cells round the obstacle
 # can then pull the outer boundary nodes with them.
 #
-# What we measured (serial; the coarse run gives the same figures under `mpiexec -n 2`). At full
-# size (N = 25: 12850 triangles, 6 steps of 15 degrees) the gmsh mesh has worst shape (mean ratio)
-# 0.757 and smallest angle 36.8 degrees. Every step folds 81-87 cells next to the obstacle when its
-# nodes are turned; every step untangles them and converges, with no inverted cell left. The worst
-# shape is 0.825 after the first step (better than gmsh's), 0.680 at 45 degrees and 0.464 at 90
-# degrees; the smallest angle falls to 16.9 degrees. With the topology fixed and the outer boundary
-# held, the ring of cells round the obstacle has to shear through the whole 90 degrees: it shows as
-# a swirl in the pictures, and the quality loss grows with the angle. Each step's smoothing took
-# 13-21 s on a loaded 2-core machine (92-98 s in all). The coarse run (N = 11: 2547 triangles, 3
-# steps of 30 degrees; gmsh's worst shape 0.779) folds 35-39 cells a step and ends at worst shape
-# 0.471, smallest angle 17.8 degrees, after 4-7 s of smoothing. The facet tags stay valid
-# throughout: the obstacle's perimeter measured through its tag is the same to 6 digits at every
-# step, the outflow through the outlet tag matches the inflow (0.4100), and the maximum speed rises
-# from 1.45 (obstacle along the flow) to 4.07 (across it; a P1 value at the ellipse's tips, so it
+# What we measured (serial, 2026-12-13, on a loaded 2-core machine; the coarse run gives the same
+# figures under `mpiexec -n 2`). At full size (N = 25: 12850 triangles, 6 steps of 15 degrees)
+# the gmsh mesh has worst shape (mean ratio) 0.757 and smallest angle 36.8 degrees. Every step
+# folds 81-87 cells next to the obstacle when its nodes are turned; every step untangles them and
+# converges, with no inverted cell left. With the walls fixed the worst shape is 0.855 after the
+# first step (better than gmsh's), 0.737 at 45 degrees and 0.496 at 90 degrees; the smallest
+# angle falls to 18.2 degrees. With the topology fixed and the outer boundary held, the ring of
+# cells round the obstacle has to shear through the whole 90 degrees: it shows as a swirl in the
+# pictures, and the quality loss grows with the angle. With the walls' nodes sliding, the
+# swirl reaches the walls and pulls their nodes along (by up to 0.121, off the walls by 0): the
+# worst shape is 0.858, 0.755 and 0.571 at 15, 45 and 90 degrees, the smallest angle 21.6
+# degrees at 90. Smoothing took 6-48 s a step (140 s in all) with the walls fixed, 10-28 s (103
+# s) sliding. The coarse run (N = 11: 2547 triangles, 3 steps of 30 degrees; gmsh's worst shape
+# 0.779) folds 34-39 cells a step and ends at worst shape 0.513 (walls fixed) and 0.587
+# (sliding), smallest angle 18.9 and 21.9 degrees. The facet tags stay valid throughout: the
+# obstacle's perimeter measured through its tag is the same to 6 digits at every step, the
+# outflow through the outlet tag matches the inflow (0.4100), and the maximum speed rises from
+# 1.45 (obstacle along the flow) to 4.04 (across it; a P1 value at the ellipse's tips, so it
 # depends on the resolution).
 #
 # Set `UFL_SMOOTH_DEMO_N` for a coarse run (3 steps of 30 degrees) and `UFL_SMOOTH_OUT` for
