@@ -1,6 +1,7 @@
 """ufl_smooth.sliding: boundary nodes that slide along the boundary (smooth(..., sliding=True))."""
 
 import pathlib
+import types
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -225,6 +226,18 @@ def test_groups_choose_what_slides():
     assert np.abs(x1[group1] - x0[group1]).max(initial=0.0) <= 1e-12
     moved = np.abs(x1[group2] - x0[group2]).max(initial=0.0)
     assert MPI.COMM_WORLD.allreduce(moved, op=MPI.MAX) > 0.02
+
+
+def test_mesh_data_brings_its_facet_tags():
+    """smooth(MeshData, sliding=True) takes the MeshData's facet tags: the junction stays."""
+    mesh = bunched_square(9)
+    data = types.SimpleNamespace(mesh=mesh, facet_tags=wall_tags(mesh, 0.25))  # as MeshData
+    result = ufl_smooth.smooth(data, sliding=True)
+    assert result.converged
+    x0, x1 = mesh.geometry.x[:, :2], result.mesh.geometry.x[:, :2]
+    junction = np.all(np.isclose(x0, [0.25, 0.0], atol=1e-14), axis=1)
+    assert MPI.COMM_WORLD.allreduce(int(junction.sum())) >= 1  # (a ghost counts twice)
+    assert np.abs(x1[junction] - x0[junction]).max(initial=0.0) == 0.0
 
 
 def test_command_line_sliding(tmp_path_factory):
