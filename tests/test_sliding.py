@@ -270,3 +270,24 @@ def test_command_line_sliding(tmp_path_factory):
     assert np.abs(runs["fixed"] - x0)[boundary].max() <= 1e-12
     left = boundary & (x0[:, 1] == 0.0) & (x0[:, 0] < 0.25)  # group 1: held with "groups"
     assert np.abs(runs["groups"] - x0)[left].max() <= 1e-12
+
+
+@pytest.mark.parametrize("linear_solver", ["lu", "krylov"])
+def test_polish_slides_with_either_linear_solver(linear_solver):
+    """improve(..., sliding=) with LU and with CG + GAMG: valid, on the curve, better at the
+    boundary than the polish with the boundary fixed."""
+    from ufl_smooth.coordinates import mesh_with_coordinates
+    from ufl_smooth.untangle import improve
+
+    mesh = bunched_annulus(order=2)
+    worst = {}
+    for sliding in (False, True):
+        X = coordinate_function(mesh)
+        orientation = mesh_orientation(X)
+        boundary = SlidingBoundary(X) if sliding else None
+        record = improve(X, boundary.bcs if sliding else [boundary_condition(X)], orientation,
+                         p=16, rtol=1e-3, linear_solver=linear_solver, sliding=boundary)
+        assert record.inverted_cells == 0
+        worst[sliding] = worst_boundary_cell(mesh_with_coordinates(X))
+    assert boundary.distance_to_curve(X) <= 1e-12
+    assert worst[True] > worst[False] + 0.05
