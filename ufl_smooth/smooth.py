@@ -140,7 +140,8 @@ def check_sliding(sliding, method: str, facet_tags) -> None:
     if isinstance(sliding, str) or not isinstance(sliding, bool | np.bool_ | Collection):
         raise ValueError(f"sliding must be True, False or facet tag values, got {sliding!r}")
     if isinstance(sliding, Collection) and facet_tags is None:
-        raise ValueError("sliding by facet tag values needs facet_tags")
+        raise ValueError("sliding by facet tag values needs facet_tags (in a file: 1D physical "
+                         "groups)")
     if isinstance(sliding, Collection) and not all(
             isinstance(v, int | np.integer) for v in sliding):
         raise ValueError(f"sliding's facet tag values must be integers, got {sliding!r}")
