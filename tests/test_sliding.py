@@ -130,16 +130,59 @@ def slide_off_the_vertices(X, boundary):
     X.x.scatter_forward()
 
 
+@pytest.mark.parametrize("cell", ["triangle", "quadrilateral"])
+def test_paper_method_slides(cell):
+    """method="paper" with sliding: converged, nodes on the walls, corners fixed, and a better
+    worst boundary cell than the paper's method with the boundary fixed."""
+    mesh = bunched_square(9, cell)
+    fixed = ufl_smooth.smooth(mesh, method="paper")
+    sliding = ufl_smooth.smooth(mesh, method="paper", sliding=True)
+    assert fixed.converged and sliding.converged
+    assert worst_boundary_cell(sliding.mesh) > worst_boundary_cell(fixed.mesh) + 0.1
+    x0, x1 = mesh.geometry.x[:, :2], sliding.mesh.geometry.x[:, :2]
+    nodes = boundary_nodes(mesh)
+    wall = np.isclose(x0[nodes], 0.0, atol=1e-14) | np.isclose(x0[nodes], 1.0, atol=1e-14)
+    assert np.all(np.abs(x1[nodes] - x0[nodes])[wall] <= 1e-12)
+    corners = np.all(wall, axis=1)
+    assert np.abs(x1[nodes][corners] - x0[nodes][corners]).max(initial=0.0) <= 1e-12
+
+
+def test_taylor_constrained_paper_jacobian():
+    """The paper's residual (neighbour target, chain rule included) with sliding nodes: the
+    constrained Jacobian is exact (orders >= 1.9)."""
+    from ufl_smooth.options import LU_OPTIONS
+    from ufl_smooth.problem import SmoothingProblem
+    from ufl_smooth.target import build_target
+
+    mesh = bunched_annulus(order=2)
+    X = coordinate_function(mesh)
+    target = build_target(X, "neighbour", "continuous", orientation=mesh_orientation(X))
+    boundary = SlidingBoundary(X)
+    problem = SmoothingProblem(X, target, boundary.bcs, petsc_options_prefix="test_paper_",
+                               petsc_options=LU_OPTIONS)
+    try:
+        orders = constrained_orders(X, boundary, problem.solver, h0=1e-3)
+    finally:
+        problem.destroy()
+        target.destroy()
+    assert np.all(orders >= 1.9), orders
+
+
 TAYLOR_MESHES = {"square": lambda: bunched_square(6),
                  "annulus-P1": lambda: bunched_annulus(order=1),
                  "annulus-P2": lambda: bunched_annulus(order=2)}
 
 
 def taylor_orders(mesh) -> np.ndarray:
-    """Observed orders of |G(x + h dx) - G(x) - h A dx| over h = 1e-4 / 2^k, k = 0..4."""
+    """Observed orders of the polish's constrained residual (see constrained_orders)."""
     X, boundary, problem = constrained_polish(mesh)
+    return constrained_orders(X, boundary, problem.solver)
+
+
+def constrained_orders(X, boundary, snes, h0=1e-4) -> np.ndarray:
+    """Observed orders of |G(x + h dx) - G(x) - h A dx| over h = h0 / 2^k, k = 0..4, with G
+    and A the residual and Jacobian of ``snes`` constrained by ``boundary``."""
     slide_off_the_vertices(X, boundary)
-    snes = problem.solver
     wrapper = boundary.attach(snes)
     try:
         wrapper.rebase()
@@ -155,7 +198,7 @@ def taylor_orders(mesh) -> np.ndarray:
             local.array[:] = direction.ravel()
         wrapper.A.mult(dx, Adx)
         remainders = []
-        for h in [1e-4 / 2**k for k in range(5)]:
+        for h in [h0 / 2**k for k in range(5)]:
             x = x0.copy()
             x.axpy(h, dx)
             snes.computeFunction(x, G)
@@ -205,8 +248,6 @@ def test_serial_equals_parallel(build):
 
 def test_bad_arguments():
     mesh = bunched_square(4)
-    with pytest.raises(ValueError, match="method='robust'"):
-        ufl_smooth.smooth(mesh, sliding=True, method="paper")
     with pytest.raises(ValueError, match="sliding must be"):
         ufl_smooth.smooth(mesh, sliding="yes")
     cells = dolfinx.mesh.meshtags(mesh, 2, np.zeros(0, np.int32), np.zeros(0, np.int32))

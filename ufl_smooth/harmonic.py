@@ -80,7 +80,7 @@ def option_sets(depends_on_x, num_unknowns, *, solver, linear_solver, rtol, atol
 
 
 def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inverted, nsf,
-             monitor, report_inverted) -> dict:
+             monitor, report_inverted, sliding=None) -> dict:
     """Run SNES from X with these options; X holds the last iterate."""
     quality = [0.0]  # seconds of quality checks inside SNES (monitor and policy)
 
@@ -110,8 +110,12 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
 
     problem = SmoothingProblem(X, target_map, bcs, petsc_options_prefix=prefix,
                                petsc_options=options.all, policy=policy)
+    constrained = None
     try:
         problem.solver.setMonitor(record)
+        if sliding is not None:  # boundary nodes slide (ufl_smooth.sliding)
+            constrained = sliding.attach(problem.solver)
+            constrained.rebase()
         reason = problem.solve()
         timings = dict(problem.timings)
         timings["linear_solve"] -= quality[0]  # the quality checks ran inside SNES
@@ -122,6 +126,8 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
                 "nsf_history": nsf_history, "timings": timings,
                 "steps": policy.modes if isinstance(policy, PicardNewtonSwitch) else []}
     finally:
+        if constrained is not None:
+            constrained.destroy()
         problem.destroy()
         if isinstance(policy, PicardNewtonSwitch):
             policy.destroy()
@@ -142,11 +148,14 @@ def solve_harmonic(
     petsc_options: dict | None = None,
     petsc_options_prefix: str = "ufl_smooth_",
     monitor: Callable | None = None,
+    sliding=None,
 ) -> HarmonicRun:
     """Solve Eq. 33 from the current X (collective; the arguments are :func:`smooth`'s).
 
     Converged means SNES converged and no cell is inverted. Every linear-solver attempt
-    starts from the X this was called with.
+    starts from the X this was called with. With ``sliding`` (a
+    :class:`~ufl_smooth.sliding.SlidingBoundary`, ``bcs`` its fixed nodes) the boundary
+    nodes slide along the boundary.
     """
     comm = X.function_space.mesh.comm
     target_map, target_name = make_target(X, target, ghost, delta, orientation)
@@ -169,7 +178,7 @@ def solve_harmonic(
             attempts.append(_attempt(
                 X, target_map, bcs, options, solver=solver, prefix=petsc_options_prefix,
                 count_inverted=inverted, nsf=nsf, monitor=monitor,
-                report_inverted=any_rank(comm, monitor is not None)))
+                report_inverted=any_rank(comm, monitor is not None), sliding=sliding))
             inverted_after = inverted()
             if attempts[-1]["reason"] > 0 and inverted_after == 0:
                 break

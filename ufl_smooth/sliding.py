@@ -379,11 +379,17 @@ class ConstrainedSNES:
         if (space := self.J.getNearNullSpace()) is not None and space.handle:
             self.A.setNearNullSpace(space)
         self.A.setOptionsPrefix(self.J.getOptionsPrefix())
+        # a preconditioning matrix of its own (the paper's stage's Picard matrix) is reduced too
+        self.Pr = self.A if self.P is None or self.P.handle == self.J.handle else (
+            self.P.PtAP(self.Q))
         snes.setFunction(self.function, self.F)
-        snes.setJacobian(self.jacobian, self.A, self.A)
+        snes.setJacobian(self.jacobian, self.A, self.Pr)
         if self._objective is not None:
             snes.setObjective(self.objective)
         snes.setConvergenceTest(self.converged)
+        self._update = snes.getUpdate()
+        if self._update is not None and self._update[0] is not None:
+            snes.setUpdate(self.update)
 
     def _block_diagonal(self, V) -> PETSc.Mat:
         """A matrix of X's layout with a full 2 x 2 block per node (set by :meth:`_set`)."""
@@ -485,6 +491,23 @@ class ConstrainedSNES:
                                  + kappa[:, None, None] * t[:, :, None] * t[:, None, :])
         self._set(self.D, blocks)
         self.A.axpy(1.0, self.D, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        if self.Pr.handle != self.A.handle:
+            self.P.PtAP(self.Q, result=self.Pr)
+            self.Pr.axpy(1.0, self.D, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+
+    def update(self, snes, it) -> None:
+        """The wrapped update; if it moved the iterate (a restored checkpoint), re-base there."""
+        x = snes.getSolution()
+        before = x.array_r.copy()
+        func, args, kargs = self._update
+        func(snes, it, *args, **kargs)
+        if self.boundary.comm.allreduce(not np.array_equal(before, x.array_r), op=MPI.LOR):
+            X = self.boundary.X
+            x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+            x.copy(X.x.petsc_vec)
+            X.x.scatter_forward()
+            self.rebase()
+            self.function(snes, x, self.F)
 
     def converged(self, snes, it, norms):
         """Move the accepted iterate onto the curve, re-base there, then the wrapped test."""
@@ -517,5 +540,6 @@ class ConstrainedSNES:
 
     def destroy(self) -> None:
         """Free the matrices and vectors of the wrapper."""
-        for obj in (self.A, self.Q, self.D, self.work, self.full):
+        own = [] if self.Pr.handle == self.A.handle else [self.Pr]
+        for obj in (self.A, *own, self.Q, self.D, self.work, self.full):
             obj.destroy()

@@ -135,7 +135,7 @@ def check_arguments(method: str, solver: str, rtol: float, max_it: int) -> None:
         raise ValueError(f"max_it must be an integer of at least 1, got {max_it}")
 
 
-def check_sliding(sliding, method: str, facet_tags) -> None:
+def check_sliding(sliding, facet_tags) -> None:
     """ValueError for a sliding request the solvers cannot serve."""
     if isinstance(sliding, str) or not isinstance(sliding, bool | np.bool_ | Collection):
         raise ValueError(f"sliding must be True, False or facet tag values, got {sliding!r}")
@@ -145,9 +145,6 @@ def check_sliding(sliding, method: str, facet_tags) -> None:
     if isinstance(sliding, Collection) and not all(
             isinstance(v, int | np.integer) for v in sliding):
         raise ValueError(f"sliding's facet tag values must be integers, got {sliding!r}")
-    if sliding is not False and method != "robust":
-        raise ValueError("sliding=True needs method='robust' (the paper's method alone holds "
-                         "the boundary)")
     if facet_tags is not None and getattr(facet_tags, "dim", None) != 1:
         raise ValueError("facet_tags must be a MeshTags of the mesh's facets (dimension 1)")
 
@@ -329,7 +326,7 @@ def smooth(
     mesh = planar_mesh(mesh)
     check_mesh(mesh)
     check_arguments(method, solver, rtol, max_it)
-    check_sliding(sliding, method, facet_tags)
+    check_sliding(sliding, facet_tags)
     sliding = bool(sliding) if isinstance(sliding, bool | np.bool_) else tuple(sliding)
     ghost = resolve_ghost(ghost)
     if isinstance(target, str):
@@ -351,8 +348,9 @@ def smooth(
                 "petsc_options": petsc_options, "monitor": monitor}
     # The contract compares with the input only where the input is the same domain, valid.
     contract = before.inverted_cells == 0 and boundary_displacement is None
-    if method == "paper":
-        run = solve_harmonic(X, bcs, orientation, petsc_options_prefix=petsc_options_prefix,
+    if method == "paper":  # with sliding, the paper's method slides too
+        run = solve_harmonic(X, bcs if slide is None else slide.bcs, orientation,
+                             petsc_options_prefix=petsc_options_prefix, sliding=slide,
                              **harmonic)
         stages, after = [], meter()
     else:
