@@ -5,13 +5,15 @@ Run: ``python benchmarks/bench_sliding.py [--json FILE]`` (also under mpiexec). 
 ``gallery.bunched_annulus``: both circles' nodes bunched, order 1 and 2) it runs
 ``smooth(mesh)`` and ``smooth(mesh, sliding=True)`` and prints the worst cell with a node on
 the boundary, the worst cell overall, the smallest angle, the time, and for sliding the
-largest distance of a boundary node from the input's boundary curve.
+largest distance of a boundary node from the input's boundary curve; then the same for the
+paper's method alone (``method="paper"``), with whether it converged and its iterations.
 """
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
 import json
 import pathlib
 import time
+import warnings
 
 import ufl_smooth
 from mpi4py import MPI
@@ -35,16 +37,21 @@ def measure(name: str) -> dict:
            "ranks": MPI.COMM_WORLD.size, "input_boundary_worst": worst_boundary_cell(mesh)}
     curve = SlidingBoundary(coordinate_function(mesh))
     row["sliding_nodes"], row["fixed_nodes"] = curve.num_sliding, curve.num_fixed
-    for label, sliding in (("fixed", False), ("sliding", True)):
-        start = time.perf_counter()
-        result = ufl_smooth.smooth(mesh, sliding=sliding)
-        seconds = MPI.COMM_WORLD.allreduce(time.perf_counter() - start, op=MPI.MAX)
-        row[label] = {"converged": result.converged, "time_s": seconds,
-                      "boundary_worst": worst_boundary_cell(result.mesh),
-                      "worst": result.quality_after["worst_shape"],
-                      "min_angle_deg": result.quality_after["min_angle_deg"]}
-    row["sliding"]["distance_to_curve"] = curve.distance_to_curve(coordinate_function(
-        result.mesh))
+    for method in ("robust", "paper"):
+        for label, sliding in (("fixed", False), ("sliding", True)):
+            start = time.perf_counter()
+            with warnings.catch_warnings():  # an unconverged paper run is reported below
+                warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
+                result = ufl_smooth.smooth(mesh, method=method, sliding=sliding)
+            seconds = MPI.COMM_WORLD.allreduce(time.perf_counter() - start, op=MPI.MAX)
+            key = label if method == "robust" else f"paper_{label}"
+            row[key] = {"converged": result.converged, "time_s": seconds,
+                        "iterations": result.iterations,
+                        "boundary_worst": worst_boundary_cell(result.mesh),
+                        "worst": result.quality_after["worst_shape"],
+                        "min_angle_deg": result.quality_after["min_angle_deg"],
+                        "distance_to_curve": curve.distance_to_curve(
+                            coordinate_function(result.mesh))}
     return row
 
 
@@ -67,6 +74,14 @@ def main() -> None:
                   f"{f['time_s']:.2f} | {s['boundary_worst']:.3f} / {s['worst']:.3f} / "
                   f"{s['min_angle_deg']:.1f} / {s['time_s']:.2f} | "
                   f"{s['distance_to_curve']:.1e} |")
+        print("\nThe paper's method alone (method='paper'): boundary worst, converged, iterations")
+        print("| mesh | fixed | sliding | off the curve |")
+        print("|---|---|---|---|")
+        for r in rows:
+            f, s = r["paper_fixed"], r["paper_sliding"]
+            print(f"| {r['mesh']} | {f['boundary_worst']:.3f}, {f['converged']}, "
+                  f"{f['iterations']} | {s['boundary_worst']:.3f}, {s['converged']}, "
+                  f"{s['iterations']} | {s['distance_to_curve']:.1e} |")
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1))
         print(f"wrote {args.json}")
