@@ -300,9 +300,10 @@ def smooth(
         boundary_displacement: move the boundary nodes by u(x) first (a callable of x with
             shape (3, N) returning (2, N), or a vector Function); they then stay there.
         sliding: boundary nodes slide along the boundary curve, in the polish (``robust``)
-            or in the paper's method (``paper``): corners (turn > ``sliding.CORNER_ANGLE_DEG``) and nodes where two facet
-            tags meet stay fixed (:mod:`ufl_smooth.sliding`). ``True``: all boundary nodes;
-            a collection of facet tag values: only those groups' nodes.
+            or in the paper's method (``paper``): corners (turn >
+            ``sliding.CORNER_ANGLE_DEG``) and nodes where two facet tags meet stay fixed
+            (:mod:`ufl_smooth.sliding`). ``True``: all boundary nodes; a collection of facet
+            tag values: only those groups' nodes.
         facet_tags: the facet MeshTags whose junctions ``sliding`` keeps fixed (default: a
             ``MeshData``'s ``facet_tags``).
         in_place: on success, write the result into ``mesh.geometry.x``.
