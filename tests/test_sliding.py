@@ -1,6 +1,7 @@
 """ufl_smooth.sliding: boundary nodes that slide along the boundary (smooth(..., sliding=True))."""
 
 import pathlib
+import types
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -129,16 +130,59 @@ def slide_off_the_vertices(X, boundary):
     X.x.scatter_forward()
 
 
+@pytest.mark.parametrize("cell", ["triangle", "quadrilateral"])
+def test_paper_method_slides(cell):
+    """method="paper" with sliding: converged, nodes on the walls, corners fixed, and a better
+    worst boundary cell than the paper's method with the boundary fixed."""
+    mesh = bunched_square(9, cell)
+    fixed = ufl_smooth.smooth(mesh, method="paper")
+    sliding = ufl_smooth.smooth(mesh, method="paper", sliding=True)
+    assert fixed.converged and sliding.converged
+    assert worst_boundary_cell(sliding.mesh) > worst_boundary_cell(fixed.mesh) + 0.1
+    x0, x1 = mesh.geometry.x[:, :2], sliding.mesh.geometry.x[:, :2]
+    nodes = boundary_nodes(mesh)
+    wall = np.isclose(x0[nodes], 0.0, atol=1e-14) | np.isclose(x0[nodes], 1.0, atol=1e-14)
+    assert np.all(np.abs(x1[nodes] - x0[nodes])[wall] <= 1e-12)
+    corners = np.all(wall, axis=1)
+    assert np.abs(x1[nodes][corners] - x0[nodes][corners]).max(initial=0.0) <= 1e-12
+
+
+def test_taylor_constrained_paper_jacobian():
+    """The paper's residual (neighbour target, chain rule included) with sliding nodes: the
+    constrained Jacobian is exact (orders >= 1.9)."""
+    from ufl_smooth.options import LU_OPTIONS
+    from ufl_smooth.problem import SmoothingProblem
+    from ufl_smooth.target import build_target
+
+    mesh = bunched_annulus(order=2)
+    X = coordinate_function(mesh)
+    target = build_target(X, "neighbour", "continuous", orientation=mesh_orientation(X))
+    boundary = SlidingBoundary(X)
+    problem = SmoothingProblem(X, target, boundary.bcs, petsc_options_prefix="test_paper_",
+                               petsc_options=LU_OPTIONS)
+    try:
+        orders = constrained_orders(X, boundary, problem.solver, h0=1e-3)
+    finally:
+        problem.destroy()
+        target.destroy()
+    assert np.all(orders >= 1.9), orders
+
+
 TAYLOR_MESHES = {"square": lambda: bunched_square(6),
                  "annulus-P1": lambda: bunched_annulus(order=1),
                  "annulus-P2": lambda: bunched_annulus(order=2)}
 
 
 def taylor_orders(mesh) -> np.ndarray:
-    """Observed orders of |G(x + h dx) - G(x) - h A dx| over h = 1e-4 / 2^k, k = 0..4."""
+    """Observed orders of the polish's constrained residual (see constrained_orders)."""
     X, boundary, problem = constrained_polish(mesh)
+    return constrained_orders(X, boundary, problem.solver)
+
+
+def constrained_orders(X, boundary, snes, h0=1e-4) -> np.ndarray:
+    """Observed orders of |G(x + h dx) - G(x) - h A dx| over h = h0 / 2^k, k = 0..4, with G
+    and A the residual and Jacobian of ``snes`` constrained by ``boundary``."""
     slide_off_the_vertices(X, boundary)
-    snes = problem.solver
     wrapper = boundary.attach(snes)
     try:
         wrapper.rebase()
@@ -154,7 +198,7 @@ def taylor_orders(mesh) -> np.ndarray:
             local.array[:] = direction.ravel()
         wrapper.A.mult(dx, Adx)
         remainders = []
-        for h in [1e-4 / 2**k for k in range(5)]:
+        for h in [h0 / 2**k for k in range(5)]:
             x = x0.copy()
             x.axpy(h, dx)
             snes.computeFunction(x, G)
@@ -204,8 +248,6 @@ def test_serial_equals_parallel(build):
 
 def test_bad_arguments():
     mesh = bunched_square(4)
-    with pytest.raises(ValueError, match="method='robust'"):
-        ufl_smooth.smooth(mesh, sliding=True, method="paper")
     with pytest.raises(ValueError, match="sliding must be"):
         ufl_smooth.smooth(mesh, sliding="yes")
     cells = dolfinx.mesh.meshtags(mesh, 2, np.zeros(0, np.int32), np.zeros(0, np.int32))
@@ -225,6 +267,18 @@ def test_groups_choose_what_slides():
     assert np.abs(x1[group1] - x0[group1]).max(initial=0.0) <= 1e-12
     moved = np.abs(x1[group2] - x0[group2]).max(initial=0.0)
     assert MPI.COMM_WORLD.allreduce(moved, op=MPI.MAX) > 0.02
+
+
+def test_mesh_data_brings_its_facet_tags():
+    """smooth(MeshData, sliding=True) takes the MeshData's facet tags: the junction stays."""
+    mesh = bunched_square(9)
+    data = types.SimpleNamespace(mesh=mesh, facet_tags=wall_tags(mesh, 0.25))  # as MeshData
+    result = ufl_smooth.smooth(data, sliding=True)
+    assert result.converged
+    x0, x1 = mesh.geometry.x[:, :2], result.mesh.geometry.x[:, :2]
+    junction = np.all(np.isclose(x0, [0.25, 0.0], atol=1e-14), axis=1)
+    assert MPI.COMM_WORLD.allreduce(int(junction.sum())) >= 1  # (a ghost counts twice)
+    assert np.abs(x1[junction] - x0[junction]).max(initial=0.0) == 0.0
 
 
 def test_command_line_sliding(tmp_path_factory):
@@ -257,3 +311,24 @@ def test_command_line_sliding(tmp_path_factory):
     assert np.abs(runs["fixed"] - x0)[boundary].max() <= 1e-12
     left = boundary & (x0[:, 1] == 0.0) & (x0[:, 0] < 0.25)  # group 1: held with "groups"
     assert np.abs(runs["groups"] - x0)[left].max() <= 1e-12
+
+
+@pytest.mark.parametrize("linear_solver", ["lu", "krylov"])
+def test_polish_slides_with_either_linear_solver(linear_solver):
+    """improve(..., sliding=) with LU and with CG + GAMG: valid, on the curve, better at the
+    boundary than the polish with the boundary fixed."""
+    from ufl_smooth.coordinates import mesh_with_coordinates
+    from ufl_smooth.untangle import improve
+
+    mesh = bunched_annulus(order=2)
+    worst = {}
+    for sliding in (False, True):
+        X = coordinate_function(mesh)
+        orientation = mesh_orientation(X)
+        boundary = SlidingBoundary(X) if sliding else None
+        record = improve(X, boundary.bcs if sliding else [boundary_condition(X)], orientation,
+                         p=16, rtol=1e-3, linear_solver=linear_solver, sliding=boundary)
+        assert record.inverted_cells == 0
+        worst[sliding] = worst_boundary_cell(mesh_with_coordinates(X))
+    assert boundary.distance_to_curve(X) <= 1e-12
+    assert worst[True] > worst[False] + 0.05
