@@ -360,3 +360,49 @@ def test_cli_refuses_other_formats_and_plots_for_mixed(meshes, tmp_path):
         assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1, run.stderr
         assert "mixed" in run.stderr
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.mpi
+def test_newton_on_the_global_system_converges_quadratically(meshes):
+    """Full Newton steps on the summed Winslow energy near its minimiser: orders about 2."""
+    from ufl_smooth.mixed_energy import improve_mixed
+
+    field = MixedField(read_mesh(meshes["tfi-unstructured-mixed"][0].path).mesh)
+    improve_mixed(field, p=1.0, rtol=1e-4)  # the minimiser, from a valid mesh, then moved
+    lo, hi = field.owned  # by 2e-3 (cells of 0.08), the same on any number of ranks
+    shift = np.random.default_rng(3).uniform(-2e-3, 2e-3, 2 * field.mesh.num_nodes)
+    shift[np.repeat(field.mesh.fixed, 2)] = 0.0
+    field.x.array[:] += shift[2 * lo:2 * hi]
+    setup = _MixedEnergy(field)
+    E, F, H = setup.forms([polish_energy(X, s.o, q, s.cellname, s.degree, s.interior)
+                           for X, s, q in zip(field.parts, setup.parts, setup.constants(1.0),
+                                              strict=True)])
+    system = GlobalSystem(field, F, H)
+    ksp = PETSc.KSP().create(field.comm)
+    ksp.setType("preonly")
+    ksp.getPC().setType("lu")
+    ksp.getPC().setFactorSolverType("mumps")
+    b, dx = field.vector.duplicate(), field.vector.duplicate()
+    norms = []
+    try:
+        for _ in range(6):
+            system.residual(field.vector, b)
+            norms.append(b.norm())
+            if norms[-1] < 1e-13:
+                break
+            system.jacobian(field.vector, system.A)
+            ksp.setOperators(system.A)
+            ksp.solve(b, dx)
+            field.vector.axpy(-1.0, dx)
+    finally:
+        for item in (ksp, b, dx, system):
+            item.destroy()
+        field.destroy()
+    # Until round-off (about 1e-12): r_k+1 = C r_k^2 with C bounded (measured 1e-3 to 7e-3),
+    # and the order log(r_k+1 / r_k) / log(r_k / r_k-1) of the last step near 2 (1.86).
+    r = np.array([value for value in norms if value > 1e-10])
+    assert len(r) >= 4, norms
+    constants = r[1:] / r[:-1] ** 2
+    assert constants.max() <= 10 * constants.min(), (norms, constants)
+    order = np.log(r[-1] / r[-2]) / np.log(r[-2] / r[-3])
+    assert order >= 1.8, (norms, order)
