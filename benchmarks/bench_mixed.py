@@ -5,8 +5,9 @@ runs on all ranks, gmsh's on rank 0). The meshes are the corpus' mixed cases (th
 recombined with leftover triangles, a transfinite block beside an unstructured one with a
 hole, the cylinder's and the NACA 0012's boundary layers) and the recombined channel at order
 2, each clean and folded. gmsh's ``Laplace2D``, ``Relocate2D`` and ``UntangleMeshGeometry``
-run on the .msh file itself (its boundary nodes are on curves and are not moved; order 1
-only). Reported: inverted cells, worst and mean shape (mean ratio of triangles, min corner
+run with the boundary fixed (``gmsh_optimize``'s set-up; order 1 only). ``--scaling H ...``
+instead times the energy stages with LU and with CG + GAMG on the folded channel at finer
+sizes. Reported: inverted cells, worst and mean shape (mean ratio of triangles, min corner
 scaled Jacobian of quadrilaterals), minimum angle, NSF relative to the input's, time, and how
 far boundary nodes moved.
 """
@@ -15,6 +16,7 @@ import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfin
 import json
 import pathlib
 import tempfile
+import time
 import warnings
 
 import ufl_smooth
@@ -131,12 +133,48 @@ def summary(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def scaling(sizes: list[float], folder: pathlib.Path) -> list[dict]:
+    """The folded recombined channel at finer sizes: the energy stages with LU and CG + GAMG."""
+    from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
+    from ufl_smooth.smooth import POLISH_P, POLISH_RTOL
+
+    rows = []
+    for h in sizes:
+        _, record = corpus.build_pair("dfg-mixed", folder, h=h)
+        for solver in ("lu", "krylov"):
+            field = MixedField(read_mesh(record.path).mesh)
+            start = time.perf_counter()
+            untangled = untangle_mixed(field, linear_solver=solver)
+            middle = time.perf_counter()
+            polished = improve_mixed(field, p=POLISH_P, rtol=POLISH_RTOL, linear_solver=solver)
+            end = time.perf_counter()
+            figures = MixedQualityMeter(field)()
+            field.destroy()
+            rows.append({"mesh": record.name, "h": h, "cells": record.cells,
+                         "unknowns": 2 * record.nodes, "linear_solver": untangled.linear_solver,
+                         "untangle_s": middle - start, "untangle_newton": untangled.iterations,
+                         "polish_s": end - middle, "polish_newton": polished.iterations,
+                         "inverted": figures.inverted_cells, "worst_shape": figures.worst_shape})
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--quick", action="store_true", help="coarser meshes (the tests' sizes)")
+    parser.add_argument("--scaling", type=float, nargs="+", metavar="H",
+                        help="instead: the folded channel at these sizes, LU against CG + GAMG")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
+    if args.scaling:
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = scaling(args.scaling, pathlib.Path(comm.bcast(tmp if comm.rank == 0 else None)))
+        if comm.rank == 0:
+            for r in rows:
+                print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
+            if args.json:
+                args.json.write_text(json.dumps(rows, indent=1))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         folder = pathlib.Path(comm.bcast(tmp if comm.rank == 0 else None))
         records = []

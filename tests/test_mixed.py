@@ -406,3 +406,20 @@ def test_newton_on_the_global_system_converges_quadratically(meshes):
     assert constants.max() <= 10 * constants.min(), (norms, constants)
     order = np.log(r[-1] / r[-2]) / np.log(r[-2] / r[-3])
     assert order >= 1.8, (norms, order)
+
+
+@pytest.mark.mpi
+def test_krylov_path_untangles_and_polishes_like_lu(meshes):
+    """CG + GAMG (used above 10,000 unknowns) on a small folded mesh: valid, as good as LU."""
+    from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
+
+    figures = {}
+    for solver in ("lu", "krylov"):
+        field = MixedField(read_mesh(meshes["dfg-mixed"][1].path).mesh)
+        untangled = untangle_mixed(field, linear_solver=solver)
+        improve_mixed(field, p=16.0, rtol=1e-3, linear_solver=solver)
+        assert untangled.converged
+        figures[solver] = MixedQualityMeter(field)()
+        field.destroy()
+    assert figures["krylov"].inverted_cells == 0
+    assert figures["krylov"].worst_shape >= figures["lu"].worst_shape - 1e-3

@@ -6,7 +6,9 @@ checks as :mod:`ufl_smooth.untangle`, whose step rules and per-cell set-up are r
 what differs is the assembly: each cell type's energy, residual and exact Hessian are
 assembled on its own mesh and summed into one global system over the shared nodes
 (:class:`~ufl_smooth.mixed.GlobalSystem`), solved by a PETSc SNES made here (dolfinx's
-``NonlinearProblem`` takes one mesh). The Newton systems are solved by MUMPS LU.
+``NonlinearProblem`` takes one mesh). The Newton systems are solved as in ``untangle.py``:
+MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, CG + GAMG (rigid motions as near null space,
+the step held at zero on the boundary) above.
 """
 
 import time
@@ -26,6 +28,9 @@ from ufl_smooth.forms.shape_energy import (
 from ufl_smooth.mixed import GlobalSystem, MixedField
 from ufl_smooth.options import options_scope
 from ufl_smooth.untangle import (
+    KRYLOV_OPTIONS,
+    KRYLOV_THRESHOLD,
+    LINEAR_SOLVERS,
     LU_OPTIONS,
     STAGE_RETRIES,
     THETA,
@@ -120,11 +125,52 @@ class _Point:
         return self._energies[key]
 
 
+def _linear_solver(field: MixedField, choice: str) -> tuple[str, dict]:
+    """(name, PETSc options) of the Newton systems' solver, as ``untangle._linear_solver``."""
+    if choice not in LINEAR_SOLVERS:
+        raise ValueError(f"unknown linear solver {choice!r}; choose from "
+                         f"{', '.join(LINEAR_SOLVERS)}")
+    if choice == "lu" or (choice == "auto" and 2 * field.mesh.num_nodes <= KRYLOV_THRESHOLD):
+        return "lu-mumps", dict(LU_OPTIONS)
+    return "cg-gamg", dict(KRYLOV_OPTIONS)
+
+
+def _rigid_motions(field: MixedField, A: PETSc.Mat) -> PETSc.NullSpace:
+    """The two translations and the rotation of the node positions, orthonormal."""
+    x = field.x.array.reshape(-1, 2)
+    centre = np.array([field.comm.allreduce(float(x[:, k].sum())) for k in range(2)])
+    y = x - centre / max(field.mesh.num_nodes, 1)
+    ones, zeros = np.ones(len(x)), np.zeros(len(x))
+    vectors = []
+    for mode in ([ones, zeros], [zeros, ones], [-y[:, 1], y[:, 0]]):
+        v = A.createVecRight()
+        v.array[:] = np.stack(mode, axis=1).ravel()
+        for u in vectors:  # Gram-Schmidt (collective dots)
+            v.axpy(-v.dot(u), u)
+        v.normalize()
+        vectors.append(v)
+    space = PETSc.NullSpace().create(vectors=vectors, comm=field.comm)
+    for v in vectors:
+        v.destroy()
+    return space
+
+
 def _snes(system: GlobalSystem, point: _Point, energy: list, prefix: str, options: dict,
           shift: list, check: bool) -> PETSc.SNES:
     """A SNES on the global system: objective, (guarded) residual, shifted Hessian."""
     snes = PETSc.SNES().create(system.field.comm)
     snes.setOptionsPrefix(prefix)
+    if options.get("pc_type") == "gamg":
+        space = _rigid_motions(system.field, system.A)
+        system.A.setNearNullSpace(space)
+        space.destroy()
+    if options.get("ksp_type") != "preonly":  # an inexact step is only nearly zero there
+        held = system.field.fixed_local
+
+        def post_solve(ksp, rhs, x):
+            x.array[held] = 0.0
+
+        snes.getKSP().setPostSolve(post_solve)
 
     def objective(snes, x):
         point.at(x)
@@ -154,7 +200,7 @@ def _snes(system: GlobalSystem, point: _Point, energy: list, prefix: str, option
 
 
 def untangle_mixed(field: MixedField, bcs=None, orientation=None, *, max_solves: int = 100,
-                   max_it: int = 10, theta: float = THETA,
+                   max_it: int = 10, theta: float = THETA, linear_solver: str = "auto",
                    petsc_options_prefix: str = "ufl_smooth_untangle_") -> EnergyResult:
     """:func:`ufl_smooth.untangle.untangle` on a mixed field (its vector updated in place).
 
@@ -162,12 +208,13 @@ def untangle_mixed(field: MixedField, bcs=None, orientation=None, *, max_solves:
     field holds its boundary nodes and orientations.
     """
     start = time.perf_counter()
+    solver_name, linear = _linear_solver(field, linear_solver)
     setup = _MixedEnergy(field)
     field.to_parts()
     inverted_before = inverted = setup.count_inverted()
     record = EnergyResult(False, 0, 0, inverted_before, inverted, [], 0.0,
                           quadrature="interior" if setup.interior else "checked points",
-                          linear_solver="lu-mumps")
+                          linear_solver=solver_name)
     record.min_det_history.append(setup.min_det())
     if inverted == 0:
         record.converged = True
@@ -183,9 +230,9 @@ def untangle_mixed(field: MixedField, bcs=None, orientation=None, *, max_solves:
         for X, p, lam, e, t in zip(field.parts, setup.parts, lams, eps, th, strict=True)])
     d = setup.min_det(scales)
     eps_value = _next_eps(1.0, d, 0.0)
-    options = LU_OPTIONS | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
-                            "snes_rtol": 1e-6, "snes_atol": 0.0, "snes_stol": 0.0,
-                            "snes_max_funcs": 100 * max_it}
+    options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
+                        "snes_rtol": 1e-6, "snes_atol": 0.0, "snes_stol": 0.0,
+                        "snes_max_funcs": 100 * max_it}
     point, shift = _Point(setup), [0.0]
     system = snes = None
     try:
@@ -289,13 +336,14 @@ class _Tracker:
 
 
 def improve_mixed(field: MixedField, bcs=None, orientation=None, *, p: float = 8.0,
-                  max_it: int = 30, rtol: float = 1e-8,
+                  max_it: int = 30, rtol: float = 1e-8, linear_solver: str = "auto",
                   petsc_options_prefix: str = "ufl_smooth_improve_") -> EnergyResult:
     """:func:`ufl_smooth.untangle.improve` on a mixed field (its vector updated in place).
 
     ``bcs`` and ``orientation`` are ignored (see :func:`untangle_mixed`).
     """
     start = time.perf_counter()
+    solver_name, linear = _linear_solver(field, linear_solver)
     setup = _MixedEnergy(field)
     field.to_parts()
     if inverted := setup.count_inverted():
@@ -303,7 +351,7 @@ def improve_mixed(field: MixedField, bcs=None, orientation=None, *, p: float = 8
                          "(untangle first)")
     record = EnergyResult(False, 0, 0, 0, 0, [], 0.0,
                           quadrature="interior" if setup.interior else "checked points",
-                          linear_solver="lu-mumps")
+                          linear_solver=solver_name)
     stage_p, target_p = setup.constants(1.0), setup.constants(p)
     stage_E, F, H = setup.forms([
         polish_energy(X, s.o, q, s.cellname, s.degree, s.interior)
@@ -314,8 +362,8 @@ def improve_mixed(field: MixedField, bcs=None, orientation=None, *, p: float = 8
     track = _Tracker(field, point, stage_E, target_E,
                      lambda: stage_p[0].value == target_p[0].value, rtol, max_it)
     record.energy_history.append(track.best_value)
-    options = LU_OPTIONS | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
-                            "snes_max_funcs": 100 * max_it}
+    options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
+                        "snes_max_funcs": 100 * max_it}
     shift = [0.0]
     system = snes = None
     try:

@@ -15,7 +15,7 @@ from mpi4py import MPI
 
 from ufl_smooth.contract import shortfalls
 from ufl_smooth.mixed import MixedField, MixedMesh
-from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
+from ufl_smooth.mixed_energy import _linear_solver, improve_mixed, untangle_mixed
 from ufl_smooth.mixed_quality import MixedQualityMeter
 
 
@@ -49,7 +49,7 @@ class MixedSmoothResult:
     target: str = "none (no paper stage on mixed meshes)"
     ghost: str = ""
     solver: str = ""
-    linear_solver: str = "lu-mumps"
+    linear_solver: str = ""
     timings: dict = dataclasses.field(default_factory=dict)
 
     def report(self) -> dict:
@@ -125,7 +125,7 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
             inverted_cells_after=after.inverted_cells, method=method, wall_time_s=0.0,
             inverted_at=meter.inverted_locations() if after.inverted_cells else [],
             quality_before=before.as_dict(), quality_after=after.as_dict(), stages=stages,
-            shortfalls=missing)
+            shortfalls=missing, linear_solver=_linear_solver(field, "auto")[0])
     finally:
         field.destroy()
     result.wall_time_s = user.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
