@@ -84,7 +84,7 @@ def gmsh_rank0(path: pathlib.Path, method: str) -> tuple:
                            method, 10)
 
 
-def bench(record, folder: pathlib.Path) -> list[dict]:
+def bench(record) -> list[dict]:
     """The input, ours and gmsh's optimisers on one mesh."""
     comm = MPI.COMM_WORLD
     source = read_mesh(record.path)
@@ -182,7 +182,7 @@ def main() -> None:
             records += corpus.build_pair(name, folder, **(corpus.SMALL[name] if args.quick
                                                           else {}))
         records += corpus._on_rank0(comm, build_p2, folder, 0.08 if args.quick else 0.05)
-        rows = [row for record in records for row in bench(record, folder)]
+        rows = [row for record in records for row in bench(record)]
     if comm.rank == 0:
         for r in rows:
             print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
