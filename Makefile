@@ -35,6 +35,7 @@ demo: setup
 
 bench: setup
 	$(BIN)/python benchmarks/bench_quality.py --quick --json out/bench_quality_quick.json --summary out/bench_quality_quick.md
+	$(BIN)/python benchmarks/bench_mixed.py --quick --json out/bench_mixed_quick.json
 	$(BIN)/python benchmarks/bench_strategies.py --json out/bench_strategies.json
 	$(BIN)/python benchmarks/bench_linear.py --json out/bench_linear.json
 	$(BIN)/python benchmarks/bench_scaling.py --cells quadrilateral triangle --mpi --json out/bench_scaling.json --plot out/bench_scaling.png

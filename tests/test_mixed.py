@@ -2,8 +2,8 @@
 
 The meshes are gmsh's own (``ufl_smooth.corpus``): the DFG channel recombined with leftover
 triangles, a transfinite quad block next to an unstructured triangle block with a hole, the
-cylinder's boundary layer (quads) in triangles, and the recombined channel at order 2 (built
-here: curved on the cylinder); each clean and with interior nodes pushed across a neighbour.
+cylinder's boundary layer (quads) in triangles, and the first two at order 2 (built here:
+curved on the holes); each clean and with interior nodes pushed across a neighbour.
 """
 
 import pathlib
@@ -27,21 +27,25 @@ from ufl_smooth.mixed import GlobalSystem, MixedField, MixedMesh
 from ufl_smooth.mixed_energy import _MixedEnergy
 from ufl_smooth.mixed_quality import MixedQualityMeter
 
-CASES = ["dfg-mixed", "tfi-unstructured-mixed", "boundary-layer", "dfg-mixed-p2"]
+CASES = ["dfg-mixed", "tfi-unstructured-mixed", "boundary-layer", "dfg-mixed-p2",
+         "tfi-mixed-p2"]
 PARALLEL = {"dfg-mixed", "dfg-mixed-p2"}
+# order 2 (gmsh's curved nodes on the holes), built here: name -> (builder, size)
+ORDER_TWO = {"dfg-mixed-p2": (corpus.dfg_mixed, {"h": 0.08}),
+             "tfi-mixed-p2": (corpus.tfi_unstructured_mixed, {"n": 9})}
 
 
-def _build_p2(folder: pathlib.Path) -> tuple:
-    """The recombined DFG channel (leftover triangles) at order 2, clean and folded."""
+def _build_p2(folder: pathlib.Path, name: str) -> tuple:
+    """A mixed corpus case at order 2, clean and folded (rank 0)."""
+    builder, size = ORDER_TWO[name]
     with gmsh_session() as gmsh:
-        gmsh.model.add("dfg-mixed-p2")
-        meta = corpus.dfg_mixed(gmsh, h=0.08)
+        gmsh.model.add(name)
+        meta = builder(gmsh, **size)
         gmsh.model.mesh.setOrder(2)
-        clean = corpus._record(gmsh, "dfg-mixed-p2", folder / "dfg-mixed-p2.msh", False,
-                               "order 2", (), meta)
+        clean = corpus._record(gmsh, name, folder / f"{name}.msh", False, "order 2", (), meta)
         moved = corpus._fold(gmsh)
-        folded = corpus._record(gmsh, "dfg-mixed-p2-folded", folder /
-                                "dfg-mixed-p2-folded.msh", True, "order 2, folded", moved, meta)
+        folded = corpus._record(gmsh, f"{name}-folded", folder / f"{name}-folded.msh", True,
+                                "order 2, folded", moved, meta)
     return clean, folded
 
 
@@ -51,9 +55,10 @@ def meshes(tmp_path_factory):
     name = str(tmp_path_factory.mktemp("mixed")) if MPI.COMM_WORLD.rank == 0 else None
     folder = pathlib.Path(MPI.COMM_WORLD.bcast(name))
     records = {}
-    for case in CASES[:-1]:
-        records[case] = corpus.build_pair(case, folder, **corpus.SMALL[case])
-    records["dfg-mixed-p2"] = corpus._on_rank0(MPI.COMM_WORLD, _build_p2, folder)
+    for case in CASES:
+        records[case] = (corpus._on_rank0(MPI.COMM_WORLD, _build_p2, folder, case)
+                         if case in ORDER_TWO else
+                         corpus.build_pair(case, folder, **corpus.SMALL[case]))
     return records
 
 
