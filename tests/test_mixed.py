@@ -2,8 +2,8 @@
 
 The meshes are gmsh's own (``ufl_smooth.corpus``): the DFG channel recombined with leftover
 triangles, a transfinite quad block next to an unstructured triangle block with a hole, the
-cylinder's boundary layer (quads) in triangles, and the recombined channel at order 2 (built
-here: curved on the cylinder); each clean and with interior nodes pushed across a neighbour.
+cylinder's boundary layer (quads) in triangles, and the first two at order 2 (built here:
+curved on the holes); each clean and with interior nodes pushed across a neighbour.
 """
 
 import pathlib
@@ -27,21 +27,25 @@ from ufl_smooth.mixed import GlobalSystem, MixedField, MixedMesh
 from ufl_smooth.mixed_energy import _MixedEnergy
 from ufl_smooth.mixed_quality import MixedQualityMeter
 
-CASES = ["dfg-mixed", "tfi-unstructured-mixed", "boundary-layer", "dfg-mixed-p2"]
+CASES = ["dfg-mixed", "tfi-unstructured-mixed", "boundary-layer", "dfg-mixed-p2",
+         "tfi-mixed-p2"]
 PARALLEL = {"dfg-mixed", "dfg-mixed-p2"}
+# order 2 (gmsh's curved nodes on the holes), built here: name -> (builder, size)
+ORDER_TWO = {"dfg-mixed-p2": (corpus.dfg_mixed, {"h": 0.08}),
+             "tfi-mixed-p2": (corpus.tfi_unstructured_mixed, {"n": 9})}
 
 
-def _build_p2(folder: pathlib.Path) -> tuple:
-    """The recombined DFG channel (leftover triangles) at order 2, clean and folded."""
+def _build_p2(folder: pathlib.Path, name: str) -> tuple:
+    """A mixed corpus case at order 2, clean and folded (rank 0)."""
+    builder, size = ORDER_TWO[name]
     with gmsh_session() as gmsh:
-        gmsh.model.add("dfg-mixed-p2")
-        meta = corpus.dfg_mixed(gmsh, h=0.08)
+        gmsh.model.add(name)
+        meta = builder(gmsh, **size)
         gmsh.model.mesh.setOrder(2)
-        clean = corpus._record(gmsh, "dfg-mixed-p2", folder / "dfg-mixed-p2.msh", False,
-                               "order 2", (), meta)
+        clean = corpus._record(gmsh, name, folder / f"{name}.msh", False, "order 2", (), meta)
         moved = corpus._fold(gmsh)
-        folded = corpus._record(gmsh, "dfg-mixed-p2-folded", folder /
-                                "dfg-mixed-p2-folded.msh", True, "order 2, folded", moved, meta)
+        folded = corpus._record(gmsh, f"{name}-folded", folder / f"{name}-folded.msh", True,
+                                "order 2, folded", moved, meta)
     return clean, folded
 
 
@@ -51,9 +55,10 @@ def meshes(tmp_path_factory):
     name = str(tmp_path_factory.mktemp("mixed")) if MPI.COMM_WORLD.rank == 0 else None
     folder = pathlib.Path(MPI.COMM_WORLD.bcast(name))
     records = {}
-    for case in CASES[:-1]:
-        records[case] = corpus.build_pair(case, folder, **corpus.SMALL[case])
-    records["dfg-mixed-p2"] = corpus._on_rank0(MPI.COMM_WORLD, _build_p2, folder)
+    for case in CASES:
+        records[case] = (corpus._on_rank0(MPI.COMM_WORLD, _build_p2, folder, case)
+                         if case in ORDER_TWO else
+                         corpus.build_pair(case, folder, **corpus.SMALL[case]))
     return records
 
 
@@ -360,3 +365,66 @@ def test_cli_refuses_other_formats_and_plots_for_mixed(meshes, tmp_path):
         assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1, run.stderr
         assert "mixed" in run.stderr
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.mpi
+def test_newton_on_the_global_system_converges_quadratically(meshes):
+    """Full Newton steps on the summed Winslow energy near its minimiser: orders about 2."""
+    from ufl_smooth.mixed_energy import improve_mixed
+
+    field = MixedField(read_mesh(meshes["tfi-unstructured-mixed"][0].path).mesh)
+    improve_mixed(field, p=1.0, rtol=1e-4)  # the minimiser, from a valid mesh, then moved
+    lo, hi = field.owned  # by 2e-3 (cells of 0.08), the same on any number of ranks
+    shift = np.random.default_rng(3).uniform(-2e-3, 2e-3, 2 * field.mesh.num_nodes)
+    shift[np.repeat(field.mesh.fixed, 2)] = 0.0
+    field.x.array[:] += shift[2 * lo:2 * hi]
+    setup = _MixedEnergy(field)
+    E, F, H = setup.forms([polish_energy(X, s.o, q, s.cellname, s.degree, s.interior)
+                           for X, s, q in zip(field.parts, setup.parts, setup.constants(1.0),
+                                              strict=True)])
+    system = GlobalSystem(field, F, H)
+    ksp = PETSc.KSP().create(field.comm)
+    ksp.setType("preonly")
+    ksp.getPC().setType("lu")
+    ksp.getPC().setFactorSolverType("mumps")
+    b, dx = field.vector.duplicate(), field.vector.duplicate()
+    norms = []
+    try:
+        for _ in range(6):
+            system.residual(field.vector, b)
+            norms.append(b.norm())
+            if norms[-1] < 1e-13:
+                break
+            system.jacobian(field.vector, system.A)
+            ksp.setOperators(system.A)
+            ksp.solve(b, dx)
+            field.vector.axpy(-1.0, dx)
+    finally:
+        for item in (ksp, b, dx, system):
+            item.destroy()
+        field.destroy()
+    # Until round-off (about 1e-12): r_k+1 = C r_k^2 with C bounded (measured 1e-3 to 7e-3),
+    # and the order log(r_k+1 / r_k) / log(r_k / r_k-1) of the last step near 2 (1.86).
+    r = np.array([value for value in norms if value > 1e-10])
+    assert len(r) >= 4, norms
+    constants = r[1:] / r[:-1] ** 2
+    assert constants.max() <= 10 * constants.min(), (norms, constants)
+    order = np.log(r[-1] / r[-2]) / np.log(r[-2] / r[-3])
+    assert order >= 1.8, (norms, order)
+
+
+@pytest.mark.mpi
+def test_krylov_path_untangles_and_polishes_like_lu(meshes):
+    """CG + GAMG (used above 10,000 unknowns) on a small folded mesh: valid, as good as LU."""
+    from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
+
+    figures = {}
+    for solver in ("lu", "krylov"):
+        field = MixedField(read_mesh(meshes["dfg-mixed"][1].path).mesh)
+        untangled = untangle_mixed(field, linear_solver=solver)
+        improve_mixed(field, p=16.0, rtol=1e-3, linear_solver=solver)
+        assert untangled.converged
+        figures[solver] = MixedQualityMeter(field)()
+        field.destroy()
+    assert figures["krylov"].inverted_cells == 0
+    assert figures["krylov"].worst_shape >= figures["lu"].worst_shape - 1e-3
