@@ -11,16 +11,29 @@ LU up to 20,000 unknowns, GMRES + PicardSquared above); triangles the default
 ``equilateral`` one (a linear problem: one CG + GAMG solve above 50,000 unknowns). The floor
 is one vector Poisson solve (P1/Q1, CG + GAMG, rtol 1e-8) on the same mesh: assembly plus
 solve.
+
+``--family [NAMES]`` measures the grid families of ``families.py`` instead (dome, boundary
+layer, engine, unstructured quads with holes, perturbed square, Q2 dome) at about
+``--family-cells`` cells each: ``smooth`` with the robust default and with
+``method="paper"``, each in a fresh process beside the floor measured there, with Newton
+steps and GMRES iterations per step of the paper's stage, the robust run's stages, peak
+memory (maxrss summed over ranks) after the floor and at the end, on ``--ranks``; then
+gmsh's Relocate2D and Laplace2D on the same mesh (time and quality, up to
+``--gmsh-max-cells``). ``--quick``: 1e4 cells, one rank. The machine's load (``uptime``)
+is recorded with every row: compare only ratios measured in one run.
 """
 
 import argparse
 import itertools
 import json
+import math
 import pathlib
 import resource
 import subprocess
 import sys
 import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))  # families.py
 
 SIZES = {"quadrilateral": [33, 101, 201, 317, 448, 708, 1001], "triangle": [23, 71, 224, 501, 708],
          "engine": [40]}  # the engine: n nodes per block side, 22,560 nodes at n = 40
@@ -81,6 +94,130 @@ def one(cell: str, n: int, linear_solver: str = "auto") -> dict:
     }
 
 
+class KrylovLog:
+    """GMRES iterations of every linear solve of the paper's stage, grouped by SNES solve.
+
+    Installed on :class:`~ufl_smooth.problem.SmoothingProblem` for the duration of a
+    measurement (a KSP monitor counts the iterations; nothing else changes).
+    """
+
+    def __init__(self):
+        self.solves: list[dict] = []
+
+    def __enter__(self):
+        from ufl_smooth import problem
+
+        self._original = original = problem.SmoothingProblem.solve
+        log = self.solves
+
+        def solve(self_problem):
+            ksp = self_problem.solver.getKSP()
+            counts: list[int] = []
+
+            def monitor(ksp, its, rnorm):
+                if its == 0:
+                    counts.append(0)
+                else:
+                    counts[-1] = its
+
+            ksp.setMonitor(monitor)
+            try:
+                return original(self_problem)
+            finally:
+                ksp.cancelMonitor()
+                log.append({"ksp": ksp.getType(), "pc": ksp.getPC().getType(),
+                            "iterations": counts})
+
+        problem.SmoothingProblem.solve = solve
+        return self
+
+    def __exit__(self, *exc):
+        from ufl_smooth import problem
+
+        problem.SmoothingProblem.solve = self._original
+
+
+def load() -> float:
+    """The 1-minute load average (the machine is shared)."""
+    return float(pathlib.Path("/proc/loadavg").read_text().split()[0])
+
+
+def maxrss_mb() -> float:
+    """Peak resident memory of this process so far, summed over ranks [MB]."""
+    from mpi4py import MPI
+
+    return MPI.COMM_WORLD.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                                    op=MPI.SUM)
+
+
+def one_family(family: str, cells: float, method: str, linear_solver: str = "auto") -> dict:
+    """Smooth one family mesh with ``method`` beside the floor (run in its own process)."""
+    import warnings
+
+    from families import build
+    from mpi4py import MPI
+
+    import ufl_smooth
+
+    comm = MPI.COMM_WORLD
+    start_load = load()
+    start = time.perf_counter()
+    mesh = build(family, cells)
+    build_s = time.perf_counter() - start
+    poisson_floor(mesh)  # the first call may compile the forms
+    floor = poisson_floor(mesh)
+    floor_memory = maxrss_mb()
+    with KrylovLog() as log, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = ufl_smooth.smooth(mesh, method=method, linear_solver=linear_solver)
+    phases = {key: comm.allreduce(value, op=MPI.MAX) for key, value in result.timings.items()}
+    return {
+        "family": family, "cells": mesh.topology.index_map(2).size_global, "ranks": comm.size,
+        "degree": mesh.geometry.cmaps[0].degree, "method": method,
+        "nodes": mesh.geometry.index_map().size_global,
+        "converged": bool(result.converged), "newton_steps": result.iterations,
+        "linear_solves": result.linear_solves, "linear_solver": result.linear_solver,
+        "krylov": log.solves, "time_s": result.wall_time_s, "build_s": build_s,
+        "phases_s": phases, "poisson_floor_s": floor, "ratio_to_floor":
+        result.wall_time_s / floor, "peak_memory_mb": maxrss_mb(),
+        "peak_memory_after_floor_mb": floor_memory,
+        "stages": [{"stage": s["stage"], "time_s": s["time_s"], "iterations": s["iterations"]}
+                   for s in result.stages],
+        "worst_before": result.quality_before["worst_shape"],
+        "worst_after": result.quality_after["worst_shape"],
+        "nsf_ratio": result.quality_after["nsf"] / result.quality_before["nsf"],
+        "load_start": start_load, "load_end": load(),
+    }
+
+
+def one_gmsh(family: str, cells: float) -> dict:
+    """gmsh's Relocate2D and Laplace2D on one family mesh: time and quality (serial)."""
+    from families import build
+
+    from ufl_smooth.contract import QualityMeter
+    from ufl_smooth.coordinates import coordinate_function
+    from ufl_smooth.gmsh_optimize import gmsh_optimize
+    from ufl_smooth.target import mesh_orientation
+
+    mesh = build(family, cells)
+    row = {"family": family, "cells": mesh.topology.index_map(2).size_global, "ranks": 1,
+           "method": "gmsh", "load_start": load()}
+    X = coordinate_function(mesh)
+    before = QualityMeter(X, mesh_orientation(X))()
+    for name in ("Relocate2D", "Laplace2D"):
+        start = time.perf_counter()
+        result = gmsh_optimize(mesh, name)
+        total = time.perf_counter() - start
+        Y = coordinate_function(result.mesh)
+        after = QualityMeter(Y, mesh_orientation(X))()
+        row[name] = {"optimize_s": result.optimize_time_s, "total_s": total,
+                     "worst_after": after.worst_shape, "inverted_after": after.inverted_cells,
+                     "nsf_ratio": after.nsf / before.nsf}
+    row["worst_before"] = before.worst_shape
+    row["load_end"] = load()
+    return row
+
+
 def engine_baselines(mesh) -> dict:
     """Laplace smoothing (to its fixed point, and to a settled NSF) and gmsh's Laplace2D."""
     from ufl_smooth.gmsh_optimize import gmsh_optimize
@@ -93,9 +230,10 @@ def engine_baselines(mesh) -> dict:
             "gmsh_laplace2d_s": gmsh_optimize(mesh, "Laplace2D").optimize_time_s}
 
 
-def run(cell: str, n: int, ranks: int = 1, linear_solver: str = "auto") -> dict:
-    """``one`` in a fresh process (under mpiexec for ranks > 1)."""
-    command = [sys.executable, __file__, "--one", cell, str(n), linear_solver]
+def run(cell: str, n: int, ranks: int = 1, linear_solver: str = "auto",
+        flag: str = "--one", extra: tuple = ()) -> dict:
+    """``one`` (or ``one_family``/``one_gmsh`` by ``flag``) in a fresh process."""
+    command = [sys.executable, __file__, flag, cell, str(n), *extra, linear_solver]
     if ranks > 1:
         command = [str(pathlib.Path(sys.executable).parent / "mpiexec"), "-n", str(ranks),
                    *command]
@@ -112,14 +250,31 @@ def main() -> None:
     parser.add_argument("--plot", type=pathlib.Path, help="time against size (PNG)")
     parser.add_argument("--linear-solver", nargs="+", default=["auto"],
                         choices=["auto", "lu", "krylov"], help="one row per choice")
+    parser.add_argument("--family", nargs="*", help="the grid families (all if no name)")
+    parser.add_argument("--family-cells", nargs="+", type=float, default=[1e4, 1e5])
+    parser.add_argument("--methods", nargs="+", default=["robust", "paper"])
+    parser.add_argument("--ranks", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--gmsh-max-cells", type=float, default=1.2e5)
+    parser.add_argument("--quick", action="store_true", help="1e4 cells, one rank")
     parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--one-family", nargs=4, help=argparse.SUPPRESS)
+    parser.add_argument("--one-gmsh", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.one:
+    if args.one or args.one_family or args.one_gmsh:
         from mpi4py import MPI
 
-        record = one(args.one[0], int(args.one[1]), args.one[2])
+        if args.one:
+            record = one(args.one[0], int(args.one[1]), args.one[2])
+        elif args.one_family:
+            family, cells, method, linear = args.one_family
+            record = one_family(family, float(cells), method, linear)
+        else:
+            record = one_gmsh(args.one_gmsh[0], float(args.one_gmsh[1]))
         if MPI.COMM_WORLD.rank == 0:
             print(json.dumps(record))
+        return
+    if args.family is not None:
+        family_main(args)
         return
     rows = []
     print(f"{'cell':13s} {'ranks':>5s} {'cells':>9s} {'linear solver':>20s} {'its':>4s} "
@@ -148,6 +303,112 @@ def main() -> None:
         args.json.write_text(json.dumps(rows, indent=1))
     if args.plot:
         plot(rows, args.plot)
+
+
+def krylov_text(row: dict) -> str:
+    """GMRES iterations per Newton step of the paper's stage (``LU`` for direct solves)."""
+    parts = []
+    for solve in row["krylov"]:
+        if solve["ksp"] == "preonly":
+            parts.append(f"LU x{len(solve['iterations'])}")
+        else:
+            parts.append(",".join(str(i) for i in solve["iterations"]))
+    return " | ".join(parts)
+
+
+FAMILY_HEADER = (f"{'family':15s} {'rk':>2s} {'cells':>8s} {'method':>6s} {'conv':>4s} "
+                 f"{'newton':>6s} {'time[s]':>8s} {'floor[s]':>8s} {'ratio':>6s} "
+                 f"{'mem[MB]':>8s} {'mem/fl':>6s} {'worst':>13s} {'load':>4s}  GMRES per step")
+
+
+def family_line(row: dict) -> str:
+    """One table row of the family benchmark."""
+    if row["method"] == "gmsh":
+        return "\n".join(
+            f"{'':15s}    {row['cells']:8d}   gmsh {name}: {r['optimize_s']:.2f} s, worst "
+            f"{row['worst_before']:.3f}->{r['worst_after']:.3f}, inverted "
+            f"{r['inverted_after']}, NSF x{r['nsf_ratio']:.3f}"
+            for name, r in ((n, row[n]) for n in ("Relocate2D", "Laplace2D")))
+    memory_ratio = row["peak_memory_mb"] / row["peak_memory_after_floor_mb"]
+    return (f"{row['family']:15s} {row['ranks']:2d} {row['cells']:8d} {row['method']:>6s} "
+            f"{'yes' if row['converged'] else 'NO':>4s} {row['newton_steps']:6d} "
+            f"{row['time_s']:8.2f} {row['poisson_floor_s']:8.3f} {row['ratio_to_floor']:6.1f} "
+            f"{row['peak_memory_mb']:8.0f} {memory_ratio:6.2f} "
+            f"{row['worst_before']:6.3f}->{row['worst_after']:.3f} {row['load_start']:4.1f}  "
+            f"{krylov_text(row)}")
+
+
+def family_main(args) -> None:
+    """The family benchmark: every (family, size, ranks, method), each in a fresh process."""
+    from families import FAMILIES
+
+    names = args.family or list(FAMILIES)
+    sizes, ranks = ([1e4], [1]) if args.quick else (args.family_cells, args.ranks)
+    rows = []
+    print(FAMILY_HEADER, flush=True)
+    for family, cells in itertools.product(names, sizes):
+        for nranks, method in itertools.product(ranks, args.methods):
+            try:
+                row = run(family, cells, nranks, args.linear_solver[0], "--one-family",
+                          (method,))
+            except subprocess.CalledProcessError as error:
+                print(f"{family:15s} {nranks:2d} {cells:8.0f} {method:>6s} failed: "
+                      f"{error.stderr.strip().splitlines()[-1:]}", flush=True)
+                continue
+            rows.append(row)
+            print(family_line(row), flush=True)
+        if cells <= args.gmsh_max_cells and family != "dome-q2":  # gmsh: degree 1 only
+            row = run(family, cells, 1, "auto", "--one-gmsh")
+            rows.append(row)
+            print(family_line(row), flush=True)
+        if args.json:  # after every size: a long run keeps what it measured
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(rows, indent=1))
+    print(growth_text(rows))
+    if args.plot:
+        plot_families(rows, args.plot)
+
+
+def growth_text(rows: list[dict]) -> str:
+    """Exponents of time and memory against cells, smallest to largest size, per series."""
+    lines = []
+    series = {(r["family"], r["method"], r["ranks"]) for r in rows if r["method"] != "gmsh"}
+    for family, method, ranks in sorted(series):
+        chosen = sorted((r for r in rows if (r["family"], r["method"], r["ranks"]) ==
+                         (family, method, ranks)), key=lambda r: r["cells"])
+        if len(chosen) < 2:
+            continue
+        a, b = chosen[0], chosen[-1]
+        scale = math.log(b["cells"] / a["cells"])
+        lines.append(f"{family} {method} {ranks} rank(s): time ~ N^"
+                     f"{math.log(b['time_s'] / a['time_s']) / scale:.2f}, memory ~ N^"
+                     f"{math.log(b['peak_memory_mb'] / a['peak_memory_mb']) / scale:.2f} "
+                     f"({a['cells']} -> {b['cells']} cells)")
+    return "\n".join(lines)
+
+
+def plot_families(rows: list[dict], path: pathlib.Path) -> None:
+    """Log-log time over floor against cells, per family (robust default, one rank)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for family in dict.fromkeys(r["family"] for r in rows):
+        for method, style in (("robust", "-"), ("paper", ":")):
+            chosen = sorted((r for r in rows if r["family"] == family and r["ranks"] == 1
+                             and r["method"] == method), key=lambda r: r["cells"])
+            if chosen:
+                ax.loglog([r["cells"] for r in chosen], [r["ratio_to_floor"] for r in chosen],
+                          ls=style, marker="o", label=f"{family} ({method})")
+    ax.axhline(10.0, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("cells")
+    ax.set_ylabel("time / vector Poisson floor")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 def plot(rows: list[dict], path: pathlib.Path) -> None:
