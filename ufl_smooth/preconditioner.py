@@ -11,7 +11,17 @@ In a Picard step (J = K) it applies K_s^-1 once.
 
 Used as a PETSc python PC on the pair (J, K); the inner solver has the options prefix
 ``<pc prefix>picard_`` (default: one GAMG V-cycle with SOR smoothing).
+
+Where the metric varies strongly (graded and stretched grids) J is far from K D K with a
+constant D and GMRES needs many iterations per digit (dome 316^2: 46 to 197 per Newton step,
+``benchmarks/bench_scaling.py --family``). After a Newton solve that took more than
+``ITERATIONS_PER_DIGIT`` iterations per digit of the residual it had to gain (reported by
+:meth:`PicardSquared.record_solve`), the PC switches to the MUMPS LU of J itself, refactored
+every ``LU_LAG`` Newton steps and reused in between (GMRES makes up for the stale factors),
+as long as J has at most ``DIRECT_MAX_UNKNOWNS`` rows.
 """
+
+import math
 
 from petsc4py import PETSc
 
@@ -26,19 +36,65 @@ INNER_DEFAULTS = {
 }
 
 
+# The switch to the lagged LU of J (module docstring), measured on 1e4 and 1e5 cells: the
+# perturbed squares and the engine need at most about 8 iterations per digit and stay with
+# K^-1 K^-1; the dome and the boundary layer need 20 to 70 and switch.
+ITERATIONS_PER_DIGIT = 15
+LU_LAG = 3
+DIRECT_MAX_UNKNOWNS = 500_000
+
+
 class PicardSquared:
     """PETSc python PC: ``K_s^-1 K_s^-1`` per coordinate component (``K_s^-1`` unsquared).
 
     Its preconditioning matrix must be the Picard matrix K (interleaved x, y unknowns).
+    ``direct`` becomes True when a Newton solve was too slow (:meth:`record_solve`); Newton
+    steps then use the lagged LU of J.
     """
 
     def __init__(self):
         self.squared = True
+        self.direct = False
         self._components = None
         self._K_s = None
         self._inner = None
         self._work = None
         self._defaults = None
+        self._lu = None
+        self._since_factor = 0
+
+    def record_solve(self, ksp: PETSc.KSP) -> None:
+        """Judge the Newton solve ``ksp`` just did with this PC.
+
+        Slow with K^-1 K^-1: switch to the LU of J (if J is small enough). Slow with stale
+        LU factors: factor afresh at the next Newton step.
+        """
+        if not self.squared:
+            return
+        digits = max(1.0, -math.log10(max(ksp.getTolerances()[0], 1e-16)))
+        slow = (ksp.getIterationNumber() > ITERATIONS_PER_DIGIT * digits
+                or ksp.getConvergedReason() < 0)
+        if self.direct and slow:
+            self._since_factor = LU_LAG
+        elif slow:
+            self.direct = ksp.getOperators()[0].getSize()[0] <= DIRECT_MAX_UNKNOWNS
+
+    def _set_up_direct(self, pc: PETSc.PC) -> None:
+        """Factor J afresh every ``LU_LAG`` Newton steps; reuse the factors in between."""
+        J, _ = pc.getOperators()
+        if self._lu is None:
+            self._lu = PETSc.KSP().create(J.comm)
+            self._lu.setOptionsPrefix(f"{pc.getOptionsPrefix() or ''}direct_")
+            self._lu.setType("preonly")
+            self._lu.getPC().setType("lu")
+            self._lu.getPC().setFactorSolverType("mumps")
+            self._lu.setFromOptions()
+            self._lu.setOperators(J)
+            self._since_factor = LU_LAG
+        refactor = self._since_factor >= LU_LAG
+        self._lu.getPC().setReusePreconditioner(not refactor)
+        self._lu.setUp()
+        self._since_factor = 1 if refactor else self._since_factor + 1
 
     def setUp(self, pc: PETSc.PC) -> None:  # noqa: N802  (petsc4py's name)
         """Extract K_s from the current K and set the inner solver up on it."""
@@ -58,6 +114,9 @@ class PicardSquared:
                                                    INNER_DEFAULTS.items()
                                                    if not given.hasName(key)})
             self._work = K.createVecLeft()
+        if self.direct and self.squared:
+            self._set_up_direct(pc)
+            return
         # GAMG reads its level options at every set-up: the defaults are there while it does.
         with self._defaults:
             if first:
@@ -75,8 +134,10 @@ class PicardSquared:
             x.restoreSubVector(component, x_c)
 
     def apply(self, pc: PETSc.PC, b: PETSc.Vec, x: PETSc.Vec) -> None:
-        """Set x = K^-1 K^-1 b (or K^-1 b in a Picard step)."""
-        if self.squared:
+        """Set x = K^-1 K^-1 b (or K^-1 b in a Picard step, J^-1 b after the switch)."""
+        if self.direct and self.squared:
+            self._lu.solve(b, x)
+        elif self.squared:
             self._solve_components(b, self._work)
             self._solve_components(self._work, x)
         else:
@@ -84,6 +145,6 @@ class PicardSquared:
 
     def destroy(self, pc: PETSc.PC) -> None:
         """Free the inner solver and its matrix."""
-        for obj in [self._inner, self._K_s, self._work, *(self._components or [])]:
+        for obj in [self._inner, self._lu, self._K_s, self._work, *(self._components or [])]:
             if obj is not None:
                 obj.destroy()
