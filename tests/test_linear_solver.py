@@ -3,10 +3,12 @@
 import numpy as np
 import pytest
 from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem
+from mpi4py import MPI
 from petsc4py import PETSc
 
 import ufl_smooth
-from ufl_smooth import gallery, options
+from ufl_smooth import gallery, options, preconditioner
+from ufl_smooth.meshes import create_mesh, structured_quads
 from ufl_smooth.options import linear_solver_options
 
 Q2_ANNULUS = {"order": 2, "cell": "quadrilateral"}
@@ -122,9 +124,39 @@ def test_auto_falls_back_to_lu(monkeypatch):
     """When the Krylov path does not converge, ``auto`` starts again with LU."""
     monkeypatch.setattr(options, "NEWTON_KRYLOV_THRESHOLD", 0)
     monkeypatch.setitem(options.NEWTON_KRYLOV_OPTIONS, "ksp_max_it", 1)
+    monkeypatch.setattr(preconditioner, "DIRECT_MAX_UNKNOWNS", 0)  # no switch to LU either
     result = ufl_smooth.smooth(gallery.perturbed_square(21), method="paper", max_it=6)
     assert result.converged
     assert result.linear_solver == "gmres-picard-squared, then lu-mumps"
+
+
+def dome(n: int):
+    """The graded dome x = s, y = t (1.5 - 0.5 cos 2 pi s), n x n corners."""
+    s, t = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="xy")
+    x = np.stack([s.ravel(), (t * (1.5 - 0.5 * np.cos(2 * np.pi * s))).ravel()], axis=1)
+    return create_mesh(MPI.COMM_WORLD, structured_quads(n, n), x, "quadrilateral")
+
+
+@pytest.mark.mpi
+def test_slow_krylov_switches_to_lagged_lu_and_reaches_lus_mesh(monkeypatch):
+    """On the graded dome K^-1 K^-1 is slow: the PC switches to the LU of J, same mesh as LU."""
+    factorizations = []
+    original = preconditioner.PicardSquared._set_up_direct
+
+    def counted(self, pc):
+        original(self, pc)
+        factorizations.append(self._since_factor == 1)  # 1: factored at this step
+
+    monkeypatch.setattr(preconditioner.PicardSquared, "_set_up_direct", counted)
+    mesh = dome(101)
+    results = [ufl_smooth.smooth(mesh, method="paper", linear_solver=choice, rtol=1e-10)
+               for choice in ("lu", "krylov")]
+    assert all(r.converged for r in results)
+    assert factorizations and factorizations[0]  # switched, and factored J first
+    # reused in between: fewer factorizations than Newton steps on the LU path
+    assert sum(factorizations) < len(factorizations)
+    lu, krylov = (nodes_by_input_index(r.mesh) for r in results)
+    assert max_over_ranks(np.abs(krylov - lu).max()) < 1e-8
 
 
 @pytest.mark.mpi
