@@ -3,8 +3,9 @@
 Run: ``python benchmarks/bench_folded.py [--json FILE]``. For the swans 21^2, 31^2, 41^2
 (``gallery.swan``, folded TFI grids) and the corpus L-shaped TFI grid (``l-tfi``: one cell
 with a 180-degree corner, det J = 0, so it counts as folded), it runs ``smooth(mesh)``
-and prints the linear solves (Newton steps) of every stage: untangle, the paper's method,
-the polish, and their sum, which the speed issue asks to be at most 15.
+and prints the linear solves (Newton steps) of every stage: untangle (and its number of
+barrier parameters eps), the paper's method, the polish, and their sum, which the speed
+issue asks to be at most 15.
 """
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
@@ -38,7 +39,9 @@ def measure(name: str, mesh) -> dict:
         result = ufl_smooth.smooth(mesh)
     stages = {s["stage"]: s["iterations"] for s in result.stages}
     stages["paper"] = result.linear_solves  # its iterations are its accepted steps
+    barrier = [s.get("solves", 0) for s in result.stages if s["stage"] == "untangle"]
     return {"mesh": name, "converged": bool(result.converged),
+            "untangle_eps_solves": barrier[0] if barrier else 0,
             "inverted_before": result.inverted_cells_before,
             "inverted_after": result.inverted_cells_after,
             "worst_after": result.quality_after["worst_shape"], "solves": stages,
@@ -55,6 +58,7 @@ def main() -> None:
         rows.append(row)
         if MPI.COMM_WORLD.rank == 0:
             parts = ", ".join(f"{k} {v}" for k, v in row["solves"].items())
+            parts += f" (untangle: {row['untangle_eps_solves']} values of eps)"
             print(f"{name:18s} converged {row['converged']!s:5s} inverted "
                   f"{row['inverted_before']:3d} -> {row['inverted_after']}  solves: {parts}; "
                   f"total {row['total_solves']} ({'<=' if row['total_solves'] <= LIMIT else '>'}"
