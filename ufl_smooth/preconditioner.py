@@ -41,7 +41,7 @@ INNER_DEFAULTS = {
 # K^-1 K^-1; the dome and the boundary layer need 20 to 70 and switch.
 ITERATIONS_PER_DIGIT = 15
 LU_LAG = 3
-DIRECT_MAX_UNKNOWNS = 500_000
+DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory grows fast
 
 
 class PicardSquared:
