@@ -19,7 +19,7 @@ layer, engine, unstructured quads with holes, perturbed square, Q2 dome) at abou
 steps and GMRES iterations per step of the paper's stage, the robust run's stages, peak
 memory (maxrss summed over ranks) after the floor and at the end, on ``--ranks``; then
 gmsh's Relocate2D and Laplace2D on the same mesh (time and quality, up to
-``--gmsh-max-cells``). ``--quick``: 1e4 cells, one rank. The machine's load (``uptime``)
+``--gmsh-max-cells``). ``--quick``: 2,500 cells, one rank. The machine's load (``uptime``)
 is recorded with every row: compare only ratios measured in one run.
 """
 
@@ -255,7 +255,7 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=["robust", "paper"])
     parser.add_argument("--ranks", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--gmsh-max-cells", type=float, default=1.2e5)
-    parser.add_argument("--quick", action="store_true", help="1e4 cells, one rank")
+    parser.add_argument("--quick", action="store_true", help="2,500 cells, one rank")
     parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     parser.add_argument("--one-family", nargs=4, help=argparse.SUPPRESS)
     parser.add_argument("--one-gmsh", nargs=3, help=argparse.SUPPRESS)
@@ -343,7 +343,7 @@ def family_main(args) -> None:
     from families import FAMILIES
 
     names = args.family or list(FAMILIES)
-    sizes, ranks = ([1e4], [1]) if args.quick else (args.family_cells, args.ranks)
+    sizes, ranks = ([2500], [1]) if args.quick else (args.family_cells, args.ranks)
     rows = []
     print(FAMILY_HEADER, flush=True)
     for family, cells in itertools.product(names, sizes):
