@@ -256,6 +256,8 @@ def main() -> None:
     parser.add_argument("--ranks", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--gmsh-max-cells", type=float, default=1.2e5)
     parser.add_argument("--quick", action="store_true", help="2,500 cells, one rank")
+    parser.add_argument("--markdown", nargs="+", type=pathlib.Path,
+                        help="print the family rows of these JSON files as a Markdown table")
     parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     parser.add_argument("--one-family", nargs=4, help=argparse.SUPPRESS)
     parser.add_argument("--one-gmsh", nargs=3, help=argparse.SUPPRESS)
@@ -272,6 +274,9 @@ def main() -> None:
             record = one_gmsh(args.one_gmsh[0], float(args.one_gmsh[1]))
         if MPI.COMM_WORLD.rank == 0:
             print(json.dumps(record))
+        return
+    if args.markdown:
+        print(markdown([row for path in args.markdown for row in json.loads(path.read_text())]))
         return
     if args.family is not None:
         family_main(args)
@@ -367,6 +372,31 @@ def family_main(args) -> None:
     print(growth_text(rows))
     if args.plot:
         plot_families(rows, args.plot)
+
+
+def markdown(rows: list[dict]) -> str:
+    """The family rows as a Markdown table (gmsh rows as their own columns)."""
+    lines = ["| family | cells | ranks | method | Newton | GMRES per step | time [s] | "
+             "floor [s] | ratio | peak MB (after floor) | worst shape | load |",
+             "|---" * 12 + "|"]
+    for row in rows:
+        if row["method"] == "gmsh":
+            relocate, laplace = row["Relocate2D"], row["Laplace2D"]
+            lines.append(
+                f"| {row['family']} | {row['cells']:,} | 1 | gmsh Relocate2D / Laplace2D | | | "
+                f"{relocate['optimize_s']:.2f} / {laplace['optimize_s']:.2f} | | | | "
+                f"{row['worst_before']:.3f} -> {relocate['worst_after']:.3f} "
+                f"({relocate['inverted_after']} inv.) / {laplace['worst_after']:.3f} | "
+                f"{row['load_start']:.1f} |")
+            continue
+        lines.append(
+            f"| {row['family']} | {row['cells']:,} | {row['ranks']} | {row['method']} | "
+            f"{row['newton_steps']}{'' if row['converged'] else ' (not converged)'} | "
+            f"{krylov_text(row)} | {row['time_s']:.1f} | {row['poisson_floor_s']:.2f} | "
+            f"{row['ratio_to_floor']:.1f} | {row['peak_memory_mb']:,.0f} "
+            f"({row['peak_memory_after_floor_mb']:,.0f}) | {row['worst_before']:.3f} -> "
+            f"{row['worst_after']:.3f} | {row['load_start']:.1f} |")
+    return "\n".join(lines)
 
 
 def growth_text(rows: list[dict]) -> str:
