@@ -16,7 +16,7 @@ Where the metric varies strongly (graded and stretched grids) J is far from K D 
 constant D and GMRES needs many iterations per digit (dome 316^2: 46 to 197 per Newton step,
 ``benchmarks/bench_scaling.py --family``). After a Newton solve that took more than
 ``ITERATIONS_PER_DIGIT`` iterations per digit of the residual it had to gain (reported by
-:meth:`PicardSquared.record_solve`), the PC switches to the MUMPS LU of J itself, refactored
+:meth:`PicardSquared.next_solve`), the PC switches to the MUMPS LU of J itself, refactored
 every ``LU_LAG`` Newton steps and reused in between (GMRES makes up for the stale factors),
 as long as J has at most ``DIRECT_MAX_UNKNOWNS`` rows.
 """
@@ -48,7 +48,7 @@ class PicardSquared:
     """PETSc python PC: ``K_s^-1 K_s^-1`` per coordinate component (``K_s^-1`` unsquared).
 
     Its preconditioning matrix must be the Picard matrix K (interleaved x, y unknowns).
-    ``direct`` becomes True when a Newton solve was too slow (:meth:`record_solve`); Newton
+    ``direct`` becomes True when a Newton solve was too slow (:meth:`next_solve`); Newton
     steps then use the lagged LU of J.
     """
 
@@ -62,22 +62,32 @@ class PicardSquared:
         self._defaults = None
         self._lu = None
         self._since_factor = 0
+        self._max_it = None  # the outer KSP's own limit
+        self._digits = 1.0  # digits the last Newton solve had to gain
 
-    def record_solve(self, ksp: PETSc.KSP) -> None:
-        """Judge the Newton solve ``ksp`` just did with this PC.
+    def next_solve(self, ksp: PETSc.KSP, first: bool) -> None:
+        """Judge the Newton solve ``ksp`` just did (unless ``first``) and cap the next one.
 
         Slow with K^-1 K^-1: switch to the LU of J (if J is small enough). Slow with stale
-        LU factors: factor afresh at the next Newton step.
+        LU factors: factor afresh at the next Newton step. While K^-1 K^-1 is in use a solve
+        may take ``ITERATIONS_PER_DIGIT`` iterations per digit of the last solve plus one:
+        an unconverged solve still gives a step, and the next one is direct (a boundary
+        layer of 1e5 cells took all 500 iterations of its first solve without the cap).
         """
-        if not self.squared:
-            return
-        digits = max(1.0, -math.log10(max(ksp.getTolerances()[0], 1e-16)))
-        slow = (ksp.getIterationNumber() > ITERATIONS_PER_DIGIT * digits
-                or ksp.getConvergedReason() < 0)
-        if self.direct and slow:
-            self._since_factor = LU_LAG
-        elif slow:
-            self.direct = ksp.getOperators()[0].getSize()[0] <= DIRECT_MAX_UNKNOWNS
+        if self._max_it is None:
+            self._max_it = ksp.getTolerances()[3]
+        if not first and self.squared:
+            digits = max(1.0, -math.log10(max(ksp.getTolerances()[0], 1e-16)))
+            slow = (ksp.getIterationNumber() > ITERATIONS_PER_DIGIT * digits
+                    or ksp.getConvergedReason() < 0)
+            if self.direct and slow:
+                self._since_factor = LU_LAG
+            elif slow:
+                self.direct = ksp.getOperators()[0].getSize()[0] <= DIRECT_MAX_UNKNOWNS
+            self._digits = digits
+        cap = self._max_it if self.direct else min(
+            self._max_it, int(ITERATIONS_PER_DIGIT * (self._digits + 1)))
+        ksp.setTolerances(max_it=cap)
 
     def _set_up_direct(self, pc: PETSc.PC) -> None:
         """Factor J afresh every ``LU_LAG`` Newton steps; reuse the factors in between."""

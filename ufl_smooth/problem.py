@@ -181,8 +181,8 @@ def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, 
                       counts) -> None:
     """Exact Jacobian K + (dF/dT) M into A, or K alone in a Picard step."""
     _assign(x, X, T, target, timings)
-    if step["pc"] is not None and counts["linear_solves"]:  # how the last solve went
-        step["pc"].record_solve(snes.getKSP())
+    if step["pc"] is not None:  # how the last solve went; a limit for the next one
+        step["pc"].next_solve(snes.getKSP(), first=not counts["linear_solves"])
     counts["linear_solves"] += 1
     newton = dF_dT is not None and step["mode"] == "newton"
     if step["pc"] is not None:
