@@ -252,7 +252,7 @@ def main() -> None:
                         choices=["auto", "lu", "krylov"], help="one row per choice")
     parser.add_argument("--family", nargs="*", help="the grid families (all if no name)")
     parser.add_argument("--family-cells", nargs="+", type=float, default=[1e4, 1e5])
-    parser.add_argument("--methods", nargs="+", default=["robust", "paper"])
+    parser.add_argument("--methods", nargs="*", default=["robust", "paper"])
     parser.add_argument("--ranks", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--gmsh-max-cells", type=float, default=1.2e5)
     parser.add_argument("--quick", action="store_true", help="2,500 cells, one rank")
