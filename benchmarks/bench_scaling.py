@@ -318,7 +318,7 @@ def krylov_text(row: dict) -> str:
             parts.append(f"LU x{len(solve['iterations'])}")
         else:
             parts.append(",".join(str(i) for i in solve["iterations"]))
-    return " | ".join(parts)
+    return " then ".join(parts)
 
 
 FAMILY_HEADER = (f"{'family':15s} {'rk':>2s} {'cells':>8s} {'method':>6s} {'conv':>4s} "
