@@ -15,11 +15,21 @@ import ufl
 
 # Maps the reference right triangle onto the unit equilateral triangle.
 EQUILATERAL = ((1.0, 0.5), (0.0, 3.0**0.5 / 2.0))
+# Maps the reference tetrahedron onto the regular tetrahedron of unit edge (columns: edges
+# from vertex 0; the first two are EQUILATERAL's in the plane z = 0).
+REGULAR_TETRAHEDRON = ((1.0, 0.5, 0.5), (0.0, 3.0**0.5 / 2.0, 3.0**0.5 / 6.0),
+                       (0.0, 0.0, (2.0 / 3.0) ** 0.5))
+SIMPLICES = ("triangle", "tetrahedron")
+
+
+def ideal_simplex(cellname: str):
+    """The matrix W mapping the reference simplex onto the regular one (None for tensor cells)."""
+    return {"triangle": EQUILATERAL, "tetrahedron": REGULAR_TETRAHEDRON}.get(cellname)
 
 
 def quadrature_degree(cellname: str, degree: int) -> int:
     """Exact quadrature degree of the (polynomial) reference-space integrand of Eq. 33."""
-    return 2 * (degree - 1) if cellname == "triangle" else 2 * degree
+    return 2 * (degree - 1) if cellname in SIMPLICES else 2 * degree
 
 
 def reference_gradient(f):
@@ -43,17 +53,24 @@ def target_metric(T, rule: str = "gram"):
     if rule == "gram":
         return G
     if rule == "orthogonal":
-        return ufl.as_matrix([[G[0, 0], 0], [0, G[1, 1]]])
+        return ufl.diag(ufl.diag_vector(G))
     if rule == "sixty":
         g12 = ufl.sqrt(G[0, 0] * G[1, 1]) / 2
         return ufl.as_matrix([[G[0, 0], g12], [g12, G[1, 1]]])
     raise ValueError(f"unknown metric rule {rule!r}")
 
 
+def adjugate(G):
+    """adj(G) = det(G) G^{-1} of a 2x2 or 3x3 matrix, by Cayley-Hamilton (no division)."""
+    identity = ufl.Identity(G.ufl_shape[0])
+    if G.ufl_shape[0] == 2:
+        return ufl.tr(G) * identity - G
+    return (ufl.tr(G) ** 2 - ufl.tr(G * G)) / 2 * identity - ufl.tr(G) * G + G * G
+
+
 def conductivity(G):
-    """A = sqrt(det G) G^{-1} (Eq. 33), written as adj(G) / sqrt(det G) for 2x2 G."""
-    identity = ufl.Identity(2)
-    return (ufl.tr(G) * identity - G) / ufl.sqrt(ufl.det(G))
+    """A = sqrt(det G) G^{-1} (Eq. 33; Laplace-Beltrami in 3D), as adj(G) / sqrt(det G)."""
+    return adjugate(G) / ufl.sqrt(ufl.det(G))
 
 
 def residual(X, w, A, degree: int):
@@ -63,23 +80,30 @@ def residual(X, w, A, degree: int):
 
 
 def smoothness_density(X, equilateral: bool = False):
-    """Integrand of Eq. 45, (g^11 + g^22) sqrt(g) / 2 = |grad_xi X|^2 / (2 |det grad_xi X|).
+    """Integrand of Eq. 45, tr(g^-1) sqrt(g) / 2 = |cof grad_xi X|^2 / (2 |det grad_xi X|).
 
-    With ``equilateral`` the reference cell is the equilateral triangle, which makes the value
-    independent of the local vertex order (triangles only).
+    In 2D |cof F| = |F|, so it is |grad_xi X|^2 / (2 |det grad_xi X|). With ``equilateral``
+    the reference cell is the regular simplex, which makes the value independent of the local
+    vertex order (simplices only).
     """
     F = reference_gradient(X)
     if equilateral:
-        F = F * ufl.inv(ufl.as_matrix(EQUILATERAL))
-    return ufl.inner(F, F) / (2 * abs(ufl.det(F)))
+        F = F * ufl.inv(ufl.as_matrix(ideal_simplex(_cellname(X))))
+    C = F if F.ufl_shape[0] == 2 else ufl.cofac(F)
+    return ufl.inner(C, C) / (2 * abs(ufl.det(F)))
+
+
+def _cellname(f) -> str:
+    """The cell name of the mesh f lives on."""
+    return ufl.domain.extract_unique_domain(f).ufl_cell().cellname
 
 
 def smoothness_functional(X, degree: int, equilateral: bool = False):
     """Eq. 45 as a UFL functional over the reference cells."""
     weight, dx = reference_measure(ufl.domain.extract_unique_domain(X), degree)
     if equilateral:
-        # d xi_equilateral = |det EQUILATERAL| d xi
-        weight = weight * abs(ufl.det(ufl.as_matrix(EQUILATERAL)))
+        # d xi_equilateral = |det W| d xi
+        weight = weight * abs(ufl.det(ufl.as_matrix(ideal_simplex(_cellname(X)))))
     return smoothness_density(X, equilateral) * weight * dx
 
 

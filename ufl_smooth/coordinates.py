@@ -13,14 +13,20 @@ from mpi4py import MPI
 from ufl_smooth.meshes import with_planar_geometry
 
 
+CELLS = {2: (basix.CellType.triangle, basix.CellType.quadrilateral),
+         3: (basix.CellType.tetrahedron, basix.CellType.hexahedron)}
+
+
 def check_mesh(mesh: dolfinx.mesh.Mesh) -> None:
-    """Raise ValueError unless the mesh is a 2D triangle or quadrilateral mesh."""
-    if mesh.topology.dim != 2 or mesh.geometry.dim != 2:
+    """Raise ValueError unless the mesh is a 2D (triangles, quadrilaterals) or 3D (tetrahedra,
+    hexahedra) mesh whose coordinates have its own dimension."""
+    if mesh.topology.dim not in CELLS or mesh.geometry.dim != mesh.topology.dim:
         raise ValueError(
-            f"ufl-smooth needs a 2D mesh with 2D coordinates, got topological dimension "
-            f"{mesh.topology.dim} and geometric dimension {mesh.geometry.dim}"
+            f"ufl-smooth needs a 2D or 3D mesh with coordinates of its dimension, got "
+            f"topological dimension {mesh.topology.dim} and geometric dimension "
+            f"{mesh.geometry.dim}"
         )
-    if mesh.basix_cell() not in (basix.CellType.triangle, basix.CellType.quadrilateral):
+    if mesh.basix_cell() not in CELLS[mesh.topology.dim]:
         raise ValueError(f"unsupported cell type {mesh.basix_cell().name}")
 
 
@@ -28,7 +34,8 @@ def coordinate_function(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.Function:
     """The node positions as a vector field on the coordinate element's space."""
     V = dolfinx.fem.functionspace(mesh, mesh.ufl_domain().ufl_coordinate_element())
     X = dolfinx.fem.Function(V, name="coordinates")
-    X.x.array.reshape(-1, 2)[V.dofmap.list] = mesh.geometry.x[mesh.geometry.dofmaps[0], :2]
+    gdim = mesh.geometry.dim
+    X.x.array.reshape(-1, gdim)[V.dofmap.list] = mesh.geometry.x[mesh.geometry.dofmaps[0], :gdim]
     return X
 
 
@@ -36,18 +43,19 @@ def mesh_with_coordinates(X: dolfinx.fem.Function) -> dolfinx.mesh.Mesh:
     """A new mesh with X's topology and node positions X (node numbering kept)."""
     mesh = X.function_space.mesh
     geometry = mesh.geometry
-    x = np.zeros((geometry.x.shape[0], 2))
-    x[geometry.dofmaps[0]] = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list]
-    return with_planar_geometry(mesh, x)
+    x = np.zeros((geometry.x.shape[0], geometry.dim))
+    x[geometry.dofmaps[0]] = X.x.array.reshape(-1, geometry.dim)[X.function_space.dofmap.list]
+    return with_planar_geometry(mesh, x, geometry.dim)
 
 
 def boundary_condition(X: dolfinx.fem.Function) -> dolfinx.fem.DirichletBC:
     """All nodes on the domain boundary fixed at their positions in X (Eq. 12)."""
     V = X.function_space
     mesh = V.mesh
-    mesh.topology.create_connectivity(1, 2)
+    tdim = mesh.topology.dim
+    mesh.topology.create_connectivity(tdim - 1, tdim)
     facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
-    dofs = dolfinx.fem.locate_dofs_topological(V, 1, facets)
+    dofs = dolfinx.fem.locate_dofs_topological(V, tdim - 1, facets)
     fixed = dolfinx.fem.Function(V)
     fixed.x.array[:] = X.x.array
     return dolfinx.fem.dirichletbc(fixed, dofs)
@@ -57,7 +65,8 @@ def planar_mesh(mesh) -> dolfinx.mesh.Mesh:
     """The mesh as gdim 2: a ``Mesh`` or a gmsh ``MeshData``, gdim 2 or gdim 3 with one z.
 
     gmsh's ``model_to_mesh`` gives gdim 3 with z = 0; such a mesh is taken with its x and y
-    (same topology, same node numbering). ValueError on every rank otherwise.
+    (same topology, same node numbering). ValueError on every rank otherwise. A 3D mesh is
+    returned as it is.
     """
     mesh = getattr(mesh, "mesh", mesh)  # dolfinx.io.gmsh.MeshData
     if not isinstance(mesh, dolfinx.mesh.Mesh):

@@ -15,8 +15,11 @@ from mpi4py import MPI
 
 from ufl_smooth.meshes import (
     create_mesh,
+    elevate_cells,
     elevate_triangles,
+    kuhn_tetrahedra,
     split_quads,
+    structured_hexes,
     structured_quads,
     transfinite,
 )
@@ -385,6 +388,65 @@ PAPER_GRIDS = {
     "engine": engine,
 }
 
+def unit_cube_nodes(n: int) -> np.ndarray:
+    """Nodes of a uniform n^3 grid on the unit cube, node i + n j + n^2 k at (i, j, k) / (n - 1)."""
+    s = np.linspace(0.0, 1.0, n)
+    Z, Y, X = np.meshgrid(s, s, s, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+
+
+def _box_mesh(x: np.ndarray, n: int, cell: str, order: int, comm: MPI.Comm):
+    """Hexahedra or Kuhn tetrahedra on the n^3 corner nodes ``x``; order-2 nodes placed by
+    each cell's trilinear (hexahedra) or affine (tetrahedra) map."""
+    cells_of = structured_hexes if cell == "hexahedron" else kuhn_tetrahedra
+    cells = cells_of(n)
+    if order > 1:
+        fine = cells_of(n, order)
+        x = elevate_cells(cells, x, cell, order, fine, (order * (n - 1) + 1) ** 3)
+        cells = fine
+    return create_mesh(comm, cells, x, cell, order)
+
+
+def perturbed_cube(
+    n: int = 9, cell: str = "hexahedron", amplitude: float = 0.3, seed: int = 0,
+    order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD,
+):
+    """A randomly perturbed grid of the unit cube, hexahedra or Kuhn tetrahedra (six a cube).
+
+    Interior corner nodes move at random by up to ``amplitude`` of the spacing per coordinate;
+    higher-order nodes follow their cell's degree-1 map.
+    """
+    x = unit_cube_nodes(n)
+    rng = np.random.default_rng(seed)
+    interior = np.all((x > 1e-12) & (x < 1 - 1e-12), axis=1)
+    x[interior] += amplitude / (n - 1) * rng.uniform(-1, 1, size=(interior.sum(), 3))
+    return _box_mesh(x, n, cell, order, comm)
+
+
+def uniform_cube(n: int = 5, cell: str = "hexahedron", order: int = 1,
+                 comm: MPI.Comm = MPI.COMM_WORLD):
+    """A uniform grid of the unit cube, hexahedra or Kuhn tetrahedra."""
+    return perturbed_cube(n, cell, amplitude=0.0, order=order, comm=comm)
+
+
+def curved_duct_nodes(n: int = 11, nz: int = 6) -> np.ndarray:
+    """A hexahedral TFI of a curved duct: the swan TFI (folded for n >= 11) swept along z and
+    bent, x + 0.3 sin(pi z); n x n x nz nodes, node i + n j + n^2 k."""
+    section = swan_nodes(n)
+    z = np.linspace(0.0, 1.0, nz)
+    x = np.repeat(section[None], nz, axis=0)
+    x[..., 0] += 0.3 * np.sin(np.pi * z)[:, None]
+    return np.concatenate([x, np.broadcast_to(z[:, None, None], (nz, n * n, 1))],
+                          axis=2).reshape(-1, 3)
+
+
+def curved_duct(n: int = 11, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
+    """The curved duct (a 3D swan) as a hexahedral mesh of n^3 corners (curved for order 2)."""
+    m = order * (n - 1) + 1
+    x = curved_duct_nodes(m, m)
+    return create_mesh(comm, structured_hexes(n, order), x, "hexahedron", order)
+
+
 # Builders by name for the command line: each takes a resolution n and an element order.
 BUILDERS = {
     **PAPER_GRIDS,
@@ -393,4 +455,7 @@ BUILDERS = {
     "half-annulus": lambda n=41, order=1: half_annulus(n, max(3, (n + 1) // 2 - 3), order),
     "annulus": lambda n=8, order=1: annulus(n, order),
     "annulus-quads": lambda n=8, order=1: annulus(n, order, "quadrilateral"),
+    "perturbed-cube": lambda n=9, order=1: perturbed_cube(n, order=order),
+    "perturbed-tetrahedra": lambda n=9, order=1: perturbed_cube(n, "tetrahedron", order=order),
+    "curved-duct": lambda n=11, order=1: curved_duct(n, order),
 }

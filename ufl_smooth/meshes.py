@@ -1,5 +1,7 @@
 """Creating ghosted dolfinx meshes from node and cell arrays held on rank 0."""
 
+import itertools
+
 import basix.ufl
 import dolfinx
 import numpy as np
@@ -13,32 +15,35 @@ def create_mesh(
     """A mesh ghosted by shared facets (the target metric needs the cells across them).
 
     ``cells`` and ``x`` (in dolfinx's node order) are read on rank 0 and ignored elsewhere;
-    the geometry's input global indices are the rows of ``x``.
+    the geometry's input global indices are the rows of ``x``. The coordinates have the
+    cell's dimension (2D cells take x and y of ``x``).
     """
+    gdim = len(basix.topology(basix.CellType[cell])) - 1
     element = basix.ufl.element(
-        "Lagrange", cell, degree, basix.LagrangeVariant.equispaced, shape=(2,)
+        "Lagrange", cell, degree, basix.LagrangeVariant.equispaced, shape=(gdim,)
     )
     if comm.rank != 0:
         cells = np.empty((0, len(_reference_points(cell, degree))), dtype=np.int64)
-        x = np.empty((0, 2))
+        x = np.empty((0, gdim))
     partitioner = dolfinx.mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.shared_facet, 2)
     return dolfinx.mesh.create_mesh(
         comm, np.asarray(cells, dtype=np.int64), ufl.Mesh(element),
-        np.asarray(x[:, :2], dtype=np.float64), partitioner,
+        np.asarray(x[:, :gdim], dtype=np.float64), partitioner,
     )
 
 
-def with_planar_geometry(mesh: dolfinx.mesh.Mesh, x: np.ndarray) -> dolfinx.mesh.Mesh:
-    """A mesh with ``mesh``'s topology and node numbering and 2D node positions ``x``.
+def with_planar_geometry(mesh: dolfinx.mesh.Mesh, x: np.ndarray,
+                         gdim: int = 2) -> dolfinx.mesh.Mesh:
+    """A mesh with ``mesh``'s topology and node numbering and node positions ``x[:, :gdim]``.
 
     ``x`` has a row per geometry node, in ``mesh.geometry.x``'s order.
     """
     geometry = mesh.geometry
     cmap = geometry.cmaps[0]
     element = basix.ufl.element("Lagrange", mesh.basix_cell().name, cmap.degree, cmap.variant,
-                                shape=(2,))
+                                shape=(gdim,))
     planar = dolfinx.mesh.create_geometry(
-        geometry.index_map(), geometry.dofmaps[0], cmap, np.ascontiguousarray(x[:, :2]),
+        geometry.index_map(), geometry.dofmaps[0], cmap, np.ascontiguousarray(x[:, :gdim]),
         geometry.input_global_indices,
     )
     cpp = type(mesh._cpp_object)(mesh.comm, mesh.topology._cpp_object, planar._cpp_object)
@@ -118,3 +123,48 @@ def transfinite(bottom, top, left, right, nx: int, ny: int) -> np.ndarray:
         - ((1 - S) * (1 - T) * p00 + S * (1 - T) * p10 + (1 - S) * T * p01 + S * T * p11)
     )
     return x.reshape(-1, 2)
+
+
+def structured_hexes(n: int, degree: int = 1) -> np.ndarray:
+    """Cells of a tensor grid of n^3 cell corners in dolfinx's order.
+
+    The grid has m = degree (n - 1) + 1 nodes a side, node i + m j + m^2 k at (i, j, k).
+    """
+    m = degree * (n - 1) + 1
+    steps = np.rint(degree * _reference_points("hexahedron", degree)).astype(np.int64)
+    k, j, i = np.meshgrid(*(np.arange(n - 1),) * 3, indexing="ij")
+    corner = degree * (i + m * j + m * m * k).ravel()
+    return corner[:, None] + (steps @ np.array([1, m, m * m]))[None, :]
+
+
+def kuhn_tetrahedra(n: int, degree: int = 1) -> np.ndarray:
+    """Tetrahedra of the Kuhn (Freudenthal) split of a tensor grid of n^3 cell corners.
+
+    Each cube is cut into six tetrahedra along its main diagonal, all positively oriented;
+    nodes are numbered as in :func:`structured_hexes`.
+    """
+    m = degree * (n - 1) + 1
+    reference = _reference_points("tetrahedron", degree)
+    cells = []
+    for order in itertools.permutations(range(3)):
+        eye = np.eye(3, dtype=np.int64)
+        vertices = np.array([[0, 0, 0], eye[order[0]], eye[order[0]] + eye[order[1]], [1, 1, 1]])
+        if np.linalg.det(vertices[1:] - vertices[0]) < 0:
+            vertices[[1, 2]] = vertices[[2, 1]]
+        steps = np.rint(degree * (reference @ (vertices[1:] - vertices[0]))).astype(np.int64)
+        cells.append(steps @ np.array([1, m, m * m]))
+    k, j, i = np.meshgrid(*(np.arange(n - 1),) * 3, indexing="ij")
+    corner = degree * (i + m * j + m * m * k).ravel()
+    return (corner[:, None, None] + np.array(cells)[None]).reshape(-1, len(reference))
+
+
+def elevate_cells(cells: np.ndarray, x: np.ndarray, cell: str, degree: int,
+                  fine_cells: np.ndarray, num_fine: int) -> np.ndarray:
+    """Degree-p nodes of degree-1 ``cells`` at ``x``: each node placed by its cell's degree-1
+    map (shared nodes get the same place from every cell). ``fine_cells`` number them."""
+    linear = basix.create_element(basix.ElementFamily.P, basix.CellType[cell], 1,
+                                  basix.LagrangeVariant.equispaced)
+    phi = linear.tabulate(0, _reference_points(cell, degree))[0, :, :, 0]  # (fine, corners)
+    fine = np.empty((num_fine, x.shape[1]))
+    fine[fine_cells] = np.einsum("fc,ecd->efd", phi, x[cells])
+    return fine

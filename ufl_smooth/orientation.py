@@ -13,17 +13,34 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.parallel import raise_if_any
-from ufl_smooth.reference import counterclockwise_facets
+from ufl_smooth.reference import counterclockwise_facets, face_cycles, outward_faces
+
+
+def _global_vertices(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
+    """Global vertex indices of every local cell's vertices, (cells, vertices)."""
+    topology = mesh.topology
+    tdim = topology.dim
+    topology.create_connectivity(tdim, 0)
+    c2v = topology.connectivity(tdim, 0).array.reshape(num_cells_all(mesh), -1)
+    return topology.index_map(0).local_to_global(c2v.ravel()).reshape(c2v.shape)
 
 
 def _facet_directions(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
-    """+1 where a cell's reference cycle runs facet k from its lower to its higher vertex."""
+    """+1 where a cell's reference cycle runs facet k from its lower to its higher vertex.
+
+    In 3D, +1 where the face's outward normal sees its vertex cycle, started at the lowest
+    global vertex, run towards the lower of that vertex's two cycle neighbours.
+    """
     import basix
 
-    topology = mesh.topology
-    topology.create_connectivity(2, 0)
-    c2v = topology.connectivity(2, 0).array.reshape(num_cells_all(mesh), -1)
-    vertices = topology.index_map(0).local_to_global(c2v.ravel()).reshape(c2v.shape)
+    vertices = _global_vertices(mesh)
+    if mesh.topology.dim == 3:
+        cycles = vertices[:, face_cycles(mesh.basix_cell())]  # (cells, faces, m)
+        m = cycles.shape[2]
+        low = np.argmin(cycles, axis=2)[..., None]
+        after = np.take_along_axis(cycles, (low + 1) % m, axis=2)[..., 0]
+        before = np.take_along_axis(cycles, (low - 1) % m, axis=2)[..., 0]
+        return outward_faces(mesh.basix_cell())[None, :] * np.sign(before - after)
     facets = np.array(basix.topology(mesh.basix_cell())[1])
     a, b = vertices[:, facets[:, 0]], vertices[:, facets[:, 1]]
     return counterclockwise_facets(mesh.basix_cell())[None, :] * np.sign(b - a)
@@ -31,7 +48,7 @@ def _facet_directions(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
 
 def num_cells_all(mesh: dolfinx.mesh.Mesh) -> int:
     """Owned plus ghost cells on this rank."""
-    index_map = mesh.topology.index_map(2)
+    index_map = mesh.topology.index_map(mesh.topology.dim)
     return index_map.size_local + index_map.num_ghosts
 
 
@@ -76,12 +93,13 @@ def topological_parity(mesh: dolfinx.mesh.Mesh, neighbour: np.ndarray) -> np.nda
 
 def mesh_orientation(X: dolfinx.fem.Function) -> np.ndarray:
     """+-1 per owned cell: the sign det(grad_xi X) has where the cell is not inverted."""
-    from ufl_smooth.quality import signed_corner_areas
+    from ufl_smooth.quality import signed_corner_areas, signed_volumes
 
     mesh = X.function_space.mesh
-    num_owned = mesh.topology.index_map(2).size_local
+    num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
     parity = topological_parity(mesh, facet_neighbours(mesh, num_owned))
-    area = np.dot(parity, signed_corner_areas(X))
+    volumes = signed_corner_areas(X) if mesh.topology.dim == 2 else signed_volumes(X)
+    area = np.dot(parity, volumes)
     total = X.function_space.mesh.comm.allreduce(area, op=MPI.SUM)
     if total == 0.0:
         raise ValueError("the mesh has zero total area")

@@ -7,15 +7,28 @@ import dolfinx
 import numpy as np
 from mpi4py import MPI
 
-from ufl_smooth.forms.harmonic_map import quadrature_degree, smoothness_functional
-from ufl_smooth.reference import corner_cycle
+from ufl_smooth.forms.harmonic_map import (
+    REGULAR_TETRAHEDRON,
+    SIMPLICES,
+    quadrature_degree,
+    smoothness_functional,
+)
+from ufl_smooth.reference import cell_edges, corner_cycle, corner_edges
 
 
 def _owned_cell_nodes(X: dolfinx.fem.Function) -> np.ndarray:
-    """Positions of each owned cell's nodes, shape (cells, nodes, 2)."""
+    """Positions of each owned cell's nodes, shape (cells, nodes, gdim)."""
     V = X.function_space
+    gdim = V.mesh.geometry.dim
     num_owned = V.mesh.topology.index_map(V.mesh.topology.dim).size_local
-    return X.x.array.reshape(-1, 2)[V.dofmap.list[:num_owned]]
+    return X.x.array.reshape(-1, gdim)[V.dofmap.list[:num_owned]]
+
+
+def determinants(J: np.ndarray) -> np.ndarray:
+    """det of a stack of 2x2 or 3x3 matrices J[..., i, j] (explicit: no BLAS threads)."""
+    if J.shape[-1] == 2:
+        return J[..., 0, 0] * J[..., 1, 1] - J[..., 1, 0] * J[..., 0, 1]
+    return np.einsum("...i,...i->...", J[..., 0, :], np.cross(J[..., 1, :], J[..., 2, :]))
 
 
 def signed_corner_areas(X: dolfinx.fem.Function) -> np.ndarray:
@@ -31,13 +44,14 @@ def _jacobian_tables(cell: basix.CellType, degree: int) -> np.ndarray:
     """Reference derivatives of the basis at the nodes and quadrature points, (2, pts, dofs).
 
     For degree 1 the nodes alone: det J is constant on a P1 cell and affine on a Q1 cell (its
-    xi*eta terms cancel), so its minimum is at a corner.
+    xi*eta terms cancel), so its minimum is at a corner. Not so on a Q1 hexahedron (det J is
+    quadratic in each variable): its Gauss points are checked too.
     """
     element = basix.create_element(
         basix.ElementFamily.P, cell, degree, basix.LagrangeVariant.equispaced
     )
     points = element.points
-    if degree > 1:
+    if degree > 1 or cell == basix.CellType.hexahedron:
         gauss, _ = basix.make_quadrature(cell, quadrature_degree(cell.name, degree) + 2)
         points = np.vstack([points, gauss])
     return element.tabulate(1, points)[1:, :, :, 0]
@@ -47,11 +61,19 @@ def jacobian_determinants(X: dolfinx.fem.Function) -> np.ndarray:
     """det(grad_xi X) of each owned cell at its nodes and quadrature points, (cells, pts)."""
     mesh = X.function_space.mesh
     tables = _jacobian_tables(mesh.basix_cell(), mesh.geometry.cmaps[0].degree)
-    nodes = _owned_cell_nodes(X)  # (cells, dofs, 2)
+    nodes = _owned_cell_nodes(X)  # (cells, dofs, d)
+    d = nodes.shape[2]
     # J[c, a, p, i] = sum_j dphi_j/dxi_a(p) x[c, j, i]: one batched product (a tensordot
     # was 6x slower here, its BLAS threads fighting over the cores)
-    J = (tables.reshape(-1, tables.shape[2]) @ nodes).reshape(len(nodes), 2, -1, 2)
-    return J[:, 0, :, 0] * J[:, 1, :, 1] - J[:, 1, :, 0] * J[:, 0, :, 1]
+    J = (tables.reshape(-1, tables.shape[2]) @ nodes).reshape(len(nodes), d, -1, d)
+    if d == 2:
+        return J[:, 0, :, 0] * J[:, 1, :, 1] - J[:, 1, :, 0] * J[:, 0, :, 1]
+    return determinants(J.transpose(0, 2, 3, 1))  # (cells, points, i, a)
+
+
+def signed_volumes(X: dolfinx.fem.Function) -> np.ndarray:
+    """Mean det(grad_xi X) of each owned cell over its checked points (the sign of its volume)."""
+    return jacobian_determinants(X).mean(axis=1)
 
 
 def inverted_cells(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:
@@ -70,8 +92,8 @@ class SmoothnessFunctional:
 
     def __init__(self, X: dolfinx.fem.Function, equilateral: bool = False):
         mesh = X.function_space.mesh
-        if equilateral and mesh.basix_cell() != basix.CellType.triangle:
-            equilateral = False  # the reference square is already ordering-free
+        if equilateral and mesh.basix_cell().name not in SIMPLICES:
+            equilateral = False  # the reference square and cube are already ordering-free
         degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmaps[0].degree) + 2
         self._form = dolfinx.fem.form(smoothness_functional(X, degree, equilateral))
         self._comm = mesh.comm
@@ -83,16 +105,21 @@ class SmoothnessFunctional:
 
 
 def collapsed_cells(X: dolfinx.fem.Function) -> np.ndarray:
-    """Local indices of owned cells with two consecutive corners at the same point."""
-    cycle = corner_cycle(X.function_space.mesh.basix_cell())
-    p = _owned_cell_nodes(X)[:, cycle]
-    edges = np.linalg.norm(np.roll(p, -1, axis=1) - p, axis=-1)
+    """Local indices of owned cells with two corners joined by an edge at the same point."""
+    edges = cell_edges(X.function_space.mesh.basix_cell())
+    p = _owned_cell_nodes(X)
+    edges = np.linalg.norm(p[:, edges[:, 1]] - p[:, edges[:, 0]], axis=-1)
     scale = np.abs(X.x.array).max(initial=1.0)
     return np.flatnonzero(np.any(edges <= 1e-13 * scale, axis=1))
 
 
 def corner_angles(X: dolfinx.fem.Function) -> np.ndarray:
-    """Interior angle (degrees) at each corner of each owned cell, (cells, corners)."""
+    """Interior angle (degrees) at each corner of each owned cell, (cells, corners).
+
+    In 3D the dihedral angles (:func:`dihedral_angles`).
+    """
+    if X.function_space.mesh.topology.dim == 3:
+        return dihedral_angles(X)
     cycle = corner_cycle(X.function_space.mesh.basix_cell())
     p = _owned_cell_nodes(X)[:, cycle]
     to_next = np.roll(p, -1, axis=1) - p
@@ -111,6 +138,8 @@ def scaled_jacobians(X: dolfinx.fem.Function, orientation: np.ndarray | float = 
     triangle scores 1. Negative values mark inverted corners.
     """
     cell = X.function_space.mesh.basix_cell()
+    if X.function_space.mesh.topology.dim == 3:
+        return scaled_jacobians_3d(X, orientation)
     p = _owned_cell_nodes(X)[:, corner_cycle(cell)]
     a = np.roll(p, -1, axis=1) - p
     b = np.roll(p, 1, axis=1) - p
@@ -126,8 +155,10 @@ def mean_ratios(X: dolfinx.fem.Function, orientation: np.ndarray | float = 1.0) 
     """Mean ratio 4 sqrt(3) A / (a^2 + b^2 + c^2) of each owned triangle's corner triangle.
 
     1 for the equilateral triangle, 0 for a degenerate one, negative when inverted (A is the
-    signed area times the orientation).
+    signed area times the orientation). Tetrahedra: :func:`mean_ratios_3d`.
     """
+    if X.function_space.mesh.topology.dim == 3:
+        return mean_ratios_3d(X, orientation)
     p = _owned_cell_nodes(X)[:, :3]
     edges = p[:, [1, 2, 0]] - p
     area = 0.5 * (edges[:, 0, 0] * edges[:, 1, 1] - edges[:, 0, 1] * edges[:, 1, 0])
@@ -135,8 +166,8 @@ def mean_ratios(X: dolfinx.fem.Function, orientation: np.ndarray | float = 1.0) 
 
 
 def worst_shapes(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:
-    """Each owned cell's shape: mean ratio for triangles, min scaled Jacobian for quads."""
-    if X.function_space.mesh.basix_cell() == basix.CellType.triangle:
+    """Each owned cell's shape: mean ratio for simplices, min scaled Jacobian for quads, hexes."""
+    if X.function_space.mesh.basix_cell().name in SIMPLICES:
         return mean_ratios(X, orientation)
     return scaled_jacobians(X, orientation)
 
@@ -155,28 +186,85 @@ def summary(X: dolfinx.fem.Function, orientation: np.ndarray) -> dict:
 
 
 def cell_centres(X: dolfinx.fem.Function, cells: np.ndarray) -> np.ndarray:
-    """Mean corner position of the given owned cells, (len(cells), 2)."""
-    corners = corner_cycle(X.function_space.mesh.basix_cell())
+    """Mean corner position of the given owned cells, (len(cells), gdim)."""
+    cell = X.function_space.mesh.basix_cell()
+    corners = corner_cycle(cell) if len(basix.topology(cell)) == 3 else np.arange(
+        len(basix.geometry(cell)))
     return _owned_cell_nodes(X)[cells][:, corners].mean(axis=1)
 
 
 def worst_cells(X: dolfinx.fem.Function, orientation: np.ndarray, count: int = 5) -> list:
-    """(scaled Jacobian, x, y) of the ``count`` worst cells over all ranks, worst first."""
+    """(scaled Jacobian, x, y[, z]) of the ``count`` worst cells over all ranks, worst first."""
     sj = scaled_jacobians(X, orientation)
     local = np.argsort(sj)[:count]
     centres = cell_centres(X, local)
-    mine = [(float(sj[c]), float(x), float(y)) for c, (x, y) in zip(local, centres, strict=True)]
+    mine = [(float(sj[c]), *map(float, x)) for c, x in zip(local, centres, strict=True)]
     everyone = X.function_space.mesh.comm.allgather(mine)
     return sorted(sum(everyone, []))[:count]
 
 
 def gather_points(comm: MPI.Comm, points: np.ndarray, count: int) -> list:
-    """Up to ``count`` points (x, y) from all ranks, lower ranks first, on every rank."""
+    """Up to ``count`` points (x, y[, z]) from all ranks, lower ranks first, on every rank."""
     everyone = comm.allgather([tuple(map(float, p)) for p in points[:count]])
     return sum(everyone, [])[:count]
 
 
 def inverted_locations(X: dolfinx.fem.Function, orientation: np.ndarray, count: int = 5) -> list:
-    """Centres (x, y) of up to ``count`` inverted cells, gathered from all ranks."""
+    """Centres (x, y[, z]) of up to ``count`` inverted cells, gathered from all ranks."""
     centres = cell_centres(X, inverted_cells(X, orientation)[:count])
     return gather_points(X.function_space.mesh.comm, centres, count)
+
+
+def _corner_frames(X: dolfinx.fem.Function) -> np.ndarray:
+    """The three edge vectors at every corner of every owned 3D cell, (cells, corners, 3, 3).
+
+    Frames are right-handed on the reference cell (:func:`reference.corner_edges`), so a
+    valid cell of positive orientation has positive corner determinants.
+    """
+    corners = corner_edges(X.function_space.mesh.basix_cell())
+    p = _owned_cell_nodes(X)
+    return p[:, corners[:, 1:]] - p[:, corners[:, :1]]
+
+
+def scaled_jacobians_3d(X: dolfinx.fem.Function,
+                        orientation: np.ndarray | float = 1.0) -> np.ndarray:
+    """Minimum corner scaled Jacobian det[e1, e2, e3] / (|e1| |e2| |e3|) of each 3D cell.
+
+    Tetrahedra are scaled by sqrt(2), so that the regular tetrahedron scores 1 (Verdict).
+    """
+    e = _corner_frames(X)
+    value = determinants(e) / np.prod(np.linalg.norm(e, axis=-1), axis=-1)
+    value = value * np.reshape(orientation, (-1, 1))
+    if X.function_space.mesh.basix_cell() == basix.CellType.tetrahedron:
+        value = value * np.sqrt(2.0)
+    return value.min(axis=1)
+
+
+def mean_ratios_3d(X: dolfinx.fem.Function, orientation: np.ndarray | float = 1.0) -> np.ndarray:
+    """Mean ratio 3 det(S)^(2/3) / |S|^2 of each tetrahedron's corner tetrahedron.
+
+    S = [x1 - x0, x2 - x0, x3 - x0] W^-1 with W the regular tetrahedron: 1 when regular,
+    0 when flat, negative (sign of det S times the orientation) when inverted.
+    """
+    p = _owned_cell_nodes(X)[:, :4]
+    S = (p[:, 1:] - p[:, :1]).transpose(0, 2, 1) @ np.linalg.inv(np.array(REGULAR_TETRAHEDRON))
+    det = determinants(S) * np.reshape(orientation, -1)
+    return 3 * np.sign(det) * np.abs(det) ** (2 / 3) / np.sum(S**2, axis=(1, 2))
+
+
+def dihedral_angles(X: dolfinx.fem.Function) -> np.ndarray:
+    """Dihedral angles (degrees) at every corner and edge of each owned 3D cell.
+
+    At a corner with edges e1, e2, e3, the angle along e_i between the faces (e_i, e_j) and
+    (e_i, e_k) is the angle between e_j and e_k projected off e_i (cells, 3 corners).
+    """
+    e = _corner_frames(X)
+    angles = []
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        axis = e[..., i, :] / np.linalg.norm(e[..., i, :], axis=-1, keepdims=True)
+        a = e[..., j, :] - np.einsum("...d,...d->...", e[..., j, :], axis)[..., None] * axis
+        b = e[..., k, :] - np.einsum("...d,...d->...", e[..., k, :], axis)[..., None] * axis
+        cos = np.einsum("...d,...d->...", a, b) / (
+            np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+        angles.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return np.concatenate(angles, axis=1)

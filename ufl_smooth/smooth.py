@@ -142,10 +142,16 @@ def check_coordinates(X: dolfinx.fem.Function) -> None:
     collapsed = collapsed_cells(X)
     if count := comm.allreduce(len(collapsed)):
         # The first node of one such cell, from whichever rank owns it.
-        first = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list[collapsed[:1], 0]]
-        ((x, y),) = gather_points(comm, first, 1)
-        raise ValueError(f"{count} cells of zero area (coincident nodes), one at "
-                         f"({x:.6g}, {y:.6g})")
+        gdim = X.function_space.mesh.geometry.dim
+        first = X.x.array.reshape(-1, gdim)[X.function_space.dofmap.list[collapsed[:1], 0]]
+        (point,) = gather_points(comm, first, 1)
+        raise ValueError(f"{count} cells of zero {'area' if gdim == 2 else 'volume'} "
+                         f"(coincident nodes), one at {_point(point, '.6g')}")
+
+
+def _point(point, spec: str) -> str:
+    """``(x, y)`` or ``(x, y, z)`` formatted with ``spec``."""
+    return "(" + ", ".join(format(v, spec) for v in point) + ")"
 
 
 def displace_boundary(X: dolfinx.fem.Function, displacement) -> None:
@@ -158,7 +164,8 @@ def displace_boundary(X: dolfinx.fem.Function, displacement) -> None:
     if isinstance(displacement, dolfinx.fem.Function):
         u.interpolate(displacement)
     else:
-        u.interpolate(lambda x: np.asarray(displacement(x), dtype=float)[:2])
+        gdim = X.function_space.mesh.geometry.dim
+        u.interpolate(lambda x: np.asarray(displacement(x), dtype=float)[:gdim])
     dofs = boundary_dofs(X)
     raise_if_any(X.function_space.mesh.comm, None if np.all(np.isfinite(u.x.array[dofs]))
                  else "the boundary displacement is NaN or infinite somewhere")
@@ -251,13 +258,14 @@ def smooth(
     strict: bool = False,
     boundary: str | None = None,
 ) -> SmoothResult:
-    """Smooth and untangle a 2D mesh: Hansen et al.'s method with a robust quality layer.
+    """Smooth and untangle a 2D or 3D mesh: Hansen et al.'s method with a robust quality layer.
 
     Every rank must call it (it is collective); an error raised on one rank is raised on all.
 
     Args:
         mesh: a triangle or quadrilateral mesh (any degree) or a gmsh ``MeshData``, gdim 2 or
-            gdim 3 with all z equal, ghosted by shared facets in parallel. It is not modified
+            gdim 3 with all z equal, or a tetrahedron or hexahedron mesh (degree 1 or 2),
+            ghosted by shared facets in parallel. It is not modified
             unless ``in_place``.
         method: ``robust`` (untangle, the paper's method, polish, no-worse check) or
             ``paper`` (the paper's method alone).
@@ -343,7 +351,8 @@ def smooth(
     if not converged:
         _report_failure(result, strict)
     elif in_place:
-        user_mesh.geometry.x[:, :2] = result.mesh.geometry.x[:, :2]
+        gdim = mesh.geometry.dim
+        user_mesh.geometry.x[:, :gdim] = result.mesh.geometry.x[:, :gdim]
     return result
 
 
@@ -353,7 +362,7 @@ def failure_message(result: SmoothResult) -> str:
     last = history[-1] / history[0] if history and history[0] else float("nan")
     why = [f"SNES reason {result.reason}"] if result.reason <= 0 and history else []
     if result.inverted_cells_after:
-        where = ", ".join(f"({x:.4g}, {y:.4g})" for x, y in result.inverted_at[:3])
+        where = ", ".join(_point(p, ".4g") for p in result.inverted_at[:3])
         why.append(f"{result.inverted_cells_after} inverted cells remain, at {where}")
     if result.shortfalls and not result.inverted_cells_after:
         why.append("worse than the input: " + "; ".join(result.shortfalls))

@@ -1,6 +1,6 @@
 """Target metrics from neighbour centres (Section 5, Eqs. 28-31) as an affine map T = M X + b.
 
-The target Jacobian ``T = [t_xi | t_eta]`` is a DG0 2x2 tensor field. Each column is a
+The target Jacobian ``T = [t_xi | t_eta (| t_zeta)]`` is a DG0 d x d tensor field. Each column is a
 combination ``t_a = sum_k beta[a, k] P_k`` of points P_k: the centre of the cell across facet k
 (or a ghost centre where facet k is on the boundary) and, as the last point, the cell's own
 centre. Every point is a linear combination of node positions, and the boundary nodes are
@@ -20,10 +20,16 @@ import numpy as np
 import ufl
 from petsc4py import PETSc
 
-from ufl_smooth.forms.harmonic_map import EQUILATERAL
+from ufl_smooth.forms.harmonic_map import ideal_simplex
 from ufl_smooth.orientation import facet_neighbours, mesh_orientation
 from ufl_smooth.parallel import raise_if_any
-from ufl_smooth.reference import centre_weights, counterclockwise_facets, facet_dofs
+from ufl_smooth.reference import (
+    centre_weights,
+    counterclockwise_facets,
+    face_normals,
+    facet_dofs,
+    outward_faces,
+)
 
 TARGETS = ("auto", "neighbour", "paper-triangle", "equilateral", "orthogonal", "current")
 GHOST_RULES = ("continuous", "normal", "spacing")
@@ -37,6 +43,16 @@ _TRIANGLE_DIFFERENCE = np.array([[1.0, -1, 0, 0], [1, 0, -1, 0]])  # c[f0]-c[f1]
 # Eq. 31's vectors OP1 and OP3 with P1 = c[f0], P3 = c[f2]: P_k is the centre across the facet
 # opposite the paper's node k, the paper's nodes 1, 2, 3 being dolfinx's vertices 0, 1, 2.
 _TRIANGLE_EQ31 = np.array([[1.0, 0, 0, -1], [0, 0, 1, -1]])
+# Hexahedra (3D Eqs. 28-30): faces 0: zeta = 0, 1: eta = 0, 2: xi = 0, 3: xi = 1, 4: eta = 1,
+# 5: zeta = 1; t_xi = (c[f3] - c[f2]) / 2, t_eta = (c[f4] - c[f1]) / 2, t_zeta = (c[f5] - c[f0]) / 2
+_HEX_NEIGHBOUR = np.array([[0, 0, -0.5, 0.5, 0, 0, 0], [0, -0.5, 0, 0, 0.5, 0, 0],
+                           [-0.5, 0, 0, 0, 0, 0.5, 0]])
+# Tetrahedra, as triangles: c[f0] - c[f1], c[f0] - c[f2], c[f0] - c[f3]
+_TETRAHEDRON_DIFFERENCE = np.array([[1.0, -1, 0, 0, 0], [1, 0, -1, 0, 0], [1, 0, 0, -1, 0]])
+_NEIGHBOUR = {basix.CellType.quadrilateral: _QUAD_NEIGHBOUR,
+              basix.CellType.triangle: _TRIANGLE_DIFFERENCE,
+              basix.CellType.hexahedron: _HEX_NEIGHBOUR,
+              basix.CellType.tetrahedron: _TETRAHEDRON_DIFFERENCE}
 
 
 @dataclasses.dataclass
@@ -72,7 +88,8 @@ def canonical_name(name, renamed: dict, kind: str):
 
 
 def resolve_target(name: str, cell: basix.CellType) -> str:
-    """The rule ``auto`` stands for: ``neighbour`` on quadrilaterals, ``equilateral`` on triangles.
+    """The rule ``auto`` stands for: ``neighbour`` on quadrilaterals and hexahedra,
+    ``equilateral`` (the regular simplex) on triangles and tetrahedra.
 
     On triangles the neighbour rules can fold raw Delaunay meshes of random points, while the
     equilateral target is X-independent, so its problem is linear and always solvable.
@@ -81,7 +98,8 @@ def resolve_target(name: str, cell: basix.CellType) -> str:
     if name not in TARGETS:
         raise ValueError(f"unknown target {name!r}; choose from {', '.join(TARGETS)}")
     if name == "auto":
-        return "neighbour" if cell == basix.CellType.quadrilateral else "equilateral"
+        simplex = cell in (basix.CellType.triangle, basix.CellType.tetrahedron)
+        return "equilateral" if simplex else "neighbour"
     if name == "paper-triangle" and cell != basix.CellType.triangle:
         raise ValueError("target 'paper-triangle' is defined for triangles only")
     return name
@@ -97,19 +115,19 @@ def resolve_ghost(name: str) -> str:
 
 def _rule(name: str, cell: basix.CellType) -> tuple[np.ndarray, str]:
     """Neighbour coefficients beta and metric rule (forms/harmonic_map.py) of a target."""
-    quad = cell == basix.CellType.quadrilateral
     if name == "neighbour":
-        return (_QUAD_NEIGHBOUR if quad else _TRIANGLE_DIFFERENCE), "gram"
+        return _NEIGHBOUR[cell], "gram"
     if name == "orthogonal":
-        return (_QUAD_NEIGHBOUR if quad else _TRIANGLE_DIFFERENCE), "orthogonal"
+        return _NEIGHBOUR[cell], "orthogonal"
     if name == "paper-triangle":
         return _TRIANGLE_EQ31, "sixty"
     raise ValueError(f"unknown target {name!r}; choose from {', '.join(TARGETS)}")
 
 
 def tensor_space(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.FunctionSpace:
-    """The DG0 2x2 tensor space of target Jacobians."""
-    return dolfinx.fem.functionspace(mesh, ("DG", 0, (2, 2)))
+    """The DG0 d x d tensor space of target Jacobians."""
+    d = mesh.geometry.dim
+    return dolfinx.fem.functionspace(mesh, ("DG", 0, (d, d)))
 
 
 @dataclasses.dataclass
@@ -117,7 +135,7 @@ class PointTerms:
     """Points P_k of some cells, each ``sum_j coefficient_j @ X[dofs_j]``.
 
     ``cells`` and ``points`` (k) have one entry per term row; ``dofs`` and ``weights`` are
-    (rows, m); ``coefficients`` is (rows, m, 2, 2), or ``None`` for the identity.
+    (rows, m); ``coefficients`` is (rows, m, d, d), or ``None`` for the identity.
     """
 
     cells: np.ndarray
@@ -133,11 +151,16 @@ class _Context:
 
     X: dolfinx.fem.Function
     own: np.ndarray  # dofs of the owned cells, (cells, nd)
-    x: np.ndarray  # node positions, (nodes, 2)
+    x: np.ndarray  # node positions, (nodes, d)
     w_c: np.ndarray  # centre weights
     f_dofs: np.ndarray  # cell-local dofs of each facet, (nf, nfd)
-    w_f: np.ndarray  # facet-mean weights
+    w_f: np.ndarray  # facet-mean weights, (nfd,) in 2D, (nf, nfd) in 3D
     neighbour: np.ndarray  # cell across each facet, -1 on the boundary
+
+
+def facet_weights(ctx: _Context, k: np.ndarray) -> np.ndarray:
+    """The facet-mean weights of local facets k, (len(k), nfd)."""
+    return np.tile(ctx.w_f, (len(k), 1)) if ctx.w_f.ndim == 1 else ctx.w_f[k]
 
 
 def interior_points(ctx: _Context) -> PointTerms:
@@ -163,6 +186,10 @@ def boundary_facets(ctx: _Context, orientation: np.ndarray):
     cell = ctx.X.function_space.mesh.basix_cell()
     e, k = np.nonzero(ctx.neighbour < 0)
     nodes = ctx.own[e[:, None], ctx.f_dofs[k]]
+    if ctx.x.shape[1] == 3:  # the face's vertices come first in its dofs
+        corners = ctx.x[nodes[:, : 4 if cell == basix.CellType.hexahedron else 3]]
+        normal = face_normals(corners) * (orientation[e] * outward_faces(cell)[k])[:, None]
+        return e, k, nodes, normal / np.linalg.norm(normal, axis=-1, keepdims=True)
     tangent = ctx.x[nodes[:, 1]] - ctx.x[nodes[:, 0]]
     sign = orientation[e] * counterclockwise_facets(cell)[k]
     normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=-1) * sign[:, None]
@@ -176,7 +203,8 @@ def ghost_points(ctx: _Context, rule: str, e, k, nodes, n) -> list[PointTerms]:
     ``normal``: m_f - ((c_e - m_f).n) n, on the facet normal at the cell's own distance.
     ``spacing``: m_f + delta/2 n; the constant part is :func:`spacing_shift`'s, in b.
     """
-    eye = np.eye(2)
+    d = n.shape[1]
+    eye = np.eye(d)
     nn = np.einsum("ci,cj->cij", n, n)
     if rule == "continuous":
         facet, own = np.broadcast_to(2 * eye, nn.shape), np.broadcast_to(-eye, nn.shape)
@@ -186,26 +214,28 @@ def ghost_points(ctx: _Context, rule: str, e, k, nodes, n) -> list[PointTerms]:
         facet, own = np.broadcast_to(eye, nn.shape), np.zeros_like(nn)
     nfd, nd = nodes.shape[1], ctx.own.shape[1]
     return [
-        PointTerms(e, k, nodes, np.tile(ctx.w_f, (len(e), 1)),
-                   np.broadcast_to(facet[:, None], (len(e), nfd, 2, 2))),
+        PointTerms(e, k, nodes, facet_weights(ctx, k),
+                   np.broadcast_to(facet[:, None], (len(e), nfd, d, d))),
         PointTerms(e, k, ctx.own[e], np.tile(ctx.w_c, (len(e), 1)),
-                   np.broadcast_to(own[:, None], (len(e), nd, 2, 2))),
+                   np.broadcast_to(own[:, None], (len(e), nd, d, d))),
     ]
 
 
-def mean_boundary_width(ctx: _Context, e, nodes, n) -> float:
+def mean_boundary_width(ctx: _Context, e, k, nodes, n) -> float:
     """The spacing rule's default delta: twice the mean centre-to-facet distance (all ranks)."""
     centres = np.einsum("j,cjd->cd", ctx.w_c, ctx.x[ctx.own[e]])
-    means = np.einsum("j,cjd->cd", ctx.w_f, ctx.x[nodes])
+    means = (np.einsum("j,cjd->cd", ctx.w_f, ctx.x[nodes]) if ctx.w_f.ndim == 1
+             else np.einsum("cj,cjd->cd", ctx.w_f[k], ctx.x[nodes]))
     distance = np.abs(np.einsum("cd,cd->c", centres - means, n))
     total = ctx.X.function_space.mesh.comm.allreduce(np.array([2 * distance.sum(), len(e)]))
     return total[0] / max(total[1], 1)
 
 
 def spacing_shift(beta: np.ndarray, num_cells: int, e, k, n, delta: float) -> np.ndarray:
-    """The constant part b of T under the spacing rule: beta[a, k] delta/2 n, per cell (c, 2, 2)."""
-    b = np.zeros((num_cells, 2, 2))
-    for a in range(2):
+    """The constant part b of T under the spacing rule: beta[a, k] delta/2 n, per cell (c, d, d)."""
+    d = n.shape[1]
+    b = np.zeros((num_cells, d, d))
+    for a in range(d):
         np.add.at(b[:, :, a], e, beta[a, k][:, None] * 0.5 * delta * n)
     return b
 
@@ -213,52 +243,55 @@ def spacing_shift(beta: np.ndarray, num_cells: int, e, k, n, delta: float) -> np
 def triplets(terms: PointTerms, beta: np.ndarray, tdofs: np.ndarray, global_dofs: np.ndarray):
     """(rows, cols, values) of M for ``terms``: T[(i, a)] += beta[a, k] w_j coeff[i, l] X_l[j].
 
-    The T row of component (i, a) of a cell is 4 tdof + 2 i + a; the X column of component l
-    of a node is 2 global dof + l (both interleaved, as dolfinx blocks them).
+    The T row of component (i, a) of a cell is d^2 tdof + d i + a; the X column of component
+    l of a node is d global dof + l (both interleaved, as dolfinx blocks them).
     """
+    d = beta.shape[0]
     rows, cols, vals = [], [], []
-    for a in range(2):
+    for a in range(d):
         scale = beta[a, terms.points]
         use = scale != 0
         if not np.any(use):
             continue
         weight = scale[use, None] * terms.weights[use]  # (rows, m)
-        row = tdofs[terms.cells[use]][:, None] * 4 + a
-        col = global_dofs[terms.dofs[use]] * 2
+        row = tdofs[terms.cells[use]][:, None] * d * d + a
+        col = global_dofs[terms.dofs[use]] * d
         if terms.coefficients is None:  # identity: only i == l
-            for i in range(2):
-                rows.append(np.broadcast_to(row + 2 * i, col.shape).ravel())
+            for i in range(d):
+                rows.append(np.broadcast_to(row + d * i, col.shape).ravel())
                 cols.append((col + i).ravel())
                 vals.append(weight.ravel())
             continue
         value = weight[:, :, None, None] * terms.coefficients[use]
-        i, l_ = np.meshgrid([0, 1], [0, 1], indexing="ij")
+        i, l_ = np.meshgrid(np.arange(d), np.arange(d), indexing="ij")
         nonzero = value != 0.0
-        rows.append(np.broadcast_to(row[:, :, None, None] + 2 * i, value.shape)[nonzero])
+        rows.append(np.broadcast_to(row[:, :, None, None] + d * i, value.shape)[nonzero])
         cols.append(np.broadcast_to(col[:, :, None, None] + l_, value.shape)[nonzero])
         vals.append(value[nonzero])
     return rows, cols, vals
 
 
-def own_cell_pattern(own: np.ndarray, tdofs: np.ndarray, global_dofs: np.ndarray):
+def own_cell_pattern(own: np.ndarray, tdofs: np.ndarray, global_dofs: np.ndarray, d: int = 2):
     """Explicit zeros coupling each cell's T to its own nodes.
 
     Relied on by :func:`ufl_smooth.problem.chain_rule_matrix`: with them the pattern of
     (dF/dT) M contains the Picard matrix's, and the Jacobian is assembled in it.
     """
     nd = own.shape[1]
-    cols = global_dofs[own][:, :, None] * 2 + np.arange(2)
-    return [np.repeat(tdofs * 4, 2 * nd)], [cols.ravel()], [np.zeros(2 * nd * len(own))]
+    cols = global_dofs[own][:, :, None] * d + np.arange(d)
+    return [np.repeat(tdofs * d * d, d * nd)], [cols.ravel()], [np.zeros(d * nd * len(own))]
 
 
 def ideal_target(X: dolfinx.fem.Function) -> TargetMap:
-    """The ideal shape (equilateral triangle, unit square): X-independent, so M = 0."""
+    """The ideal shape (regular simplex, unit square or cube): X-independent, so M = 0."""
     mesh = X.function_space.mesh
     Q = tensor_space(mesh)
+    d = mesh.geometry.dim
     num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
-    ideal = np.array(EQUILATERAL) if mesh.basix_cell() == basix.CellType.triangle else np.eye(2)
+    simplex = ideal_simplex(mesh.basix_cell().name)
+    ideal = np.eye(d) if simplex is None else np.array(simplex)
     b = dolfinx.fem.petsc.create_vector(Q)
-    b.array_w[:] = _by_dof(np.broadcast_to(ideal, (num_owned, 2, 2)), Q)
+    b.array_w[:] = _by_dof(np.broadcast_to(ideal, (num_owned, d, d)), Q)
     M = _matrix(Q, X.function_space, np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0))
     return TargetMap(Q, M, b, "gram", "equilateral", False)
 
@@ -289,7 +322,8 @@ def build_target(
     orientation = mesh_orientation(X) if orientation is None else orientation
     num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
     f_dofs, w_f = facet_dofs(cell, degree)
-    ctx = _Context(X, V.dofmap.list[:num_owned], X.x.array.reshape(-1, 2),
+    d = mesh.geometry.dim
+    ctx = _Context(X, V.dofmap.list[:num_owned], X.x.array.reshape(-1, d),
                    centre_weights(cell, degree), f_dofs, w_f, facet_neighbours(mesh, num_owned))
 
     e, k, nodes, n = boundary_facets(ctx, orientation)
@@ -297,7 +331,7 @@ def build_target(
     Q = tensor_space(mesh)
     tdofs = Q.dofmap.list[:num_owned, 0]
     global_dofs = V.dofmap.index_map.local_to_global(np.arange(len(ctx.x), dtype=np.int32))
-    rows, cols, vals = own_cell_pattern(ctx.own, tdofs, global_dofs)
+    rows, cols, vals = own_cell_pattern(ctx.own, tdofs, global_dofs, d)
     for term in terms:
         for pieces, more in zip((rows, cols, vals), triplets(term, beta, tdofs, global_dofs),
                                 strict=True):
@@ -307,7 +341,7 @@ def build_target(
     b = dolfinx.fem.petsc.create_vector(Q)
     b.set(0.0)
     if ghost == "spacing":
-        delta = mean_boundary_width(ctx, e, nodes, n) if delta is None else delta
+        delta = mean_boundary_width(ctx, e, k, nodes, n) if delta is None else delta
         b.array_w[:] = _by_dof(spacing_shift(beta, num_owned, e, k, n, delta), Q)
     return TargetMap(Q, M, b, metric_rule, name, True)
 
@@ -315,11 +349,13 @@ def build_target(
 def given_target(X: dolfinx.fem.Function, T: dolfinx.fem.Function) -> TargetMap:
     """A user-supplied DG0 target: constant, so M = 0 and b = T (checked on every rank)."""
     Q = tensor_space(X.function_space.mesh)
+    d = X.function_space.mesh.geometry.dim
     wrong = (not isinstance(T, dolfinx.fem.Function)
              or T.function_space.dofmap.index_map.size_local != Q.dofmap.index_map.size_local
-             or T.function_space.dofmap.index_map_bs != 4)
+             or T.function_space.dofmap.index_map_bs != d * d)
     raise_if_any(X.function_space.mesh.comm,
-                 "a user target must be a DG0 2x2 tensor Function on the mesh" if wrong else None)
+                 f"a user target must be a DG0 {d}x{d} tensor Function on the mesh" if wrong
+                 else None)
     target = ideal_target(X)
     target.b.array_w[:] = T.x.petsc_vec.array_r
     target.name = "user"
@@ -327,7 +363,7 @@ def given_target(X: dolfinx.fem.Function, T: dolfinx.fem.Function) -> TargetMap:
 
 
 def _by_dof(values: np.ndarray, Q: dolfinx.fem.FunctionSpace) -> np.ndarray:
-    """Per owned cell tensors (cells, 2, 2) in the DG0 dof order, flattened."""
+    """Per owned cell tensors (cells, d, d) in the DG0 dof order, flattened."""
     out = np.empty_like(values)
     out[Q.dofmap.list[: len(values), 0]] = values
     return out.ravel()
@@ -339,10 +375,11 @@ def _matrix(Q, V, rows, cols, values) -> PETSc.Mat:
     PETSc's COO assembly sums repeated (row, column) pairs.
     """
     qmap, vmap = Q.dofmap.index_map, V.dofmap.index_map
-    sizes = ((4 * qmap.size_local, 4 * qmap.size_global),
-             (2 * vmap.size_local, 2 * vmap.size_global))
+    d = V.mesh.geometry.dim
+    sizes = ((d * d * qmap.size_local, d * d * qmap.size_global),
+             (d * vmap.size_local, d * vmap.size_global))
     M = PETSc.Mat().createAIJ(sizes, comm=Q.mesh.comm)
-    first_row = 4 * qmap.local_range[0]
+    first_row = d * d * qmap.local_range[0]
     M.setPreallocationCOO((rows + first_row).astype(PETSc.IntType), cols.astype(PETSc.IntType))
     M.setValuesCOO(np.asarray(values, dtype=PETSc.ScalarType))
     M.assemble()
