@@ -12,14 +12,15 @@ from mpi4py import MPI
 
 from ufl_smooth.meshes import with_planar_geometry
 
-
 CELLS = {2: (basix.CellType.triangle, basix.CellType.quadrilateral),
          3: (basix.CellType.tetrahedron, basix.CellType.hexahedron)}
 
 
 def check_mesh(mesh: dolfinx.mesh.Mesh) -> None:
-    """Raise ValueError unless the mesh is a 2D (triangles, quadrilaterals) or 3D (tetrahedra,
-    hexahedra) mesh whose coordinates have its own dimension."""
+    """Raise ValueError unless the mesh is a 2D or 3D mesh with coordinates of its dimension.
+
+    2D: triangles or quadrilaterals; 3D: tetrahedra or hexahedra.
+    """
     if mesh.topology.dim not in CELLS or mesh.geometry.dim != mesh.topology.dim:
         raise ValueError(
             f"ufl-smooth needs a 2D or 3D mesh with coordinates of its dimension, got "

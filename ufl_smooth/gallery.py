@@ -396,8 +396,10 @@ def unit_cube_nodes(n: int) -> np.ndarray:
 
 
 def _box_mesh(x: np.ndarray, n: int, cell: str, order: int, comm: MPI.Comm):
-    """Hexahedra or Kuhn tetrahedra on the n^3 corner nodes ``x``; order-2 nodes placed by
-    each cell's trilinear (hexahedra) or affine (tetrahedra) map."""
+    """Hexahedra or Kuhn tetrahedra on the n^3 corner nodes ``x``.
+
+    Order-2 nodes are placed by each cell's trilinear (hexahedra) or affine (tetrahedra) map.
+    """
     cells_of = structured_hexes if cell == "hexahedron" else kuhn_tetrahedra
     cells = cells_of(n)
     if order > 1:
@@ -430,8 +432,11 @@ def uniform_cube(n: int = 5, cell: str = "hexahedron", order: int = 1,
 
 
 def curved_duct_nodes(n: int = 11, nz: int = 6) -> np.ndarray:
-    """A hexahedral TFI of a curved duct: the swan TFI (folded for n >= 11) swept along z and
-    bent, x + 0.3 sin(pi z); n x n x nz nodes, node i + n j + n^2 k."""
+    """A hexahedral TFI of a curved duct: the swan TFI swept along z and bent.
+
+    The section is the swan (folded for n >= 11), shifted by x + 0.3 sin(pi z); n x n x nz
+    nodes, node i + n j + n^2 k.
+    """
     section = swan_nodes(n)
     z = np.linspace(0.0, 1.0, nz)
     x = np.repeat(section[None], nz, axis=0)

@@ -160,8 +160,11 @@ def kuhn_tetrahedra(n: int, degree: int = 1) -> np.ndarray:
 
 def elevate_cells(cells: np.ndarray, x: np.ndarray, cell: str, degree: int,
                   fine_cells: np.ndarray, num_fine: int) -> np.ndarray:
-    """Degree-p nodes of degree-1 ``cells`` at ``x``: each node placed by its cell's degree-1
-    map (shared nodes get the same place from every cell). ``fine_cells`` number them."""
+    """Degree-p nodes of degree-1 ``cells`` at ``x``, numbered by ``fine_cells``.
+
+    Each node is placed by its cell's degree-1 map (shared nodes get the same place from
+    every cell).
+    """
     linear = basix.create_element(basix.ElementFamily.P, basix.CellType[cell], 1,
                                   basix.LagrangeVariant.equispaced)
     phi = linear.tabulate(0, _reference_points(cell, degree))[0, :, :, 0]  # (fine, corners)

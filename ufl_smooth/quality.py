@@ -25,7 +25,7 @@ def _owned_cell_nodes(X: dolfinx.fem.Function) -> np.ndarray:
 
 
 def determinants(J: np.ndarray) -> np.ndarray:
-    """det of a stack of 2x2 or 3x3 matrices J[..., i, j] (explicit: no BLAS threads)."""
+    """Det of a stack of 2x2 or 3x3 matrices J[..., i, j] (explicit: no BLAS threads)."""
     if J.shape[-1] == 2:
         return J[..., 0, 0] * J[..., 1, 1] - J[..., 1, 0] * J[..., 0, 1]
     return np.einsum("...i,...i->...", J[..., 0, :], np.cross(J[..., 1, :], J[..., 2, :]))

@@ -63,8 +63,10 @@ def corner_cycle(cell: basix.CellType) -> np.ndarray:
 
 
 def _face_dofs(cell: basix.CellType, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`facet_dofs` of a 3D cell: closure dofs of each face (vertices first) and the
-    weights of the face mean, integrated exactly over the reference face."""
+    """:func:`facet_dofs` of a 3D cell: each face's closure dofs (vertices first), mean weights.
+
+    The weights are the face means of the basis, integrated exactly over the reference face.
+    """
     element = basix.create_element(
         basix.ElementFamily.P, cell, degree, basix.LagrangeVariant.equispaced
     )
@@ -99,7 +101,8 @@ def face_normals(points: np.ndarray) -> np.ndarray:
     (x3 - x0) x (x2 - x1), the mean normal of a warped face. Both give the same side.
     """
     if points.shape[-2] == 3:
-        return np.cross(points[..., 1, :] - points[..., 0, :], points[..., 2, :] - points[..., 0, :])
+        return np.cross(points[..., 1, :] - points[..., 0, :],
+                        points[..., 2, :] - points[..., 0, :])
     return np.cross(points[..., 3, :] - points[..., 0, :], points[..., 2, :] - points[..., 1, :])
 
 

@@ -88,8 +88,9 @@ def canonical_name(name, renamed: dict, kind: str):
 
 
 def resolve_target(name: str, cell: basix.CellType) -> str:
-    """The rule ``auto`` stands for: ``neighbour`` on quadrilaterals and hexahedra,
-    ``equilateral`` (the regular simplex) on triangles and tetrahedra.
+    """The rule ``auto`` stands for: ``neighbour`` on quads and hexes, ``equilateral`` else.
+
+    ``equilateral`` is the regular simplex (triangle, tetrahedron).
 
     On triangles the neighbour rules can fold raw Delaunay meshes of random points, while the
     equilateral target is X-independent, so its problem is linear and always solvable.
