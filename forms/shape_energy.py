@@ -26,9 +26,13 @@ on an abstract Q1 mesh so that ``ffcx forms/shape_energy.py`` compiles them.
 import basix.ufl
 import ufl
 
-# Same value as in forms/harmonic_map.py (form files import only ufl and basix.ufl): maps the
-# reference right triangle onto the unit equilateral triangle.
+# Same values as in forms/harmonic_map.py (form files import only ufl and basix.ufl): map the
+# reference right triangle (tetrahedron) onto the unit equilateral triangle (regular
+# tetrahedron).
 EQUILATERAL = ((1.0, 0.5), (0.0, 3.0**0.5 / 2.0))
+REGULAR_TETRAHEDRON = ((1.0, 0.5, 0.5), (0.0, 3.0**0.5 / 2.0, 3.0**0.5 / 6.0),
+                       (0.0, 0.0, (2.0 / 3.0) ** 0.5))
+IDEAL_SIMPLICES = {"triangle": EQUILATERAL, "tetrahedron": REGULAR_TETRAHEDRON}
 
 # Share of the weight put on the Lagrange nodes in the degree-2 rule (the rest on Gauss points).
 NODE_SHARE = 0.5
@@ -42,13 +46,15 @@ def reference_gradient(f):
 def quadrature_rule(cellname: str, degree: int, interior: bool = False) -> dict:
     """Integral metadata of the energies: points where the validity check looks, weighted.
 
-    * P1 triangles: the centroid (F is constant on the cell, so one point is exact).
+    * P1 triangles and tetrahedra: the centroid (F is constant on the cell, so one point is
+      exact).
     * Q1 quadrilaterals: the four corners, weight 1/4 each. det(grad_xi X) is affine on a Q1
       cell (its xi*eta terms cancel), so it is positive everywhere iff at the corners; the
       corner densities are the classical corner-Jacobian quad measures (Knupp).
-    * Degree 2: the Lagrange nodes (``NODE_SHARE`` of the weight, uniformly) and the Gauss
-      points of degree ``2 (p - 1) + 2`` (triangles) or ``2 p + 2`` (quadrilaterals), i.e.
-      the points of ``ufl_smooth.quality.jacobian_determinants``. The integrands are rational,
+    * Degree 2, and Q1 hexahedra (whose det J is not affine): the Lagrange nodes
+      (``NODE_SHARE`` of the weight, uniformly) and the Gauss points of degree
+      ``2 (p - 1) + 2`` (simplices) or ``2 p + 2`` (tensor cells), i.e. the points of
+      ``ufl_smooth.quality.jacobian_determinants``. The integrands are rational,
       so no rule is exact; this one is a positive rule that sees every checked point.
 
     ``interior`` drops the nodes, for integration meshes whose det J vanishes at a corner (a
@@ -57,12 +63,13 @@ def quadrature_rule(cellname: str, degree: int, interior: bool = False) -> dict:
     cell = basix.CellType[cellname]
     # The array namespace (numpy) of basix's arrays: form files import only ufl and basix.ufl.
     xp = basix.geometry(cell).__array_namespace__()
-    gauss_degree = (2 * (degree - 1) if cellname == "triangle" else 2 * degree) + 2
+    simplex = cellname in IDEAL_SIMPLICES
+    gauss_degree = (2 * (degree - 1) if simplex else 2 * degree) + 2
     if interior:
         points, weights = basix.make_quadrature(cell, max(2 * degree, 1))
-    elif degree == 1 and cellname == "triangle":
+    elif degree == 1 and simplex:
         points, weights = basix.make_quadrature(cell, 1)
-    elif degree == 1:
+    elif degree == 1 and cellname == "quadrilateral":
         points = basix.geometry(cell)
         weights = xp.full(len(points), 0.25)
     else:
@@ -83,8 +90,8 @@ def quadrature_rule(cellname: str, degree: int, interior: bool = False) -> dict:
 def shape_jacobian(X, orientation, cellname: str):
     """``(F, D)``: F = grad_xi X W^-1 and its oriented determinant D = det(F) orientation."""
     F = reference_gradient(X)
-    if cellname == "triangle":
-        F = F * ufl.inv(ufl.as_matrix(EQUILATERAL))
+    if cellname in IDEAL_SIMPLICES:
+        F = F * ufl.inv(ufl.as_matrix(IDEAL_SIMPLICES[cellname]))
     return F, ufl.det(F) * orientation
 
 
@@ -92,8 +99,8 @@ def reference_measure(X, metadata: dict, cellname: str):
     """``(weight, dx)``: their product integrates over the ideal reference cell."""
     mesh = ufl.domain.extract_unique_domain(X)
     weight = 1 / abs(ufl.JacobianDeterminant(mesh))
-    if cellname == "triangle":
-        weight = weight * abs(ufl.det(ufl.as_matrix(EQUILATERAL)))
+    if cellname in IDEAL_SIMPLICES:
+        weight = weight * abs(ufl.det(ufl.as_matrix(IDEAL_SIMPLICES[cellname])))
     return weight, ufl.dx(mesh, metadata=metadata)
 
 
@@ -111,14 +118,23 @@ def untangling_density(F, D, lam, eps, theta):
     """Garanzha's f_eps in units of the target determinant ``lam`` (dimensionless eps).
 
     ``((1 - theta) |F|^2 / lam + theta (1 + (D / lam)^2)) / chi(D / lam, eps)``: the shape
-    term |F|^2 / D (Winslow) and the area term (1 + D^2) / D, both regularised.
+    term |F|^2 / D (Winslow) and the area term (1 + D^2) / D, both regularised. In 3D the
+    shape term is Garanzha et al.'s |F|^2 / D^(2/3): ``|F|^2 / (lam chi)^(2/3)``.
     """
     d = D / lam
+    if F.ufl_shape[0] == 3:
+        c = chi(d, eps)
+        return (1 - theta) * ufl.inner(F, F) / (lam * c) ** (2 / 3) + theta * (1 + d**2) / c
     return ((1 - theta) * ufl.inner(F, F) / lam + theta * (1 + d**2)) / chi(d, eps)
 
 
 def polish_density(F, D, p):
-    """``w^p`` with the shape measure ``w = |F|^2 / (2 D)`` (>= 1, = 1 on the ideal cell)."""
+    """``w^p`` with the shape measure ``w = |F|^2 / (2 D)`` (>= 1, = 1 on the ideal cell).
+
+    In 3D ``w = |F|^2 / (3 D^(2/3))`` (TMOP's mu_302 + 1), likewise >= 1 and 1 when ideal.
+    """
+    if F.ufl_shape[0] == 3:
+        return (ufl.inner(F, F) / (3 * D ** (2 / 3))) ** p
     return (ufl.inner(F, F) / (2 * D)) ** p
 
 
@@ -140,7 +156,8 @@ def polish_energy(X, orientation, p, cellname: str, degree: int, interior: bool 
 def oriented_area(X, orientation, cellname: str, degree: int):
     """Sum over cells of the reference integral of D (exact Gauss rule: D is polynomial)."""
     _, D = shape_jacobian(X, orientation, cellname)
-    exact = 2 * (degree - 1) if cellname == "triangle" else 2 * degree - 1
+    dim = 3 if cellname in ("tetrahedron", "hexahedron") else 2
+    exact = dim * (degree - 1) if cellname in IDEAL_SIMPLICES else dim * degree - 1
     weight, dx = reference_measure(X, {"quadrature_degree": max(exact, 0)}, cellname)
     return D * weight * dx
 

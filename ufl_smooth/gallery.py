@@ -17,6 +17,7 @@ from ufl_smooth.meshes import (
     create_mesh,
     elevate_cells,
     elevate_triangles,
+    fold_vertices,
     kuhn_tetrahedra,
     split_quads,
     structured_hexes,
@@ -395,13 +396,17 @@ def unit_cube_nodes(n: int) -> np.ndarray:
     return np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
 
 
-def _box_mesh(x: np.ndarray, n: int, cell: str, order: int, comm: MPI.Comm):
+def _box_mesh(x: np.ndarray, n: int, cell: str, order: int, comm: MPI.Comm, folds: int = 0):
     """Hexahedra or Kuhn tetrahedra on the n^3 corner nodes ``x``.
 
-    Order-2 nodes are placed by each cell's trilinear (hexahedra) or affine (tetrahedra) map.
+    Order-2 nodes are placed by each cell's trilinear (hexahedra) or affine (tetrahedra) map,
+    after ``folds`` interior vertices were pushed across a neighbour
+    (:func:`~ufl_smooth.meshes.fold_vertices`).
     """
     cells_of = structured_hexes if cell == "hexahedron" else kuhn_tetrahedra
     cells = cells_of(n)
+    if folds:
+        x = fold_vertices(x, cells, cell, folds)
     if order > 1:
         fine = cells_of(n, order)
         x = elevate_cells(cells, x, cell, order, fine, (order * (n - 1) + 1) ** 3)
@@ -411,18 +416,19 @@ def _box_mesh(x: np.ndarray, n: int, cell: str, order: int, comm: MPI.Comm):
 
 def perturbed_cube(
     n: int = 9, cell: str = "hexahedron", amplitude: float = 0.3, seed: int = 0,
-    order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD,
+    order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD, folds: int = 0,
 ):
     """A randomly perturbed grid of the unit cube, hexahedra or Kuhn tetrahedra (six a cube).
 
     Interior corner nodes move at random by up to ``amplitude`` of the spacing per coordinate;
-    higher-order nodes follow their cell's degree-1 map.
+    higher-order nodes follow their cell's degree-1 map. ``folds`` vertices are then pushed
+    across a neighbour.
     """
     x = unit_cube_nodes(n)
     rng = np.random.default_rng(seed)
     interior = np.all((x > 1e-12) & (x < 1 - 1e-12), axis=1)
     x[interior] += amplitude / (n - 1) * rng.uniform(-1, 1, size=(interior.sum(), 3))
-    return _box_mesh(x, n, cell, order, comm)
+    return _box_mesh(x, n, cell, order, comm, folds)
 
 
 def uniform_cube(n: int = 5, cell: str = "hexahedron", order: int = 1,

@@ -171,3 +171,55 @@ def elevate_cells(cells: np.ndarray, x: np.ndarray, cell: str, degree: int,
     fine = np.empty((num_fine, x.shape[1]))
     fine[fine_cells] = np.einsum("fc,ecd->efd", phi, x[cells])
     return fine
+
+
+def boundary_vertices(cells: np.ndarray, cell: str) -> np.ndarray:
+    """Vertices (rows of the node array) on faces of one cell only (3D cells)."""
+    faces = basix.topology(basix.CellType[cell])[2]
+    keys = [np.sort(cells[:, face], axis=1) for face in faces]
+    width = max(len(face) for face in faces)
+    keys = np.concatenate([np.pad(k, ((0, 0), (0, width - k.shape[1])), constant_values=-1)
+                           for k in keys])
+    unique, counts = np.unique(keys, axis=0, return_counts=True)
+    vertices = unique[counts == 1].ravel()
+    return np.unique(vertices[vertices >= 0])
+
+
+def fold_vertices(x: np.ndarray, cells: np.ndarray, cell: str, count: int = 4,
+                  seed: int = 2024) -> np.ndarray:
+    """Push ``count`` interior vertices of a degree-1 3D mesh across a neighbouring cell.
+
+    As the 2D corpus's folds (:mod:`ufl_smooth.corpus`): a vertex none of whose cells touches
+    the boundary crosses the plane through its three edge neighbours in one adjacent cell
+    (chosen at random) to half its distance from it on the far side, so that cell's corner
+    at the vertex turns inside out; the chosen vertices share no cells. Returns the new nodes.
+    """
+    from ufl_smooth.reference import corner_edges
+
+    corners = corner_edges(basix.CellType[cell])
+    vertices = cells[:, : len(corners)]
+    x = x.copy()
+    boundary = np.zeros(len(x), dtype=bool)
+    boundary[boundary_vertices(vertices, cell)] = True
+    touching = np.any(boundary[vertices], axis=1)
+    rng = np.random.default_rng(seed)
+    candidates = np.unique(vertices[~touching])
+    rng.shuffle(candidates)
+    used = np.zeros(len(cells), dtype=bool)
+    folded = 0
+    for v in candidates:
+        around = np.flatnonzero(np.any(vertices == v, axis=1))
+        if folded == count or touching[around].any():
+            continue
+        near = np.flatnonzero(np.any(np.isin(vertices, vertices[around]), axis=1))
+        if used[near].any():
+            continue
+        used[near] = True
+        c = around[rng.integers(len(around))]
+        local = int(np.flatnonzero(vertices[c] == v)[0])
+        a, b, d = x[vertices[c, corners[local, 1:]]]
+        normal = np.cross(b - a, d - a)
+        foot = x[v] - np.dot(x[v] - a, normal) / np.dot(normal, normal) * normal
+        x[v] = foot + 0.5 * (foot - x[v])
+        folded += 1
+    return x

@@ -27,7 +27,7 @@ from petsc4py import PETSc
 
 from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.forms.shape_energy import (
-    EQUILATERAL,
+    IDEAL_SIMPLICES,
     oriented_area,
     polish_energy,
     quadrature_rule,
@@ -37,7 +37,12 @@ from ufl_smooth.forms.shape_energy import (
 )
 from ufl_smooth.options import options_scope
 from ufl_smooth.orientation import facet_neighbours
-from ufl_smooth.quality import _jacobian_tables, count_inverted, jacobian_determinants
+from ufl_smooth.quality import (
+    _jacobian_tables,
+    count_inverted,
+    determinants,
+    jacobian_determinants,
+)
 
 LU_OPTIONS = {
     "snes_type": "newtonls",
@@ -126,7 +131,7 @@ class _Energy:
         self.degree = mesh.geometry.cmaps[0].degree
         self.orientation = np.asarray(orientation, dtype=float)
         self.o = dolfinx.fem.Function(dolfinx.fem.functionspace(mesh, ("DG", 0)))
-        num_owned = mesh.topology.index_map(2).size_local
+        num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
         self.o.x.array[:num_owned] = self.orientation
         self.o.x.scatter_forward()
         self.interior = _degenerate_integration_mesh(mesh)
@@ -136,8 +141,9 @@ class _Energy:
         if not np.isfinite(_assemble(weight * dx, self.comm)):
             raise ValueError("the integration mesh has a cell of zero area (det J = 0 at all "
                              "its quadrature points); it cannot carry the energies")
-        # det(W) for the equilateral ideal triangle, 1 for the unit square
-        self.det_w = float(np.linalg.det(EQUILATERAL)) if self.cellname == "triangle" else 1.0
+        # det(W) for the ideal simplex, 1 for the unit square and cube
+        ideal = IDEAL_SIMPLICES.get(self.cellname)
+        self.det_w = 1.0 if ideal is None else float(np.linalg.det(ideal))
 
     def min_det(self, X: dolfinx.fem.Function, scale: np.ndarray | float = 1.0) -> float:
         """Global minimum of D / scale (D = det(F) orientation) over the checked points."""
@@ -152,7 +158,7 @@ class _Energy:
         of an airfoil, 30 solves left 37 cells inverted. The local input size keeps the
         grading, and a folded cell takes its size from its neighbours as much as its own.
         """
-        num_owned = self.mesh.topology.index_map(2).size_local
+        num_owned = self.mesh.topology.index_map(self.mesh.topology.dim).size_local
         size = dolfinx.fem.Function(self.o.function_space)
         det = jacobian_determinants(X) * self.orientation[:, None] / self.det_w
         size.x.array[:num_owned] = np.abs(det).mean(axis=1)
@@ -207,16 +213,17 @@ class _InversionCheck:
     def __init__(self, X: dolfinx.fem.Function, orientation: np.ndarray):
         V = X.function_space
         mesh = V.mesh
-        num_owned = mesh.topology.index_map(2).size_local
+        d = self.dim = mesh.geometry.dim
+        num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
         tables = _jacobian_tables(mesh.basix_cell(), mesh.geometry.cmaps[0].degree)
         rows = tables.transpose(1, 0, 2).reshape(tables.shape[1], -1)
         tables = tables[:, np.sort(np.unique(rows, axis=0, return_index=True)[1])]
         points, nodes = tables.shape[1:]
         dofs = V.dofmap.list[:num_owned]
-        # x[c, 2 j + k] @ product[2 j + k, (a, p, i)] = sum_j dphi_j/dxi_a(p) x_j,i  (k = i)
-        self.index = (2 * dofs[:, :, None] + np.arange(2)).reshape(num_owned, 2 * nodes)
-        self.product = np.einsum("apj,ik->jkapi", tables, np.eye(2)).reshape(
-            2 * nodes, 4 * points)
+        # x[c, d j + k] @ product[d j + k, (a, p, i)] = sum_j dphi_j/dxi_a(p) x_j,i  (k = i)
+        self.index = (d * dofs[:, :, None] + np.arange(d)).reshape(num_owned, d * nodes)
+        self.product = np.einsum("apj,ik->jkapi", tables, np.eye(d)).reshape(
+            d * nodes, d * d * points)
         self.orientation = np.reshape(orientation, (-1, 1))
         self.comm = mesh.comm
 
@@ -224,8 +231,11 @@ class _InversionCheck:
         """Global number of inverted cells of X."""
         # einsum, not matmul: BLAS threads fighting over shared cores made it 3-8x slower
         J = np.einsum("cn,nm->cm", X.x.array[self.index], self.product).reshape(
-            len(self.index), 2, -1, 2)
-        det = J[:, 0, :, 0] * J[:, 1, :, 1] - J[:, 1, :, 0] * J[:, 0, :, 1]
+            len(self.index), self.dim, -1, self.dim)
+        if self.dim == 2:
+            det = J[:, 0, :, 0] * J[:, 1, :, 1] - J[:, 1, :, 0] * J[:, 0, :, 1]
+        else:
+            det = determinants(J.transpose(0, 2, 3, 1))
         local = int(np.count_nonzero(np.any(det * self.orientation <= 0.0, axis=1)))
         return self.comm.allreduce(local, op=MPI.SUM)
 
@@ -302,7 +312,7 @@ def _linear_solver(X: dolfinx.fem.Function, choice: str) -> tuple[str, dict]:
 
 
 def _near_null_space(X: dolfinx.fem.Function, A: PETSc.Mat) -> PETSc.NullSpace:
-    """The rigid motions of the node positions (two translations, the rotation), orthonormal.
+    """The rigid motions of the node positions (translations, rotations), orthonormal.
 
     The shape energies depend on grad X alone and are invariant under rotation: without the
     boundary conditions these are in the Hessian's null space (as in elasticity; the polish's
@@ -310,13 +320,17 @@ def _near_null_space(X: dolfinx.fem.Function, A: PETSc.Mat) -> PETSc.NullSpace:
     """
     V = X.function_space
     owned = V.dofmap.index_map.size_local
-    x = X.x.array.reshape(-1, 2)[:owned]
+    d = V.mesh.geometry.dim
+    x = X.x.array.reshape(-1, d)[:owned]
     centre = np.array([V.mesh.comm.allreduce(float(x[:, k].sum()), op=MPI.SUM)
-                       for k in range(2)]) / max(V.dofmap.index_map.size_global, 1)
+                       for k in range(d)]) / max(V.dofmap.index_map.size_global, 1)
     y = x - centre
-    modes = [np.stack([np.ones(owned), np.zeros(owned)], axis=1),
-             np.stack([np.zeros(owned), np.ones(owned)], axis=1),
-             np.stack([-y[:, 1], y[:, 0]], axis=1)]
+    modes = [np.stack([np.full(owned, float(i == k)) for i in range(d)], axis=1)
+             for k in range(d)]
+    for a, b in ((0, 1),) if d == 2 else ((0, 1), (1, 2), (2, 0)):
+        rotation = np.zeros((owned, d))
+        rotation[:, a], rotation[:, b] = -y[:, b], y[:, a]
+        modes.append(rotation)
     vectors = []
     for mode in modes:
         v = A.createVecRight()
