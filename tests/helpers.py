@@ -14,9 +14,10 @@ def nodes_by_input_index(mesh) -> dict:
     """Owned node positions keyed by input global index, gathered on every rank."""
     geometry = mesh.geometry
     owned = geometry.index_map().size_local
-    pairs = mesh.comm.allgather((geometry.input_global_indices[:owned], geometry.x[:owned, :2]))
+    d = mesh.topology.dim
+    pairs = mesh.comm.allgather((geometry.input_global_indices[:owned], geometry.x[:owned, :d]))
     size = sum(len(i) for i, _ in pairs)
-    x = np.full((size, 2), np.nan)
+    x = np.full((size, d), np.nan)
     for indices, values in pairs:
         x[indices] = values
     return x
@@ -38,9 +39,12 @@ def smoothing_problem(mesh, target="neighbour", ghost="continuous", policy=None)
 
 def interior_perturbation(X, bc):
     """A smooth, rank-independent direction vanishing on the boundary."""
-    x = X.x.array.reshape(-1, 2)
-    dX = np.column_stack([np.sin(7 * x[:, 0] + 3 * x[:, 1]), np.cos(5 * x[:, 0] - 4 * x[:, 1])])
-    dX = dX.ravel()
+    d = X.function_space.mesh.geometry.dim
+    x = X.x.array.reshape(-1, d)
+    columns = [np.sin(7 * x[:, 0] + 3 * x[:, 1]), np.cos(5 * x[:, 0] - 4 * x[:, 1])]
+    if d == 3:
+        columns.append(np.sin(3 * x[:, 2] + 2 * x[:, 0] - x[:, 1]))
+    dX = np.column_stack(columns).ravel()
     dofs = bc.dof_indices()[0]
     dX[dofs] = 0.0
     return dX

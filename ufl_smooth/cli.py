@@ -70,7 +70,7 @@ def smooth_parser() -> argparse.ArgumentParser:
     from ufl_smooth.smooth import METHODS
     from ufl_smooth.target import GHOST_RULES, TARGETS
 
-    parser = _Parser(prog="ufl-smooth", description="Smooth and untangle a 2D mesh "
+    parser = _Parser(prog="ufl-smooth", description="Smooth and untangle a 2D or 3D mesh "
                      "(Hansen et al.'s finite-element elliptic method). Subcommands: "
                      "'ufl-smooth quality FILE', 'ufl-smooth gallery NAME -o FILE'.",
                      epilog="Exit status: 0 smoothed and written; 1 bad input or options; "
@@ -187,6 +187,9 @@ def run_smooth(argv: list[str]) -> int:
         raise CliError("--rtol must be positive and --max-it at least 1")
     _check_plot_options(args)
     source = read_mesh(args.input)
+    if args.plot is not None and source.mesh.topology.dim == 3:
+        raise CliError("--plot draws 2D meshes; this mesh is 3D (write .xdmf or .bp for "
+                       "ParaView)")
     with warnings.catch_warnings():  # the CLI reports a failure itself
         warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
         warnings.simplefilter("ignore", DeprecationWarning)
@@ -227,7 +230,7 @@ def run_quality(argv: list[str]) -> int:
     from ufl_smooth.orientation import mesh_orientation
     from ufl_smooth.quality import SmoothnessFunctional, inverted_locations, summary, worst_cells
 
-    parser = _Parser(prog="ufl-smooth quality", description="Mesh quality of a 2D mesh.",
+    parser = _Parser(prog="ufl-smooth quality", description="Mesh quality of a 2D or 3D mesh.",
                      epilog=f"Exit status: 0 no inverted cells; {EXIT_INVERTED} the mesh has "
                      f"inverted cells; {EXIT_INPUT} bad input or options.")
     parser.add_argument("input", type=pathlib.Path)
@@ -246,21 +249,27 @@ def run_quality(argv: list[str]) -> int:
     worst = worst_cells(X, orientation, args.worst)
     inverted = inverted_locations(X, orientation, args.worst)
     if MPI.COMM_WORLD.rank == 0:
-        cells = mesh.topology.index_map(2).size_global
+        cells = mesh.topology.index_map(mesh.topology.dim).size_global
+        angle = "angles" if mesh.topology.dim == 2 else "dihedral angles"
         print(f"{args.input}: {cells} {mesh.basix_cell().name} cells, degree "
               f"{mesh.geometry.cmaps[0].degree}")
         print(f"smoothness functional (Eq. 45): {smoothness:.6g} "
               f"(equilateral reference: {equilateral:.6g})")
         left_out = figures["inverted_cells"] - len(inverted)
         print(f"inverted cells: {figures['inverted_cells']}"
-              + "".join(f"\n  inverted at ({x:.6g}, {y:.6g})" for x, y in inverted)
+              + "".join(f"\n  inverted at {_point(p)}" for p in inverted)
               + (f"\n  ... and {left_out} more" if left_out > 0 else ""))
-        print(f"angles: min {figures['min_angle_deg']:.2f} deg, "
+        print(f"{angle}: min {figures['min_angle_deg']:.2f} deg, "
               f"max {figures['max_angle_deg']:.2f} deg")
         print(f"scaled Jacobian: min {figures['min_scaled_jacobian']:.4f}; worst cells:")
-        for value, x, y in worst:
-            print(f"  {value:8.4f} at ({x:.6g}, {y:.6g})")
+        for value, *point in worst:
+            print(f"  {value:8.4f} at {_point(point)}")
     return EXIT_INVERTED if figures["inverted_cells"] > 0 else 0
+
+
+def _point(point) -> str:
+    """A point (x, y) or (x, y, z) as text."""
+    return "(" + ", ".join(f"{v:.6g}" for v in point) + ")"
 
 
 def run_gallery(argv: list[str]) -> int:

@@ -458,6 +458,37 @@ def curved_duct(n: int = 11, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
     return create_mesh(comm, structured_hexes(n, order), x, "hexahedron", order)
 
 
+def solid_with_hole(h: float = 0.25, order: int = 1, folds: int = 0,
+                    comm: MPI.Comm = MPI.COMM_WORLD):
+    """A gmsh tetrahedral mesh of a block [0, 2] x [0, 1] x [0, 1] with a cylindrical hole.
+
+    The hole (radius 0.25, axis z through (1, 0.5)) is cut by OpenCASCADE's boolean
+    difference; mesh size ``h``. Order 2 has gmsh's curved nodes on the hole. ``folds``
+    interior vertices are pushed across a neighbour (order 1 only).
+    """
+    x = cells = None
+    if comm.rank == 0:
+        from ufl_smooth.io import gmsh_session, model_arrays
+
+        with gmsh_session() as gmsh:
+            gmsh.model.add("solid-with-hole")
+            occ = gmsh.model.occ
+            box = occ.addBox(0, 0, 0, 2, 1, 1)
+            hole = occ.addCylinder(1, 0.5, 0, 0, 0, 1, 0.25)
+            occ.cut([(3, box)], [(3, hole)])
+            occ.synchronize()
+            gmsh.option.setNumber("Mesh.MeshSizeMax", h)
+            gmsh.option.setNumber("Mesh.MeshSizeMin", h)
+            gmsh.model.mesh.generate(3)
+            gmsh.model.mesh.setOrder(order)
+            _, x, cells, _, _ = model_arrays(gmsh)
+        if folds:
+            if order > 1:
+                raise ValueError("folds are made on order-1 meshes only")
+            x = fold_vertices(x, cells, "tetrahedron", folds)
+    return create_mesh(comm, cells, x, "tetrahedron", order)
+
+
 # Builders by name for the command line: each takes a resolution n and an element order.
 BUILDERS = {
     **PAPER_GRIDS,
@@ -469,4 +500,5 @@ BUILDERS = {
     "perturbed-cube": lambda n=9, order=1: perturbed_cube(n, order=order),
     "perturbed-tetrahedra": lambda n=9, order=1: perturbed_cube(n, "tetrahedron", order=order),
     "curved-duct": lambda n=11, order=1: curved_duct(n, order),
+    "solid-with-hole": lambda n=8, order=1: solid_with_hole(2.0 / n, order),
 }

@@ -1,6 +1,8 @@
 """gmsh .msh input and output that keep nodes, cells, node numbering and physical groups.
 
-The file is read with the gmsh API on rank 0: every 2D cell, whatever its physical groups.
+The file is read with the gmsh API on rank 0: every 2D cell, whatever its physical groups, or
+every 3D cell if the file has any (tetrahedra of 4 or 10 nodes, hexahedra of 8 or 27 nodes;
+the physical groups of a 3D file are kept in the file written, not read as tags yet).
 The physical groups become dolfinx tags as :func:`dolfinx.io.gmsh.model_to_mesh` makes them:
 ``cell_tags`` (2D groups) and ``facet_tags`` (1D groups), distributed to the ranks that own
 the entities. A cell in no 2D group has no tag; an element in several groups of its dimension
@@ -24,7 +26,8 @@ from ufl_smooth.meshes import create_mesh
 
 # gmsh element type -> (dolfinx cell, degree)
 GMSH_CELLS = {2: ("triangle", 1), 3: ("quadrilateral", 1), 9: ("triangle", 2),
-              10: ("quadrilateral", 2)}
+              10: ("quadrilateral", 2), 4: ("tetrahedron", 1), 11: ("tetrahedron", 2),
+              5: ("hexahedron", 1), 12: ("hexahedron", 2)}
 
 
 # The tags' names in MshMesh and in the files written (dolfinx.io.gmsh.MeshData's names)
@@ -32,7 +35,7 @@ TAG_NAMES = {2: "cell_tags", 1: "facet_tags"}
 
 
 class MeshFileError(ValueError):
-    """A mesh file that cannot be read as a 2D triangle or quadrilateral mesh."""
+    """A mesh file that cannot be read as a 2D or 3D mesh of one supported cell type."""
 
 
 @dataclasses.dataclass
@@ -78,6 +81,8 @@ def _read_rank0(path: pathlib.Path):
         except Exception as error:
             raise MeshFileError(f"{path}: not a readable gmsh mesh ({error})") from None
         arrays = model_arrays(gmsh, path)
+        if arrays[3] in ("tetrahedron", "hexahedron"):
+            return arrays, (None, None, {})  # 3D physical groups: not read as tags yet
         return arrays, model_groups(gmsh, arrays[0])
 
 
@@ -134,17 +139,18 @@ def model_groups(gmsh, node_tags: np.ndarray) -> tuple[np.ndarray | None, tuple 
 
 
 def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
-    """Node tags, nodes, cells (dolfinx order), cell name and degree of the current model."""
+    """Node tags, nodes, cells (dolfinx order), cell name and degree of the current model.
+
+    The cells are the model's 3D elements if it has any, else its 2D elements.
+    """
     import dolfinx.io.gmsh  # noqa: F401
 
     tags, coords, _ = gmsh.model.mesh.getNodes()
-    types, _, nodes = gmsh.model.mesh.getElements(dim=2)
+    dim = 3 if len(gmsh.model.mesh.getElements(dim=3)[0]) > 0 else 2
+    types, _, nodes = gmsh.model.mesh.getElements(dim=dim)
     if len(types) == 0:
-        has3d = len(gmsh.model.mesh.getElements(dim=3)[0]) > 0
-        kind = "a 3D mesh" if has3d else "no 2D cells (a 1D mesh or an empty file?)"
-        raise MeshFileError(f"{path}: {kind}; ufl-smooth smooths 2D meshes")
-    if len(gmsh.model.mesh.getElements(dim=3)[0]) > 0:
-        raise MeshFileError(f"{path}: a 3D mesh; ufl-smooth smooths 2D meshes")
+        raise MeshFileError(f"{path}: no 2D or 3D cells (a 1D mesh or an empty file?); "
+                            "ufl-smooth smooths 2D and 3D meshes")
     if len(types) > 1:
         raise MeshFileError(f"{path}: mixed cell types {list(types)} are not supported")
     gmsh_type, nodes = int(types[0]), nodes[0]
@@ -156,7 +162,7 @@ def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
     coords = coords.reshape(-1, 3)
     if not np.all(np.isfinite(coords)):
         raise MeshFileError(f"{path}: node coordinates contain NaN or infinity")
-    if np.ptp(coords[:, 2]) > 0.0:
+    if dim == 2 and np.ptp(coords[:, 2]) > 0.0:
         raise MeshFileError(f"{path}: nodes are not in a plane z = const; a 2D mesh is needed")
     order = np.argsort(tags)
     tags = tags[order]
@@ -168,11 +174,11 @@ def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
     # Nodes of no cell (a circle's centre, say) are left out: dolfinx would drop them.
     used, index = np.unique(index, return_inverse=True)
     index = index.reshape(-1, nodes_per_cell)
-    return tags[used], coords[order][used, :2], index[:, perm], cell, degree
+    return tags[used], coords[order][used, :dim], index[:, perm], cell, degree
 
 
 def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMesh:
-    """Read every 2D cell of a gmsh .msh file into a ghosted dolfinx mesh."""
+    """Read every 2D cell (or every 3D cell) of a gmsh .msh file into a ghosted dolfinx mesh."""
     path = pathlib.Path(path)
     data, error = None, None
     if comm.rank == 0:
@@ -235,12 +241,12 @@ def gather_coordinates(mesh: dolfinx.mesh.Mesh, num_nodes: int | None = None) ->
     """The node positions on rank 0, in input order (rows of the array the mesh was made from)."""
     geometry = mesh.geometry
     owned = geometry.index_map().size_local
-    local = (geometry.input_global_indices[:owned], geometry.x[:owned, :2])
+    local = (geometry.input_global_indices[:owned], geometry.x[:owned, : geometry.dim])
     pieces = mesh.comm.gather(local, root=0)
     if mesh.comm.rank != 0:
         return None
     size = num_nodes or sum(len(i) for i, _ in pieces)
-    x = np.full((size, 2), np.nan)
+    x = np.full((size, geometry.dim), np.nan)
     for indices, values in pieces:
         x[indices] = values
     return x
@@ -264,9 +270,9 @@ def write_msh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike)
         version, binary = _msh_format(source.path)
         with atomic_path(pathlib.Path(path)) as tmp, gmsh_session() as gmsh:
             gmsh.open(str(source.path))
-            for tag, (px, py) in zip(source.node_tags, x, strict=True):
-                if not np.isnan(px):
-                    gmsh.model.mesh.setNode(int(tag), [px, py, 0.0], [])
+            for tag, point in zip(source.node_tags, x, strict=True):
+                if not np.isnan(point[0]):
+                    gmsh.model.mesh.setNode(int(tag), [*point, 0.0][:3], [])
             gmsh.option.setNumber("Mesh.MshFileVersion", version)
             gmsh.option.setNumber("Mesh.Binary", int(binary))
             gmsh.option.setNumber("Mesh.SaveAll", 1)
@@ -308,7 +314,8 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
     import dolfinx.io.gmsh
 
     x = gather_coordinates(mesh)
-    cells, cell_values = _gathered_entities(mesh, 2, cell_tags, default=physical)
+    tdim = mesh.topology.dim
+    cells, cell_values = _gathered_entities(mesh, tdim, cell_tags, default=physical)
     facets = (None, None)
     if facet_tags is not None:
         mesh.topology.create_connectivity(1, 2)
@@ -325,15 +332,15 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
             node_tags = np.arange(1, len(x) + 1)
             next_element = 1
             for value, group in groups.items():
-                surface = gmsh.model.addDiscreteEntity(2)
-                if next_element == 1:  # every node on the first surface; elements anywhere
-                    gmsh.model.mesh.addNodes(2, surface, node_tags,
-                                             np.column_stack([x, 0 * x[:, 0]]).ravel())
+                surface = gmsh.model.addDiscreteEntity(tdim)
+                if next_element == 1:  # every node on the first entity; elements anywhere
+                    gmsh.model.mesh.addNodes(tdim, surface, node_tags,
+                                             np.column_stack([x, 0 * x[:, 0]])[:, :3].ravel())
                 elements = np.arange(next_element, next_element + len(group))
                 next_element += len(group)
                 gmsh.model.mesh.addElementsByType(surface, gmsh_type, elements,
                                                   (group[:, inverse] + 1).ravel())
-                gmsh.model.addPhysicalGroup(2, [surface], int(value))
+                gmsh.model.addPhysicalGroup(tdim, [surface], int(value))
             if facets[0] is not None:
                 line_type = 1 if degree == 1 else 8  # 2- and 3-node lines, vertices first
                 for value in np.unique(facets[1]):

@@ -38,9 +38,10 @@ def _grid_names(path: pathlib.Path, comm: MPI.Comm) -> list[str]:
 
 
 def read_xdmf(path: pathlib.Path, comm: MPI.Comm) -> MshMesh:
-    """A 2D mesh from an XDMF file, ghosted by shared facets (no gmsh node tags), and its tags.
+    """A 2D or 3D mesh from an XDMF file, ghosted by shared facets, and its tags (2D only).
 
-    The Grids ``cell_tags`` and ``facet_tags`` become ``cell_tags`` and ``facet_tags``.
+    The Grids ``cell_tags`` and ``facet_tags`` become ``cell_tags`` and ``facet_tags``; the
+    mesh has no gmsh node tags.
     """
     if not path.is_file():
         raise MeshFileError(f"{path}: no such file")
@@ -50,12 +51,14 @@ def read_xdmf(path: pathlib.Path, comm: MPI.Comm) -> MshMesh:
         with dolfinx.io.XDMFFile(comm, str(path), "r") as xdmf:
             mesh = xdmf.read_mesh(ghost_mode=dolfinx.mesh.GhostMode.shared_facet)
             mesh.topology.create_connectivity(mesh.topology.dim - 1, mesh.topology.dim)
-            for dim, name in TAG_NAMES.items():
+            for dim, name in TAG_NAMES.items() if mesh.topology.dim == 2 else ():
                 if name in names:
                     tags[dim] = xdmf.read_meshtags(mesh, name)
     except Exception as error:
         message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise MeshFileError(f"{path}: not a readable XDMF mesh ({message})") from None
+    if mesh.topology.dim == 3:  # 3D: the mesh alone (tags are not read in 3D yet)
+        return MshMesh(mesh, None, path)
     if mesh.geometry.dim == 3 and comm.allreduce(
         np.abs(mesh.geometry.x[:, 2]).max(initial=0.0), op=MPI.MAX
     ) > 0.0:
