@@ -23,8 +23,8 @@ from ufl_smooth.target import tensor_space
 
 pytestmark = pytest.mark.mpi
 CELLS = ["hexahedron", "tetrahedron"]
-# Kuhn tetrahedra are flatter than cubes: a smaller perturbation keeps them unfolded.
-AMPLITUDE = {"hexahedron": 0.3, "tetrahedron": 0.15}
+# Unfolded perturbations (Kuhn tetrahedra are flatter than cubes).
+AMPLITUDE = {"hexahedron": 0.2, "tetrahedron": 0.15}
 
 
 def _moved(a, b) -> float:
@@ -117,7 +117,7 @@ def _boundary_kept(mesh, result) -> float:
 MESHES = {
     "hexahedra-folded": lambda: gallery.perturbed_cube(6, "hexahedron", 0.3, folds=3),
     "tetrahedra-folded": lambda: gallery.perturbed_cube(6, "tetrahedron", 0.15, folds=3),
-    "hexahedra-q2-folded": lambda: gallery.perturbed_cube(4, "hexahedron", 0.3, order=2,
+    "hexahedra-q2-folded": lambda: gallery.perturbed_cube(5, "hexahedron", 0.3, order=2,
                                                          folds=1),
     "curved-duct": lambda: gallery.curved_duct(11),
     "solid-with-hole": lambda: gallery.solid_with_hole(0.3),

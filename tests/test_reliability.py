@@ -60,7 +60,7 @@ def folder(tmp_path_factory):
         _discrete(folder / "serendipity.msh", square + [[.5, 0], [1, .5], [.5, 1], [0, .5]],
                   [1, 2, 3, 4, 5, 6, 7, 8], 16)
         _generated(folder / "line.msh", 1)
-        _generated(folder / "cube.msh", 3)
+        _generated(folder / "cubic-tetrahedra.msh", 3, order=3)
         _generated(folder / "cubic-triangles.msh", 2, order=3)
         (folder / "text.msh").write_text("this is not a mesh\n")
         (folder / "empty.msh").write_text("")
@@ -76,7 +76,7 @@ BAD_FILES = {
     "empty": ("empty.msh", "empty"),
     "truncated": ("truncated.msh", ""),
     "1D mesh": ("line.msh", "1D mesh"),
-    "3D mesh": ("cube.msh", "3D mesh"),
+    "cubic tetrahedra": ("cubic-tetrahedra.msh", "unsupported cell type"),
     "serendipity quads": ("serendipity.msh", "unsupported cell type"),
     "cubic triangles": ("cubic-triangles.msh", "unsupported cell type"),
     "NaN": ("nan.msh", "NaN"),
@@ -207,8 +207,8 @@ def test_quality_command(folder):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("case", ["missing", "not a mesh", "3D mesh", "NaN", "zero-area cell",
-                                  "bad XDMF"])
+@pytest.mark.parametrize("case", ["missing", "not a mesh", "cubic tetrahedra", "NaN",
+                                  "zero-area cell", "bad XDMF"])
 def test_bad_file_every_rank(folder, case, capsys):
     """Under mpiexec every rank exits 1 and nothing is written (no rank hangs)."""
     out = folder / f"every-rank{MPI.COMM_WORLD.size}.msh"
