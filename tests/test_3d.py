@@ -119,9 +119,9 @@ MESHES = {
     "tetrahedra-folded": lambda: gallery.perturbed_cube(6, "tetrahedron", 0.15, folds=3),
     "hexahedra-q2-folded": lambda: gallery.perturbed_cube(5, "hexahedron", 0.3, order=2,
                                                          folds=1),
-    "curved-duct": lambda: gallery.curved_duct(11),
+    "curved-duct": lambda: gallery.curved_duct(11, nz=5),
     "solid-with-hole": lambda: gallery.solid_with_hole(0.3),
-    "solid-with-hole-folded": lambda: gallery.solid_with_hole(0.3, folds=4),
+    "solid-with-hole-folded": lambda: gallery.solid_with_hole(0.2, folds=4),
     "solid-with-hole-p2": lambda: gallery.solid_with_hole(0.4, order=2),
     "hexahedra": lambda: gallery.perturbed_cube(6, "hexahedron", 0.3),
     "tetrahedra-p2": lambda: gallery.perturbed_cube(4, "tetrahedron", 0.15, order=2),
@@ -179,7 +179,7 @@ def test_msh_round_trip_and_cli(tmp_path_factory):
     size = comm.size
     for name, mesh in [("tet4", gallery.perturbed_cube(5, "tetrahedron", 0.15, folds=2)),
                        ("tet10", gallery.perturbed_cube(4, "tetrahedron", 0.15, order=2)),
-                       ("hex8", gallery.curved_duct(9))]:
+                       ("hex8", gallery.curved_duct(7, nz=4))]:
         path, out = folder / f"{name}-{size}.msh", folder / f"{name}-{size}-out.msh"
         write_new_msh(mesh, path)
         read = read_mesh(path).mesh

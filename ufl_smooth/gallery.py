@@ -438,24 +438,41 @@ def uniform_cube(n: int = 5, cell: str = "hexahedron", order: int = 1,
 
 
 def curved_duct_nodes(n: int = 11, nz: int = 6) -> np.ndarray:
-    """A hexahedral TFI of a curved duct: the swan TFI swept along z and bent.
+    """A hexahedral TFI of a curved duct whose sections turn from the square into the swan.
 
-    The section is the swan (folded for n >= 11), shifted by x + 0.3 sin(pi z); n x n x nz
-    nodes, node i + n j + n^2 k.
+    The section at height z is the TFI of the swan's boundary curves with their bulges scaled
+    by a = sin(pi z) (the unit square at both ends, the swan, folded for n >= 11, half way),
+    shifted by x + 0.2 a. The end faces and the side walls are valid; the folds are inside.
+    n x n x nz nodes, node i + n j + n^2 k.
     """
-    section = swan_nodes(n)
-    z = np.linspace(0.0, 1.0, nz)
-    x = np.repeat(section[None], nz, axis=0)
-    x[..., 0] += 0.3 * np.sin(np.pi * z)[:, None]
-    return np.concatenate([x, np.broadcast_to(z[:, None, None], (nz, n * n, 1))],
-                          axis=2).reshape(-1, 3)
+    layers = []
+    for z in np.linspace(0.0, 1.0, nz):
+        section = _duct_section(np.sin(np.pi * z), n)
+        layers.append(np.column_stack([section, np.full(len(section), z)]))
+    return np.concatenate(layers)
 
 
-def curved_duct(n: int = 11, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD):
-    """The curved duct (a 3D swan) as a hexahedral mesh of n^3 corners (curved for order 2)."""
-    m = order * (n - 1) + 1
-    x = curved_duct_nodes(m, m)
-    return create_mesh(comm, structured_hexes(n, order), x, "hexahedron", order)
+def _duct_section(a: float, n: int) -> np.ndarray:
+    """The swan TFI with its bulges scaled by a and shifted by 0.2 a along x."""
+    return transfinite(
+        _curve(lambda s: s + 0.2 * a, lambda s: 0 * s),
+        _curve(lambda s: s + 0.2 * a, lambda s: 1 - a * (3 * s - 3 * s**2)),
+        _curve(lambda t: 0 * t + 0.2 * a, lambda t: t),
+        _curve(lambda t: 1 + a * (2 * t - 2 * t**2) + 0.2 * a, lambda t: t),
+        n, n,
+    )
+
+
+def curved_duct(n: int = 11, order: int = 1, nz: int | None = None,
+                comm: MPI.Comm = MPI.COMM_WORLD):
+    """The curved duct (a 3D swan): hexahedra of n x n x nz corners (nz = n by default).
+
+    Order 2 takes the TFI's nodes on the finer grid (curved cells).
+    """
+    nz = n if nz is None else nz
+    m, mz = order * (n - 1) + 1, order * (nz - 1) + 1
+    return create_mesh(comm, structured_hexes(n, order, nz), curved_duct_nodes(m, mz),
+                       "hexahedron", order)
 
 
 def solid_with_hole(h: float = 0.25, order: int = 1, folds: int = 0,

@@ -125,14 +125,16 @@ def transfinite(bottom, top, left, right, nx: int, ny: int) -> np.ndarray:
     return x.reshape(-1, 2)
 
 
-def structured_hexes(n: int, degree: int = 1) -> np.ndarray:
-    """Cells of a tensor grid of n^3 cell corners in dolfinx's order.
+def structured_hexes(n: int, degree: int = 1, nz: int | None = None) -> np.ndarray:
+    """Cells of a tensor grid of n x n x nz (default n^3) cell corners in dolfinx's order.
 
-    The grid has m = degree (n - 1) + 1 nodes a side, node i + m j + m^2 k at (i, j, k).
+    The grid has m = degree (n - 1) + 1 nodes along x and y, node i + m j + m^2 k at
+    (i, j, k).
     """
     m = degree * (n - 1) + 1
     steps = np.rint(degree * _reference_points("hexahedron", degree)).astype(np.int64)
-    k, j, i = np.meshgrid(*(np.arange(n - 1),) * 3, indexing="ij")
+    k, j, i = np.meshgrid(np.arange((n if nz is None else nz) - 1), np.arange(n - 1),
+                          np.arange(n - 1), indexing="ij")
     corner = degree * (i + m * j + m * m * k).ravel()
     return corner[:, None] + (steps @ np.array([1, m, m * m]))[None, :]
 
