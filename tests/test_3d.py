@@ -263,3 +263,25 @@ def test_quality_against_an_independent_implementation(cell):
     assert np.allclose(worst_shapes(one, 1.0), 1.0)
     angle = 90.0 if cell == "hexahedron" else np.degrees(np.arccos(1 / 3))
     assert np.allclose(corner_angles(one), angle)
+
+
+def test_boundary_motion_in_place():
+    """A hole moved by ``boundary_displacement`` (0.15 along x, 3/5 of its radius): the interior
+    follows without folding, the boundary nodes sit at x + u, and ``in_place`` writes them."""
+    mesh = gallery.solid_with_hole(0.2)
+    x0 = mesh.geometry.x.copy()
+
+    def u(x):
+        on_hole = np.hypot(x[0] - 1, x[1] - 0.5) < 0.26
+        return np.stack([0.15 * on_hole, 0 * x[0], 0 * x[0]])
+
+    X = coordinate_function(mesh)
+    dofs = boundary_condition(X).dof_indices()[0]
+    expected = X.x.array.copy()
+    expected[dofs] += u(X.x.array.reshape(-1, 3).T).T.ravel()[dofs]
+    result = ufl_smooth.smooth(mesh, boundary_displacement=u, in_place=True)
+    assert result.converged and result.inverted_cells_after == 0
+    assert max_over_ranks(np.abs(result.coordinates.x.array[dofs] - expected[dofs])
+                          .max(initial=0.0)) <= 1e-12
+    assert np.array_equal(mesh.geometry.x, result.mesh.geometry.x)
+    assert max_over_ranks(np.abs(mesh.geometry.x - x0).max(initial=0.0)) >= 0.15 - 1e-12
