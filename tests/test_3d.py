@@ -285,3 +285,20 @@ def test_boundary_motion_in_place():
                           .max(initial=0.0)) <= 1e-12
     assert np.array_equal(mesh.geometry.x, result.mesh.geometry.x)
     assert max_over_ranks(np.abs(mesh.geometry.x - x0).max(initial=0.0)) >= 0.15 - 1e-12
+
+
+@pytest.mark.serial
+def test_hexahedron_inverted_inside_with_valid_corners():
+    """det J of a trilinear hexahedron is not affine: this one (found by random search) has
+    positive corner Jacobians and a negative one at a Gauss point, and counts as inverted."""
+    from ufl_smooth.meshes import create_mesh
+    from ufl_smooth.quality import jacobian_determinants, scaled_jacobians
+
+    x = np.array([[0.461, 0.131, -0.317], [0.423, -0.229, 0.584], [-0.502, 0.439, -0.269],
+                  [1.303, 0.942, -0.253], [0.328, -0.487, 0.503], [1.05, 0.587, 0.679],
+                  [0.312, 1.458, 1.48], [1.167, 1.053, 1.388]])
+    X = coordinate_function(create_mesh(MPI.COMM_SELF, np.arange(8)[None], x, "hexahedron"))
+    det = jacobian_determinants(X)[0]
+    assert np.all(det[:8] > 0) and det[8:].min() < 0  # corners first, then Gauss points
+    assert scaled_jacobians(X)[0] > 0
+    assert count_inverted(X, np.ones(1)) == 1
