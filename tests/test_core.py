@@ -130,8 +130,8 @@ def test_reason_is_reported():
 def test_user_target_function_and_callable():
     """A DG0 target given by the user acts like the built-in rule with the same values."""
     import dolfinx
-
     from ufl_smooth.forms.harmonic_map import EQUILATERAL
+
     from ufl_smooth.target import tensor_space
 
     mesh = gallery.perturbed_square(11, "triangle", amplitude=0.4)

@@ -10,10 +10,10 @@ import ufl
 from helpers import interior_perturbation, max_over_ranks, nodes_by_input_index
 from mpi4py import MPI
 from petsc4py import PETSc
+from ufl_smooth.forms import shape_energy
 
 from ufl_smooth import gallery
 from ufl_smooth.coordinates import boundary_condition, coordinate_function, mesh_with_coordinates
-from ufl_smooth.forms import shape_energy
 from ufl_smooth.meshes import create_mesh, structured_quads
 from ufl_smooth.options import leftover_options
 from ufl_smooth.orientation import mesh_orientation
