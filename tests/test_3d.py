@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem, taylor_orders
 from mpi4py import MPI
+from ufl_smooth.forms.harmonic_map import REGULAR_TETRAHEDRON
 
 import ufl_smooth
 from ufl_smooth import gallery
 from ufl_smooth.coordinates import boundary_condition, coordinate_function
-from ufl_smooth.forms.harmonic_map import REGULAR_TETRAHEDRON
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import count_inverted
 from ufl_smooth.target import tensor_space
@@ -302,3 +302,31 @@ def test_hexahedron_inverted_inside_with_valid_corners():
     assert np.all(det[:8] > 0) and det[8:].min() < 0  # corners first, then Gauss points
     assert scaled_jacobians(X)[0] > 0
     assert count_inverted(X, np.ones(1)) == 1
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("cell", CELLS)
+def test_cells_ordered_both_ways_round(cell):
+    """Cells whose local vertex order is mirrored (every other one) are found so by the
+    face-cycle parity and not counted as inverted; the smoothed mesh is that of the
+    consistently ordered grid."""
+    from ufl_smooth.meshes import create_mesh, kuhn_tetrahedra, structured_hexes
+
+    consistent = gallery.perturbed_cube(5, cell, AMPLITUDE[cell], comm=MPI.COMM_SELF)
+    x = consistent.geometry.x[np.argsort(consistent.geometry.input_global_indices)]
+    cells = structured_hexes(5) if cell == "hexahedron" else kuhn_tetrahedra(5)
+    mirrored = cells.copy()
+    swap = [[0, 1, 2, 3, 4, 5, 6, 7], [4, 5, 6, 7, 0, 1, 2, 3]] if cell == "hexahedron" \
+        else [[1, 2], [2, 1]]
+    mirrored[::2, swap[0]] = cells[::2, swap[1]]
+    mesh = create_mesh(MPI.COMM_SELF, mirrored, x, cell)
+    X = coordinate_function(mesh)
+    orientation = mesh_orientation(X)
+    assert np.any(orientation < 0) and np.any(orientation > 0)
+    assert count_inverted(X, orientation) == 0
+    a = ufl_smooth.smooth(mesh, method="paper")
+    b = ufl_smooth.smooth(create_mesh(MPI.COMM_SELF, cells, x, cell), method="paper")
+    assert a.converged and b.converged
+    xa = a.mesh.geometry.x[np.argsort(a.mesh.geometry.input_global_indices)]
+    xb = b.mesh.geometry.x[np.argsort(b.mesh.geometry.input_global_indices)]
+    assert np.abs(xa - xb).max() <= 1e-10
