@@ -15,8 +15,12 @@ from mpi4py import MPI
 
 from ufl_smooth.meshes import (
     create_mesh,
+    elevate_cells,
     elevate_triangles,
+    fold_vertices,
+    kuhn_tetrahedra,
     split_quads,
+    structured_hexes,
     structured_quads,
     transfinite,
     with_planar_geometry,
@@ -386,6 +390,123 @@ PAPER_GRIDS = {
     "engine": engine,
 }
 
+def unit_cube_nodes(n: int) -> np.ndarray:
+    """Nodes of a uniform n^3 grid on the unit cube, node i + n j + n^2 k at (i, j, k) / (n - 1)."""
+    s = np.linspace(0.0, 1.0, n)
+    Z, Y, X = np.meshgrid(s, s, s, indexing="ij")
+    return np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+
+
+def _box_mesh(x: np.ndarray, n: int, cell: str, order: int, comm: MPI.Comm, folds: int = 0):
+    """Hexahedra or Kuhn tetrahedra on the n^3 corner nodes ``x``.
+
+    Order-2 nodes are placed by each cell's trilinear (hexahedra) or affine (tetrahedra) map,
+    after ``folds`` interior vertices were pushed across a neighbour
+    (:func:`~ufl_smooth.meshes.fold_vertices`).
+    """
+    cells_of = structured_hexes if cell == "hexahedron" else kuhn_tetrahedra
+    cells = cells_of(n)
+    if folds:
+        x = fold_vertices(x, cells, cell, folds)
+    if order > 1:
+        fine = cells_of(n, order)
+        x = elevate_cells(cells, x, cell, order, fine, (order * (n - 1) + 1) ** 3)
+        cells = fine
+    return create_mesh(comm, cells, x, cell, order)
+
+
+def perturbed_cube(
+    n: int = 9, cell: str = "hexahedron", amplitude: float = 0.3, seed: int = 0,
+    order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD, folds: int = 0,
+):
+    """A randomly perturbed grid of the unit cube, hexahedra or Kuhn tetrahedra (six a cube).
+
+    Interior corner nodes move at random by up to ``amplitude`` of the spacing per coordinate;
+    higher-order nodes follow their cell's degree-1 map. ``folds`` vertices are then pushed
+    across a neighbour.
+    """
+    x = unit_cube_nodes(n)
+    rng = np.random.default_rng(seed)
+    interior = np.all((x > 1e-12) & (x < 1 - 1e-12), axis=1)
+    x[interior] += amplitude / (n - 1) * rng.uniform(-1, 1, size=(interior.sum(), 3))
+    return _box_mesh(x, n, cell, order, comm, folds)
+
+
+def uniform_cube(n: int = 5, cell: str = "hexahedron", order: int = 1,
+                 comm: MPI.Comm = MPI.COMM_WORLD):
+    """A uniform grid of the unit cube, hexahedra or Kuhn tetrahedra."""
+    return perturbed_cube(n, cell, amplitude=0.0, order=order, comm=comm)
+
+
+def curved_duct_nodes(n: int = 11, nz: int = 6) -> np.ndarray:
+    """A hexahedral TFI of a curved duct whose sections turn from the square into the swan.
+
+    The section at height z is the TFI of the swan's boundary curves with their bulges scaled
+    by a = sin(pi z) (the unit square at both ends, the swan, folded for n >= 11, half way),
+    shifted by x + 0.2 a. The end faces and the side walls are valid; the folds are inside.
+    n x n x nz nodes, node i + n j + n^2 k.
+    """
+    layers = []
+    for z in np.linspace(0.0, 1.0, nz):
+        section = _duct_section(np.sin(np.pi * z), n)
+        layers.append(np.column_stack([section, np.full(len(section), z)]))
+    return np.concatenate(layers)
+
+
+def _duct_section(a: float, n: int) -> np.ndarray:
+    """The swan TFI with its bulges scaled by a and shifted by 0.2 a along x."""
+    return transfinite(
+        _curve(lambda s: s + 0.2 * a, lambda s: 0 * s),
+        _curve(lambda s: s + 0.2 * a, lambda s: 1 - a * (3 * s - 3 * s**2)),
+        _curve(lambda t: 0 * t + 0.2 * a, lambda t: t),
+        _curve(lambda t: 1 + a * (2 * t - 2 * t**2) + 0.2 * a, lambda t: t),
+        n, n,
+    )
+
+
+def curved_duct(n: int = 11, order: int = 1, nz: int | None = None,
+                comm: MPI.Comm = MPI.COMM_WORLD):
+    """The curved duct (a 3D swan): hexahedra of n x n x nz corners (nz = n by default).
+
+    Order 2 takes the TFI's nodes on the finer grid (curved cells).
+    """
+    nz = n if nz is None else nz
+    m, mz = order * (n - 1) + 1, order * (nz - 1) + 1
+    return create_mesh(comm, structured_hexes(n, order, nz), curved_duct_nodes(m, mz),
+                       "hexahedron", order)
+
+
+def solid_with_hole(h: float = 0.25, order: int = 1, folds: int = 0,
+                    comm: MPI.Comm = MPI.COMM_WORLD):
+    """A gmsh tetrahedral mesh of a block [0, 2] x [0, 1] x [0, 1] with a cylindrical hole.
+
+    The hole (radius 0.25, axis z through (1, 0.5)) is cut by OpenCASCADE's boolean
+    difference; mesh size ``h``. Order 2 has gmsh's curved nodes on the hole. ``folds``
+    interior vertices are pushed across a neighbour (order 1 only).
+    """
+    x = cells = None
+    if comm.rank == 0:
+        from ufl_smooth.io import gmsh_session, model_arrays
+
+        with gmsh_session() as gmsh:
+            gmsh.model.add("solid-with-hole")
+            occ = gmsh.model.occ
+            box = occ.addBox(0, 0, 0, 2, 1, 1)
+            hole = occ.addCylinder(1, 0.5, 0, 0, 0, 1, 0.25)
+            occ.cut([(3, box)], [(3, hole)])
+            occ.synchronize()
+            gmsh.option.setNumber("Mesh.MeshSizeMax", h)
+            gmsh.option.setNumber("Mesh.MeshSizeMin", h)
+            gmsh.model.mesh.generate(3)
+            gmsh.model.mesh.setOrder(order)
+            _, x, cells, _, _ = model_arrays(gmsh)
+        if folds:
+            if order > 1:
+                raise ValueError("folds are made on order-1 meshes only")
+            x = fold_vertices(x, cells, "tetrahedron", folds)
+    return create_mesh(comm, cells, x, "tetrahedron", order)
+
+
 # Builders by name for the command line: each takes a resolution n and an element order.
 BUILDERS = {
     **PAPER_GRIDS,
@@ -394,6 +515,10 @@ BUILDERS = {
     "half-annulus": lambda n=41, order=1: half_annulus(n, max(3, (n + 1) // 2 - 3), order),
     "annulus": lambda n=8, order=1: annulus(n, order),
     "annulus-quads": lambda n=8, order=1: annulus(n, order, "quadrilateral"),
+    "perturbed-cube": lambda n=9, order=1: perturbed_cube(n, order=order),
+    "perturbed-tetrahedra": lambda n=9, order=1: perturbed_cube(n, "tetrahedron", order=order),
+    "curved-duct": lambda n=11, order=1: curved_duct(n, order),
+    "solid-with-hole": lambda n=8, order=1: solid_with_hole(2.0 / n, order),
 }
 
 

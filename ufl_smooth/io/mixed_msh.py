@@ -42,7 +42,8 @@ def mixed_model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
     tags, coords, _ = gmsh.model.mesh.getNodes()
     types, _, nodes = gmsh.model.mesh.getElements(dim=2)
     if len(gmsh.model.mesh.getElements(dim=3)[0]) > 0:
-        raise MeshFileError(f"{path}: a 3D mesh; ufl-smooth smooths 2D meshes")
+        raise MeshFileError(f"{path}: mixed 3D cell types; ufl-smooth smooths 3D meshes of one "
+                             "cell type (tetrahedra or hexahedra)")
     coords = coords.reshape(-1, 3)
     if not np.all(np.isfinite(coords)):
         raise MeshFileError(f"{path}: node coordinates contain NaN or infinity")
