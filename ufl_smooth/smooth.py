@@ -135,10 +135,14 @@ def check_arguments(method: str, solver: str, rtol: float, max_it: int) -> None:
         raise ValueError(f"max_it must be an integer of at least 1, got {max_it}")
 
 
-def check_sliding(sliding, facet_tags) -> None:
+def check_sliding(sliding, facet_tags, tdim: int) -> None:
     """ValueError for a sliding request the solvers cannot serve."""
     if isinstance(sliding, str) or not isinstance(sliding, bool | np.bool_ | Collection):
         raise ValueError(f"sliding must be True, False or facet tag values, got {sliding!r}")
+    if not isinstance(sliding, Collection) and not sliding:
+        return
+    if tdim != 2:
+        raise ValueError("sliding boundary nodes are available for 2D meshes only")
     if isinstance(sliding, Collection) and facet_tags is None:
         raise ValueError("sliding by facet tag values needs facet_tags (in a file: 1D physical "
                          "groups)")
@@ -369,7 +373,7 @@ def smooth(
     mesh = planar_mesh(mesh)
     check_mesh(mesh)
     check_arguments(method, solver, rtol, max_it)
-    check_sliding(sliding, facet_tags)
+    check_sliding(sliding, facet_tags, mesh.topology.dim)
     sliding = bool(sliding) if isinstance(sliding, bool | np.bool_) else tuple(sliding)
     ghost = resolve_ghost(ghost)
     if isinstance(target, str):
