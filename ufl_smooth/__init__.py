@@ -1,4 +1,4 @@
-"""ufl-smooth: finite-element elliptic smoothing of 2D meshes (Hansen et al.) in FEniCSx."""
+"""ufl-smooth: finite-element elliptic smoothing of 2D and 3D meshes (Hansen et al.) in FEniCSx."""
 
 import mpi4py.MPI  # noqa: F401  (must precede dolfinx: it loads the MPI library)
 
