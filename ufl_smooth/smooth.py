@@ -11,8 +11,9 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
    cannot fold a cell and lifts the worst ones; a polish that lowers the worst cell after
    all is undone;
 4. check the contract (:mod:`ufl_smooth.contract`) against a valid input: if the result is
-   worse anywhere, the polish is tried from the input itself, and then X steps back along
-   the line to the input until it is no worse (:func:`back_off`).
+   worse anywhere, the polish is tried from the input itself, then the cells made worse get
+   the input's nodes back and the rest is polished with them held (:func:`repair`), and
+   then X steps back along the line to the input until it is no worse (:func:`back_off`).
 """
 
 import dataclasses
@@ -36,7 +37,13 @@ from ufl_smooth.coordinates import (
 from ufl_smooth.harmonic import HarmonicRun, solve_harmonic
 from ufl_smooth.options import SOLVERS
 from ufl_smooth.parallel import any_rank, raise_if_any
-from ufl_smooth.quality import collapsed_cells, gather_points, inverted_locations
+from ufl_smooth.quality import (
+    collapsed_cells,
+    corner_angles,
+    gather_points,
+    inverted_locations,
+    worst_shapes,
+)
 from ufl_smooth.sliding import SlidingBoundary
 from ufl_smooth.target import (
     RENAMED_TARGETS,
@@ -253,12 +260,74 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                              **slid))
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
+    if isinstance(X, dolfinx.fem.Function) and sliding is None:  # one cell type
+        start, polished = time.perf_counter(), X.x.array.copy()
+        figures, nodes = repair(X, x_input, orientation, before, meter, bcs, improve_stage,
+                                f"{prefix}repair_")
+        kept = not shortfalls(figures, before)
+        stages.append({"stage": "put back the cells made worse", "converged": kept,
+                       "time_s": time.perf_counter() - start, "iterations": 0,
+                       "nodes_put_back": nodes, **figures.as_dict()})
+        if kept:
+            return run, stages, figures
+        X.x.array[:] = polished
     start = time.perf_counter()
     step = back_off(X, x_input, meter, before, sliding)
     figures = meter()
     stages.append({"stage": "back off towards the input", "time_s": time.perf_counter() - start,
                    "converged": step > 0, "iterations": 0, "step": step, **figures.as_dict()})
     return run, stages, figures
+
+
+def put_back_worse_cells(X: dolfinx.fem.Function, x_input: np.ndarray, orientation,
+                         before: MeshQuality, max_rounds: int = 50) -> np.ndarray:
+    """Put the input's positions back at the nodes of every cell worse than the input's worst.
+
+    A cell whose nodes are all put back is the input's cell again; its neighbours may then be
+    worse, and are put back in the next round (the set only grows, so at worst X = input).
+    Worse: a shape below the input's worst shape or an angle below its smallest (an inverted
+    cell's shape is negative). Returns which local nodes (ghosts too) were put back.
+    """
+    V = X.function_space
+    mesh, bs = V.mesh, V.dofmap.bs
+    owned = mesh.topology.index_map(mesh.topology.dim).size_local
+    cell_dofs = bs * V.dofmap.list[:owned][:, :, None] + np.arange(bs)
+    marks = dolfinx.fem.Function(V)
+    for _ in range(max_rounds):
+        worse = ((worst_shapes(X, orientation) < before.worst_shape)
+                 | np.any(corner_angles(X) < before.min_angle_deg, axis=1))
+        if not any_rank(mesh.comm, bool(worse.any())):
+            break
+        marks.x.array[cell_dofs[worse].ravel()] = 1.0
+        marks.x.scatter_reverse(dolfinx.la.InsertMode.add)  # a node worse on any rank
+        marks.x.scatter_forward()
+        back = marks.x.array > 0
+        X.x.array[back] = x_input[back]
+    return marks.x.array.reshape(-1, bs)[:, 0] > 0
+
+
+def repair(X, x_input, orientation, before: MeshQuality, meter: QualityMeter, bcs: list,
+           polish, prefix: str, rounds: int = 3) -> tuple[MeshQuality, int]:
+    """Put back the cells made worse, then polish the others with those held; repeat.
+
+    Where a polish lowered a few cells below the input's worst (a 45-degree corner cell at
+    44.99 degrees), putting their nodes back keeps the gain elsewhere, and a polish with them
+    held smooths the seam that leaves. Returns X's figures and the nodes put back.
+    """
+    comm = X.function_space.mesh.comm
+    back = np.zeros(len(X.x.array) // X.function_space.dofmap.bs, dtype=bool)
+    for k in range(rounds):
+        back |= put_back_worse_cells(X, x_input, orientation, before)
+        figures = meter()
+        if k == rounds - 1 or figures.inverted_cells or not shortfalls(figures, before):
+            break
+        fixed = dolfinx.fem.Function(X.function_space)
+        fixed.x.array[:] = X.x.array
+        held = dolfinx.fem.dirichletbc(fixed, np.flatnonzero(back).astype(np.int32))
+        polish(X, [*bcs, held], orientation, p=POLISH_P, rtol=POLISH_RTOL,
+               petsc_options_prefix=prefix)
+    owned = X.function_space.dofmap.index_map.size_local
+    return figures, comm.allreduce(int(np.count_nonzero(back[:owned])), op=MPI.SUM)
 
 
 def back_off(X, x_input: np.ndarray, meter: QualityMeter, before: MeshQuality,
@@ -405,7 +474,8 @@ def smooth(
                                      harmonic, petsc_options_prefix, sliding=slide)
     missing = shortfalls(after, before) if contract and method == "robust" else (
         [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-    if stages and stages[-1].get("step") == 0.0:  # the back-off found nothing but the input
+    if contract and method == "robust" and not any_rank(
+            mesh.comm, not np.array_equal(X.x.array, x_input)):
         missing = ["no placement better than the input was found; the input is returned"]
     valid = after.inverted_cells == 0
     converged = valid and not missing and (method == "robust" or run.converged)
