@@ -65,3 +65,14 @@ def shortfalls(after: MeshQuality, before: MeshQuality) -> list[str]:
     if after.min_angle_deg < before.min_angle_deg * (1 - RTOL):
         reasons.append(f"min angle {after.min_angle_deg:.2f} < {before.min_angle_deg:.2f} deg")
     return reasons
+
+
+def improved(after: MeshQuality, before: MeshQuality) -> bool:
+    """Whether ``after`` is better than ``before`` in some figure, beyond the tolerance.
+
+    Better by less than :data:`RTOL` everywhere is the input returned, under another name
+    (a back-off to t = 2^-19 of the way, say).
+    """
+    return bool(after.nsf < before.nsf * (1 - RTOL)
+                or after.worst_shape > before.worst_shape + RTOL * abs(before.worst_shape)
+                or after.min_angle_deg > before.min_angle_deg * (1 + RTOL))

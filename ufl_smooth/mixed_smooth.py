@@ -13,7 +13,7 @@ import time
 
 from mpi4py import MPI
 
-from ufl_smooth.contract import shortfalls
+from ufl_smooth.contract import improved, shortfalls
 from ufl_smooth.mixed import MixedField, MixedMesh
 from ufl_smooth.mixed_energy import _linear_solver, improve_mixed, untangle_mixed
 from ufl_smooth.mixed_quality import MixedQualityMeter
@@ -83,7 +83,14 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         paper_options: ``smooth``'s options of the paper's stage, which does not run here:
             ValueError if any differs from its default (it would have no effect).
     """
-    from ufl_smooth.smooth import METHODS, _report_failure, _robust, check_coordinates, smooth
+    from ufl_smooth.smooth import (
+        METHODS,
+        NOT_IMPROVED,
+        _report_failure,
+        _robust,
+        check_coordinates,
+        smooth,
+    )
 
     start = time.perf_counter()
     user = getattr(mesh, "mesh", mesh)
@@ -115,8 +122,8 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         after = meter()  # and the parts hold the result
         missing = shortfalls(after, before) if contract else (
             [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-        if stages and stages[-1].get("step") == 0.0:
-            missing = ["no placement better than the input was found; the input is returned"]
+        if contract and not missing and not improved(after, before):
+            missing = [NOT_IMPROVED]
         converged = after.inverted_cells == 0 and not missing
         result = MixedSmoothResult(
             coordinates=field.parts, mesh=user.with_positions(field.parts),

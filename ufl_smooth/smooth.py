@@ -25,7 +25,7 @@ import dolfinx
 import numpy as np
 from mpi4py import MPI
 
-from ufl_smooth.contract import MeshQuality, QualityMeter, shortfalls
+from ufl_smooth.contract import RTOL, MeshQuality, QualityMeter, improved, shortfalls
 from ufl_smooth.coordinates import (
     boundary_condition,
     boundary_dofs,
@@ -62,6 +62,10 @@ POLISH_RTOL = 1e-3
 # two-surface Delaunay mesh 0.758 -> 0.788, t11 0.501 -> 0.532, recombined channel 0.639 ->
 # 0.686); p = 32 was worse on quadrilaterals (t11 0.407, U grid 0.533).
 POLISH_P = 16.0
+
+
+NOT_IMPROVED = ("no placement better than the input by more than the contract's tolerance "
+                "was found; the input is returned")
 
 
 class SmoothingError(RuntimeError):
@@ -280,22 +284,25 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
 
 
 def put_back_worse_cells(X: dolfinx.fem.Function, x_input: np.ndarray, orientation,
-                         before: MeshQuality, max_rounds: int = 50) -> np.ndarray:
+                         before: MeshQuality, max_rounds: int = 1000) -> np.ndarray:
     """Put the input's positions back at the nodes of every cell worse than the input's worst.
 
     A cell whose nodes are all put back is the input's cell again; its neighbours may then be
     worse, and are put back in the next round (the set only grows, so at worst X = input).
-    Worse: a shape below the input's worst shape or an angle below its smallest (an inverted
-    cell's shape is negative). Returns which local nodes (ghosts too) were put back.
+    Worse: a shape below the input's worst shape or an angle below its smallest, beyond the
+    contract's tolerance (an inverted cell's shape is negative). After ``max_rounds`` rounds
+    all nodes are put back. Returns which local nodes (ghosts too) were put back.
     """
     V = X.function_space
     mesh, bs = V.mesh, V.dofmap.bs
     owned = mesh.topology.index_map(mesh.topology.dim).size_local
     cell_dofs = bs * V.dofmap.list[:owned][:, :, None] + np.arange(bs)
     marks = dolfinx.fem.Function(V)
+    shape = before.worst_shape - RTOL * abs(before.worst_shape)
+    angle = before.min_angle_deg * (1 - RTOL)
     for _ in range(max_rounds):
-        worse = ((worst_shapes(X, orientation) < before.worst_shape)
-                 | np.any(corner_angles(X) < before.min_angle_deg, axis=1))
+        worse = ((worst_shapes(X, orientation) < shape)
+                 | np.any(corner_angles(X) < angle, axis=1))
         if not any_rank(mesh.comm, bool(worse.any())):
             break
         marks.x.array[cell_dofs[worse].ravel()] = 1.0
@@ -303,6 +310,8 @@ def put_back_worse_cells(X: dolfinx.fem.Function, x_input: np.ndarray, orientati
         marks.x.scatter_forward()
         back = marks.x.array > 0
         X.x.array[back] = x_input[back]
+    else:
+        marks.x.array[:], X.x.array[:] = 1.0, x_input
     return marks.x.array.reshape(-1, bs)[:, 0] > 0
 
 
@@ -474,9 +483,9 @@ def smooth(
                                      harmonic, petsc_options_prefix, sliding=slide)
     missing = shortfalls(after, before) if contract and method == "robust" else (
         [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-    if contract and method == "robust" and not any_rank(
-            mesh.comm, not np.array_equal(X.x.array, x_input)):
-        missing = ["no placement better than the input was found; the input is returned"]
+    if contract and method == "robust" and not missing and not improved(after, before):
+        X.x.array[:], after = x_input, before
+        missing = [NOT_IMPROVED]
     valid = after.inverted_cells == 0
     converged = valid and not missing and (method == "robust" or run.converged)
     result = SmoothResult(
