@@ -15,8 +15,9 @@ from mpi4py import MPI
 
 from ufl_smooth.contract import shortfalls
 from ufl_smooth.mixed import MixedField, MixedMesh
-from ufl_smooth.mixed_energy import _linear_solver, improve_mixed, untangle_mixed
+from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
 from ufl_smooth.mixed_quality import MixedQualityMeter
+from ufl_smooth.untangle import _linear_solver
 
 
 @dataclasses.dataclass
@@ -125,7 +126,7 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
             inverted_cells_after=after.inverted_cells, method=method, wall_time_s=0.0,
             inverted_at=meter.inverted_locations() if after.inverted_cells else [],
             quality_before=before.as_dict(), quality_after=after.as_dict(), stages=stages,
-            shortfalls=missing, linear_solver=_linear_solver(field, "auto")[0])
+            shortfalls=missing, linear_solver=_linear_solver(field.vector.getSize(), "auto")[0])
     finally:
         field.destroy()
     result.wall_time_s = user.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)

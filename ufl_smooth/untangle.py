@@ -230,73 +230,188 @@ class _InversionCheck:
         return self.comm.allreduce(local, op=MPI.SUM)
 
 
+
+
+class _Parts:
+    """The set-up (:class:`_Energy`) and checks of the node positions of one or more meshes.
+
+    One mesh, or a mixed mesh's parts (one per cell type, ``ufl_smooth.mixed``): the
+    energies, minima and counts are the sums and extremes over the parts.
+    """
+
+    def __init__(self, positions: list[dolfinx.fem.Function], orientations: list[np.ndarray]):
+        self.positions = positions
+        self.comm = positions[0].function_space.mesh.comm
+        self.orientations = orientations
+        self.parts = [_Energy(X, o) for X, o in zip(positions, orientations, strict=True)]
+        self._checks = [_InversionCheck(X, o) for X, o in zip(positions, orientations,
+                                                              strict=True)]
+        self.interior = any(p.interior for p in self.parts)
+
+    def count_inverted(self) -> int:
+        """Global number of inverted cells of all parts (``quality.count_inverted``)."""
+        return sum(count_inverted(X, o) for X, o in zip(self.positions, self.orientations,
+                                                          strict=True))
+
+    def any_inverted(self) -> bool:
+        """Whether a cell is inverted (the fast check of the trial points; collective)."""
+        return sum(check(X) for check, X in zip(self._checks, self.positions, strict=True)) > 0
+
+    def min_det(self, scales: list | None = None) -> float:
+        """Global minimum of D / scale over the parts' checked points."""
+        scales = scales or [1.0] * len(self.parts)
+        return min(p.min_det(X, s) for p, X, s in zip(self.parts, self.positions, scales,
+                                                        strict=True))
+
+    def mean_det(self) -> float:
+        """The domain's area per ideal cell, over all parts."""
+        area = volume = 0.0
+        for p, X in zip(self.parts, self.positions, strict=True):
+            area += dolfinx.fem.assemble_scalar(dolfinx.fem.form(
+                oriented_area(X, p.o, p.cellname, p.degree)))
+            volume += dolfinx.fem.assemble_scalar(dolfinx.fem.form(
+                reference_volume(X, p.cellname, p.degree)))
+        return self.comm.allreduce(area, op=MPI.SUM) / self.comm.allreduce(volume, op=MPI.SUM)
+
+    def constants(self, value: float) -> list[dolfinx.fem.Constant]:
+        """One dolfinx Constant per part (forms on different meshes need their own)."""
+        return [dolfinx.fem.Constant(p.mesh, float(value)) for p in self.parts]
+
+    def derivatives(self, energies: list) -> tuple[list, list]:
+        """The UFL residuals and Hessians of the parts' energies."""
+        F, H = [], []
+        for X, e in zip(self.positions, energies, strict=True):
+            V = X.function_space
+            F.append(ufl.derivative(e, X, ufl.TestFunction(V)))
+            H.append(ufl.derivative(F[-1], X, ufl.TrialFunction(V)))
+        return F, H
+
+    def forms(self, energies: list) -> tuple[list, list, list]:
+        """Compiled energies, residuals and Hessians of the parts' energies."""
+        F, H = self.derivatives(energies)
+        return ([dolfinx.fem.form(e) for e in energies], [dolfinx.fem.form(f) for f in F],
+                [dolfinx.fem.form(h) for h in H])
+
+
+class _MeshSystem:
+    """The assembly backend on one dolfinx mesh: its ``NonlinearProblem``, ``bcs`` held.
+
+    A backend holds the parts' set-up (``setup``), the vector SNES iterates on the parts'
+    positions (``vector``) and makes the SNES on the energy's derivatives (:meth:`start`);
+    :func:`_untangle` and :func:`_improve` drive it. The mixed mesh's backend is
+    ``mixed_energy._MixedSystem``.
+    """
+
+    def __init__(self, X: dolfinx.fem.Function, bcs: list, orientation: np.ndarray):
+        self.X, self.bcs, self.comm = X, bcs, X.function_space.mesh.comm
+        self.setup = _Parts([X], [orientation])
+        self.problem = None
+
+    @property
+    def vector(self) -> PETSc.Vec:
+        """The positions' vector (updated by :meth:`solve`)."""
+        return self.X.x.petsc_vec
+
+    def load(self, x: PETSc.Vec) -> None:
+        """Give the parts the positions x (a SNES vector)."""
+        _assign(x, self.X)
+
+    def sync(self) -> None:
+        """Give the parts :attr:`vector`'s values after a change."""
+        self.X.x.scatter_forward()
+
+    def start(self, residuals: list, hessians: list, prefix: str) -> PETSc.SNES:
+        """The SNES of dolfinx's NonlinearProblem (its callbacks are replaced)."""
+        self.problem = dolfinx.fem.petsc.NonlinearProblem(
+            residuals[0], self.X, bcs=self.bcs, J=hessians[0], petsc_options_prefix=prefix)
+        self.A, self.P, self.b = self.problem.A, self.problem.P_mat, self.problem.b
+        self._residual_args = {"u": self.X, "residual": self.problem.F,
+                               "jacobian": self.problem.J, "bcs": self.bcs}
+        self._jacobian_args = {"u": self.X, "jacobian": self.problem.J,
+                               "preconditioner": self.problem.preconditioner, "bcs": self.bcs}
+        return self.problem.solver
+
+    def near_null_space(self) -> PETSc.NullSpace:
+        """The rigid motions (:func:`_near_null_space`)."""
+        return _near_null_space(self.X, self.A)
+
+    def held(self) -> np.ndarray:
+        """Indices into the owned entries of :attr:`vector` of the held (Dirichlet) dofs."""
+        V = self.X.function_space
+        owned = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
+        held = np.concatenate([bc.dof_indices()[0] for bc in self.bcs]
+                              or [np.empty(0, np.int32)])
+        return held[held < owned]
+
+    def residual(self, snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec) -> None:
+        """The dolfinx residual assembly (zero at the held dofs)."""
+        dolfinx.fem.petsc.assemble_residual(snes, x, b, **self._residual_args)
+
+    def jacobian(self, snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
+        """The dolfinx Jacobian assembly (identity rows and columns at the held dofs)."""
+        dolfinx.fem.petsc.assemble_jacobian(snes, x, A, P, **self._jacobian_args)
+
+    def solve(self) -> None:
+        """One SNES solve from :attr:`vector`, the result put into it."""
+        self.problem.solve()
+
+    def destroy(self) -> None:
+        """Free the problem's PETSc objects."""
+        self.problem = None
+
+
 class _Point:
-    """The validity and energies of the point X holds, each computed once per point.
+    """The validity and energies of the point the parts hold, each computed once per point.
 
     SNES looks at an accepted point up to four times (the line search's objective, the
     residual's validity check, the convergence test, the next line search's objective at its
-    start), and each look is a pass over all cells. The point is recognised by comparing X
-    with a copy (on every rank, so the decision is collective); call :meth:`new_parameters`
-    after a change of a form's parameters.
+    start), and each look is a pass over all cells. The point is recognised by comparing the
+    owned values with a copy (on every rank, so the decision is collective); call
+    :meth:`new_parameters` after a change of a form's parameters.
     """
 
-    def __init__(self, X: dolfinx.fem.Function, orientation: np.ndarray,
-                 valid: bool | None = None):
-        self.X, self.orientation = X, orientation
-        self.comm = X.function_space.mesh.comm
-        self._count_inverted = _InversionCheck(X, orientation)
-        self._x = X.x.array.copy()
-        self._valid = valid  # at X now, if the caller knows it
+    def __init__(self, system, valid: bool | None = None):
+        self.system, self.comm = system, system.comm
+        self._x = system.vector.array_r.copy()
+        self._valid = valid  # at the point now, if the caller knows it
         self._energies: dict[int, float] = {}
+
+    def at(self, x: PETSc.Vec) -> None:
+        """Move to x (the parts get its values; the records are kept if x is the same)."""
+        self.system.load(x)
+        same = np.array_equal(self._x, x.array_r)
+        if not self.comm.allreduce(same, op=MPI.LAND):
+            self._x = x.array_r.copy()
+            self._valid, self._energies = None, {}
 
     def new_parameters(self) -> None:
         """Forget the energies (the forms' parameters changed; the validity stays)."""
         self._energies = {}
 
-    def _here(self) -> None:
-        same = np.array_equal(self._x, self.X.x.array)
-        if not self.comm.allreduce(same, op=MPI.LAND):
-            self._x = self.X.x.array.copy()
-            self._valid = None
-            self._energies = {}
-
     def valid(self) -> bool:
         """No cell inverted (as ``quality.count_inverted`` says; collective)."""
-        self._here()
         if self._valid is None:
-            self._valid = self._count_inverted(self.X) == 0
+            self._valid = not self.system.setup.any_inverted()
         return self._valid
 
-    def energy(self, form: dolfinx.fem.Form) -> float:
-        """The scalar ``form`` summed over all ranks (collective)."""
-        self._here()
-        key = id(form)  # the caller keeps its forms alive
+    def energy(self, forms: list) -> float:
+        """The sum of the parts' scalar forms over all ranks (collective)."""
+        key = id(forms[0])  # the caller keeps its forms alive
         if key not in self._energies:
-            self._energies[key] = _assemble(form, self.comm)
+            local = sum(dolfinx.fem.assemble_scalar(f) for f in forms)
+            self._energies[key] = self.comm.allreduce(local, op=MPI.SUM)
         return self._energies[key]
 
 
-def _objective(X: dolfinx.fem.Function, energy: dolfinx.fem.Form, point: _Point,
-               check: bool = False):
-    """The SNES objective: the energy at x (+inf if ``check`` and x is not valid)."""
+def _linear_solver(unknowns: int, choice: str) -> tuple[str, dict]:
+    """(name, PETSc options) of the Newton systems' solver: LU, or Krylov above the threshold.
 
-    def objective(snes: PETSc.SNES, x: PETSc.Vec) -> float:
-        _assign(x, X)
-        if check and not point.valid():
-            return np.inf
-        return point.energy(energy)
-
-    return objective
-
-
-def _linear_solver(X: dolfinx.fem.Function, choice: str) -> tuple[str, dict]:
-    """(name, PETSc options) of the Newton systems' solver: LU, or Krylov above the threshold."""
+    ``unknowns``: the global number of unknowns (held ones included).
+    """
     if choice not in LINEAR_SOLVERS:
         raise ValueError(f"unknown linear solver {choice!r}; choose from "
                          f"{', '.join(LINEAR_SOLVERS)}")
-    index_map = X.function_space.dofmap.index_map
-    size = index_map.size_global * X.function_space.dofmap.index_map_bs
-    if choice == "lu" or (choice == "auto" and size <= KRYLOV_THRESHOLD):
+    if choice == "lu" or (choice == "auto" and unknowns <= KRYLOV_THRESHOLD):
         return "lu-mumps", dict(LU_OPTIONS)
     return "cg-gamg", dict(KRYLOV_OPTIONS)
 
@@ -311,8 +426,15 @@ def _near_null_space(X: dolfinx.fem.Function, A: PETSc.Mat) -> PETSc.NullSpace:
     V = X.function_space
     owned = V.dofmap.index_map.size_local
     x = X.x.array.reshape(-1, 2)[:owned]
-    centre = np.array([V.mesh.comm.allreduce(float(x[:, k].sum()), op=MPI.SUM)
-                       for k in range(2)]) / max(V.dofmap.index_map.size_global, 1)
+    return _rigid_motions(x, V.dofmap.index_map.size_global, V.mesh.comm, A)
+
+
+def _rigid_motions(x: np.ndarray, num_nodes: int, comm: MPI.Comm,
+                   A: PETSc.Mat) -> PETSc.NullSpace:
+    """:func:`_near_null_space` from the owned node positions x (in A's row layout)."""
+    owned = len(x)
+    centre = np.array([comm.allreduce(float(x[:, k].sum()), op=MPI.SUM)
+                       for k in range(2)]) / max(num_nodes, 1)
     y = x - centre
     modes = [np.stack([np.ones(owned), np.zeros(owned)], axis=1),
              np.stack([np.zeros(owned), np.ones(owned)], axis=1),
@@ -326,178 +448,74 @@ def _near_null_space(X: dolfinx.fem.Function, A: PETSc.Mat) -> PETSc.NullSpace:
         for u in vectors[:i]:
             v.axpy(-v.dot(u), u)
         v.normalize()
-    space = PETSc.NullSpace().create(vectors=vectors, comm=V.mesh.comm)
+    space = PETSc.NullSpace().create(vectors=vectors, comm=comm)
     for v in vectors:
         v.destroy()
     return space
 
 
-def _solver(problem, X: dolfinx.fem.Function, bcs: list, prefix: str,
-            options: dict) -> PETSc.SNES:
-    """The problem's SNES with ``options`` read under ``prefix`` (none left behind).
 
-    For AMG the Jacobian gets the near null space of :func:`_near_null_space`. A Krylov
-    solve gives a step that is only nearly zero at the held nodes (the preconditioner mixes
-    them with the free ones), so it is set to zero there after every solve.
+
+def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: str,
+               options: dict, shift: list, check: bool) -> None:
+    """Give the backend's SNES the energy's callbacks and read ``options`` under ``prefix``.
+
+    The objective is the energy (+inf at a point with a cell inverted if ``check``, where the
+    residual is then a SNES domain error); the Jacobian is the Hessian plus ``shift[0]`` times
+    its mean |diagonal|. The barrier's Hessian is indefinite where cells are folded or
+    distorted, and the Newton step is then no descent direction (the line search fails); the
+    diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. For AMG the
+    matrix gets the rigid motions as near null space. A Krylov solve gives a step that is
+    only nearly zero at the held nodes (the preconditioner mixes them with the free ones), so
+    it is set to zero there after every solve.
     """
-    snes = problem.solver
     if options.get("pc_type") == "gamg":
-        space = _near_null_space(X, problem.A)
-        problem.A.setNearNullSpace(space)
+        space = system.near_null_space()
+        system.A.setNearNullSpace(space)
         space.destroy()
     if options.get("ksp_type") != "preonly":
-        snes.getKSP().setPostSolve(_hold_boundary(X, bcs))
-    with options_scope(prefix, options):
-        snes.setFromOptions()
-    return snes
+        held = system.held()
 
+        def post_solve(ksp: PETSc.KSP, rhs: PETSc.Vec, x: PETSc.Vec) -> None:
+            x.array[held] = 0.0
 
-def _hold_boundary(X: dolfinx.fem.Function, bcs: list):
-    """A KSP post-solve callback that zeroes the step at the owned Dirichlet dofs."""
-    V = X.function_space
-    owned = V.dofmap.index_map.size_local * V.dofmap.index_map_bs
-    held = np.concatenate([bc.dof_indices()[0] for bc in bcs] or [np.empty(0, np.int32)])
-    held = held[held < owned]
+        snes.getKSP().setPostSolve(post_solve)
 
-    def post_solve(ksp: PETSc.KSP, rhs: PETSc.Vec, x: PETSc.Vec) -> None:
-        with x.localForm() as local:  # the owned part first (ghosted or not)
-            local.array[held] = 0.0
+    def objective(snes: PETSc.SNES, x: PETSc.Vec) -> float:
+        point.at(x)
+        return np.inf if check and not point.valid() else point.energy(energy)
 
-    return post_solve
+    def residual(snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec) -> None:
+        if check:
+            point.at(x)
+            if not point.valid():
+                snes.setFunctionDomainError()
+                return
+        system.residual(snes, x, b)
 
-
-def untangle(
-    X: dolfinx.fem.Function,
-    bcs: list,
-    orientation: np.ndarray,
-    *,
-    max_solves: int = 100,
-    max_it: int = 10,
-    theta: float = THETA,
-    linear_solver: str = "auto",
-    petsc_options_prefix: str = "ufl_smooth_untangle_",
-) -> EnergyResult:
-    """Remove inverted cells by minimising Garanzha's regularised barrier (X updated in place).
-
-    The energy is ``forms.shape_energy.untangling_energy`` with a target determinant lam per
-    cell (:meth:`_Energy.target_sizes`: the input's local size) and eps in units of lam.
-    Each solve is at most ``max_it`` Newton steps (MUMPS LU or CG + GAMG, see
-    ``linear_solver``; backtracking on the energy;
-    after a failed line search the next solve's Hessian is shifted, see
-    :func:`_shifted_jacobian`); between solves eps
-    follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, 1/10) and
-    mu = (1 - sigma) chi(min D, eps), eps = 2 sqrt(mu (mu - min D)) if min D < mu, else
-    ``EPS_FLOOR``. The loop ends when ``quality.count_inverted`` finds no inverted cell (at
-    the nodes and quadrature points), or after ``max_solves`` solves.
-
-    Args:
-        X: node positions (``coordinates.coordinate_function`` of the integration mesh).
-        bcs: Dirichlet conditions holding the boundary nodes.
-        orientation: +-1 per owned cell (``orientation.mesh_orientation``).
-        max_solves: at most this many SNES solves (values of eps).
-        max_it: Newton iterations per solve.
-        theta: weight of the area term (Garanzha et al.'s 1/128).
-        linear_solver: ``auto`` (MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, inexact
-            Newton with CG + GAMG above), ``lu`` or ``krylov``.
-        petsc_options_prefix: options prefix of the SNES.
-
-    Returns:
-        The record of the run; ``converged`` is True iff no cell is left inverted.
-    """
-    start = time.perf_counter()
-    solver_name, linear = _linear_solver(X, linear_solver)
-    setup = _Energy(X, orientation)
-    inverted_before = inverted = count_inverted(X, orientation)
-    detmin = setup.min_det(X)
-    record = EnergyResult(False, 0, 0, inverted_before, inverted, [], 0.0,
-                          quadrature="interior" if setup.interior else "checked points",
-                          min_det_history=[], linear_solver=solver_name)
-    if inverted == 0:
-        record.converged = True
-        record.min_det_history.append(detmin)
-        record.wall_time_s = time.perf_counter() - start
-        return record
-
-    mesh = setup.mesh
-    lam_value = setup.mean_det(X)
-    if not lam_value > 0:
-        raise ValueError("the boundary encloses no positive area: nothing to untangle into")
-    lam = setup.target_sizes(X)
-    lam_cells = lam.x.array[: len(setup.orientation)]
-    eps = dolfinx.fem.Constant(mesh, 1.0)
-    th = dolfinx.fem.Constant(mesh, float(theta))
-    V = X.function_space
-    E = untangling_energy(X, setup.o, lam, eps, th, setup.cellname, setup.degree, setup.interior)
-    residual = ufl.derivative(E, X, ufl.TestFunction(V))
-    hessian = ufl.derivative(residual, X, ufl.TrialFunction(V))
-    energy = dolfinx.fem.form(E)
-    d = setup.min_det(X, lam_cells)
-    # Garanzha's rule from eps = 1 (the target determinant): eps ends near |min D| at folds.
-    eps.value = _next_eps(1.0, d, 0.0)
-    options = linear | {
-        "snes_linesearch_type": "bt",
-        "snes_max_it": max_it,
-        "snes_rtol": 1e-6,
-        "snes_atol": 0.0,
-        "snes_stol": 0.0,
-        "snes_max_funcs": 100 * max_it,
-    }
-    problem = dolfinx.fem.petsc.NonlinearProblem(
-        residual, X, bcs=bcs, J=hessian, petsc_options_prefix=petsc_options_prefix)
-    try:
-        snes = _solver(problem, X, bcs, petsc_options_prefix, options)
-        point = _Point(X, orientation)
-        snes.setObjective(_objective(X, energy, point))
-        shift = [0.0]
-        _shifted_jacobian(problem, X, bcs, shift)
-        record.min_det_history.append(d)
-        for _ in range(max_solves):
-            point.new_parameters()  # a new eps
-            E_prev = point.energy(energy)
-            record.eps_history.append(float(eps.value))
-            problem.solve()
-            record.solves += 1
-            record.iterations += snes.getIterationNumber()
-            record.linear_iterations += snes.getLinearSolveIterations()
-            record.reasons.append(int(snes.getConvergedReason()))
-            E_now = point.energy(energy)
-            record.energy_history.append(E_now)
-            d = setup.min_det(X, lam_cells)
-            record.min_det_history.append(d)
-            inverted = count_inverted(X, orientation)
-            if inverted == 0:
-                break
-            shift[0] = _next_shift(shift[0], snes.getConvergedReason())
-            sigma = max(1.0 - E_now / E_prev, 0.1) if E_prev > 0 else 0.1
-            eps.value = _next_eps(float(eps.value), d, sigma)
-    finally:
-        del problem
-    record.inverted_cells = inverted
-    record.converged = inverted == 0
-    record.wall_time_s = time.perf_counter() - start
-    return record
-
-
-def _shifted_jacobian(problem, X: dolfinx.fem.Function, bcs: list, shift: list) -> None:
-    """Set the SNES Jacobian to the UFL Hessian plus ``shift[0]`` times its mean |diagonal|.
-
-    The barrier's Hessian is indefinite where cells are folded or distorted, and the Newton
-    step is then no descent direction (the line search fails). A diagonal shift (a
-    Levenberg-Marquardt step) bends the step towards steepest descent; ``shift`` is raised
-    after a failed line search and lowered after a solve that went through.
-    """
-    kargs = {"u": X, "jacobian": problem.J, "preconditioner": problem.preconditioner,
-             "bcs": bcs}
-
-    def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat, **kw) -> None:
-        dolfinx.fem.petsc.assemble_jacobian(snes, x, A, P, **kw)
+    def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
+        system.jacobian(snes, x, A, P)
         if shift[0] > 0.0:
             diagonal = A.getDiagonal()
             scale = diagonal.norm(PETSc.NormType.NORM_1) / diagonal.getSize()
             diagonal.destroy()
             A.shift(shift[0] * scale)
 
-    problem.solver.setJacobian(jacobian, problem.A, problem.P_mat, kargs=kargs)
+    snes.setObjective(objective)
+    snes.setFunction(residual, system.b)
+    snes.setJacobian(jacobian, system.A, system.P)
+    with options_scope(prefix, options):
+        snes.setFromOptions()
+
+
+def _record(record: EnergyResult, snes: PETSc.SNES) -> int:
+    """Add a solve's counts to the record; its converged reason."""
+    record.solves += 1
+    record.iterations += snes.getIterationNumber()
+    record.linear_iterations += snes.getLinearSolveIterations()
+    reason = snes.getConvergedReason()
+    record.reasons.append(int(reason))
+    return reason
 
 
 def _next_shift(shift: float, reason: int) -> float:
@@ -527,6 +545,113 @@ def _exponents(p: float) -> list[float]:
     return stages if p >= 1.0 else [p]
 
 
+
+def untangle(
+    X: dolfinx.fem.Function,
+    bcs: list,
+    orientation: np.ndarray,
+    *,
+    max_solves: int = 100,
+    max_it: int = 10,
+    theta: float = THETA,
+    linear_solver: str = "auto",
+    petsc_options_prefix: str = "ufl_smooth_untangle_",
+) -> EnergyResult:
+    """Remove inverted cells by minimising Garanzha's regularised barrier (X updated in place).
+
+    The energy is ``forms.shape_energy.untangling_energy`` with a target determinant lam per
+    cell (:meth:`_Energy.target_sizes`: the input's local size) and eps in units of lam.
+    Each solve is at most ``max_it`` Newton steps (MUMPS LU or CG + GAMG, see
+    ``linear_solver``; backtracking on the energy;
+    after a failed line search the next solve's Hessian is shifted, see
+    :func:`_configure`); between solves eps
+    follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, 1/10) and
+    mu = (1 - sigma) chi(min D, eps), eps = 2 sqrt(mu (mu - min D)) if min D < mu, else
+    ``EPS_FLOOR``. The loop ends when ``quality.count_inverted`` finds no inverted cell (at
+    the nodes and quadrature points), or after ``max_solves`` solves.
+
+    Args:
+        X: node positions (``coordinates.coordinate_function`` of the integration mesh).
+        bcs: Dirichlet conditions holding the boundary nodes.
+        orientation: +-1 per owned cell (``orientation.mesh_orientation``).
+        max_solves: at most this many SNES solves (values of eps).
+        max_it: Newton iterations per solve.
+        theta: weight of the area term (Garanzha et al.'s 1/128).
+        linear_solver: ``auto`` (MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, inexact
+            Newton with CG + GAMG above), ``lu`` or ``krylov``.
+        petsc_options_prefix: options prefix of the SNES.
+
+    Returns:
+        The record of the run; ``converged`` is True iff no cell is left inverted.
+    """
+    return _untangle(_MeshSystem(X, bcs, orientation), max_solves=max_solves, max_it=max_it,
+                     theta=theta, linear_solver=linear_solver, prefix=petsc_options_prefix)
+
+
+def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solver: str,
+              prefix: str) -> EnergyResult:
+    """:func:`untangle` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's)."""
+    start = time.perf_counter()
+    solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
+    setup = system.setup
+    inverted_before = inverted = setup.count_inverted()
+    record = EnergyResult(False, 0, 0, inverted_before, inverted, [], 0.0,
+                          quadrature="interior" if setup.interior else "checked points",
+                          linear_solver=solver_name)
+    if inverted == 0:
+        record.converged = True
+        record.min_det_history.append(setup.min_det())
+        record.wall_time_s = time.perf_counter() - start
+        return record
+    if not setup.mean_det() > 0:
+        raise ValueError("the boundary encloses no positive area: nothing to untangle into")
+    X, o = setup.positions, setup.parts
+    lams = [s.target_sizes(x) for s, x in zip(o, X, strict=True)]
+    scales = [lam.x.array[: len(s.orientation)] for lam, s in zip(lams, o, strict=True)]
+    eps, th = setup.constants(1.0), setup.constants(theta)
+    energies = [untangling_energy(x, s.o, lam, e, t, s.cellname, s.degree, s.interior)
+                for x, s, lam, e, t in zip(X, o, lams, eps, th, strict=True)]
+    energy = [dolfinx.fem.form(E) for E in energies]
+    d = setup.min_det(scales)
+    # Garanzha's rule from eps = 1 (the target determinant): eps ends near |min D| at folds.
+    eps_value = _next_eps(1.0, d, 0.0)
+    options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
+                        "snes_rtol": 1e-6, "snes_atol": 0.0, "snes_stol": 0.0,
+                        "snes_max_funcs": 100 * max_it}
+    point, shift = _Point(system), [0.0]
+    try:
+        snes = system.start(*setup.derivatives(energies), prefix)
+        _configure(system, snes, point, energy, prefix, options, shift, check=False)
+        record.min_det_history.append(d)
+        for _ in range(max_solves):
+            for e in eps:
+                e.value = eps_value
+            point.new_parameters()  # a new eps
+            point.at(system.vector)
+            E_prev = point.energy(energy)
+            record.eps_history.append(float(eps_value))
+            system.solve()
+            reason = _record(record, snes)
+            point.at(system.vector)
+            E_now = point.energy(energy)
+            record.energy_history.append(E_now)
+            d = setup.min_det(scales)
+            record.min_det_history.append(d)
+            inverted = setup.count_inverted()
+            if inverted == 0:
+                break
+            shift[0] = _next_shift(shift[0], reason)
+            sigma = max(1.0 - E_now / E_prev, 0.1) if E_prev > 0 else 0.1
+            eps_value = _next_eps(eps_value, d, sigma)
+    finally:
+        system.destroy()
+        system.sync()
+    record.inverted_cells = inverted
+    record.converged = inverted == 0
+    record.wall_time_s = time.perf_counter() - start
+    return record
+
+
 def improve(
     X: dolfinx.fem.Function,
     bcs: list,
@@ -553,7 +678,7 @@ def improve(
     continuation, 1, 2, 4, ..., p, each stage started from the previous one's best iterate.
     A stage whose line search fails (an indefinite Hessian gives no descent direction) is
     repeated up to ``STAGE_RETRIES`` times from its best iterate with a Levenberg-Marquardt
-    shift of the Hessian, tenfold larger each time (see :func:`_shifted_jacobian`). Whatever
+    shift of the Hessian, tenfold larger each time (see :func:`_configure`). Whatever
     SNES does, X holds on return the valid iterate of least sum of w^p (at the requested p)
     seen in any stage, the input included: never folded, never worse in energy.
 
@@ -576,62 +701,52 @@ def improve(
         repeats), ``energy_history`` the
         energy at the requested p of the input and of every accepted Newton iterate.
     """
+    return _improve(_MeshSystem(X, bcs, orientation), p=p, max_it=max_it, rtol=rtol,
+                    linear_solver=linear_solver, prefix=petsc_options_prefix, sliding=sliding)
+
+
+def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, prefix: str,
+             sliding=None) -> EnergyResult:
+    """:func:`improve` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's)."""
     start = time.perf_counter()
-    solver_name, linear = _linear_solver(X, linear_solver)
-    setup = _Energy(X, orientation)
-    inverted = count_inverted(X, orientation)
-    if inverted:
+    solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
+    setup = system.setup
+    if inverted := setup.count_inverted():
         raise ValueError(f"improve needs a valid mesh; {inverted} cells are inverted "
                          "(untangle first)")
     record = EnergyResult(False, 0, 0, 0, 0, [], 0.0,
                           quadrature="interior" if setup.interior else "checked points",
                           linear_solver=solver_name)
-    V = X.function_space
-    mesh = setup.mesh
-    stage_p = dolfinx.fem.Constant(mesh, 1.0)
-    target_p = dolfinx.fem.Constant(mesh, float(p))
-    E = polish_energy(X, setup.o, stage_p, setup.cellname, setup.degree, setup.interior)
-    residual = ufl.derivative(E, X, ufl.TestFunction(V))
-    hessian = ufl.derivative(residual, X, ufl.TrialFunction(V))
-    stage_energy = dolfinx.fem.form(E)
-    target_energy = dolfinx.fem.form(
-        polish_energy(X, setup.o, target_p, setup.cellname, setup.degree, setup.interior))
-
+    stage_p, target_p = setup.constants(1.0), setup.constants(p)
+    stage_energies = [polish_energy(x, s.o, q, s.cellname, s.degree, s.interior)
+                      for x, s, q in zip(setup.positions, setup.parts, stage_p, strict=True)]
+    stage_energy = [dolfinx.fem.form(E) for E in stage_energies]
+    target_energy = [dolfinx.fem.form(polish_energy(x, s.o, q, s.cellname, s.degree,
+                                                    s.interior))
+                     for x, s, q in zip(setup.positions, setup.parts, target_p, strict=True)]
     # collective: every rank reaches it in the same callback; the input is valid (see above)
-    point = _Point(X, orientation, valid=True)
-    track = _Tracker(X, point, stage_energy, target_energy,
-                     lambda: stage_p.value == target_p.value, rtol, max_it)
+    point = _Point(system, valid=True)
+    track = _Tracker(system, point, stage_energy, target_energy,
+                     lambda: stage_p[0].value == target_p[0].value, rtol, max_it)
     record.energy_history.append(track.best_value)
-    options = linear | {
-        "snes_linesearch_type": "bt",
-        "snes_max_it": max_it,
-        "snes_max_funcs": 100 * max_it,
-    }
-    constrained = None
-    problem = dolfinx.fem.petsc.NonlinearProblem(
-        residual, X, bcs=bcs, J=hessian, petsc_options_prefix=petsc_options_prefix)
+    options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
+                        "snes_max_funcs": 100 * max_it}
+    shift, constrained = [0.0], None
     try:
-        snes = _solver(problem, X, bcs, petsc_options_prefix, options)
-        snes.setObjective(_objective(X, stage_energy, point, check=True))
-        snes.setFunction(_guarded_residual(X, point), problem.b, kargs={
-            "u": X, "residual": problem.F, "jacobian": problem.J, "bcs": bcs})
+        snes = system.start(*setup.derivatives(stage_energies), prefix)
+        _configure(system, snes, point, stage_energy, prefix, options, shift, check=True)
         snes.setConvergenceTest(track.converged)
-        shift = [0.0]
-        _shifted_jacobian(problem, X, bcs, shift)
         constrained = sliding.attach(snes) if sliding is not None else None
         for q in _exponents(p):
-            stage_p.value = q
+            for c in stage_p:
+                c.value = q
             for _ in range(1 + STAGE_RETRIES):
                 track.start_stage()
                 if constrained is not None:
                     constrained.rebase()  # the chart at the stage's start
-                problem.solve()
-                track.finish_stage()  # X <- the stage's best iterate
-                record.solves += 1
-                record.iterations += snes.getIterationNumber()
-                record.linear_iterations += snes.getLinearSolveIterations()
-                reason = snes.getConvergedReason()
-                record.reasons.append(int(reason))
+                system.solve()
+                track.finish_stage()  # the parts <- the stage's best iterate
+                reason = _record(record, snes)
                 shift[0] = _next_shift(shift[0], reason)
                 if reason != PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
                     break
@@ -639,10 +754,10 @@ def improve(
     finally:
         if constrained is not None:
             constrained.destroy()
-        del problem
+        system.destroy()
         record.energy_history.extend(track.history)
         track.restore_best()
-    record.inverted_cells = count_inverted(X, orientation)
+    record.inverted_cells = setup.count_inverted()
     record.wall_time_s = time.perf_counter() - start
     return record
 
@@ -653,22 +768,23 @@ class _Tracker:
     Holds no SNES: it is handed to one as a plain callback.
     """
 
-    def __init__(self, X, point: _Point, stage_energy, target_energy, at_target,
-                 rtol: float, max_it: int):
-        self.X, self.point, self.rtol, self.max_it = X, point, rtol, max_it
+    def __init__(self, system, point: _Point, stage_energy: list, target_energy: list,
+                 at_target, rtol: float, max_it: int):
+        self.system, self.point, self.rtol, self.max_it = system, point, rtol, max_it
         self.stage_energy, self.target_energy = stage_energy, target_energy
         self.at_target = at_target  # whether the stage's p is the requested p
-        self.best_x = X.x.petsc_vec.copy()
-        self.stage_x = X.x.petsc_vec.copy()
+        self.best_x = system.vector.copy()
+        self.stage_x = system.vector.copy()
+        point.at(system.vector)
         self.best_value = point.energy(target_energy)
         self.history: list[float] = []
 
     def start_stage(self) -> None:
-        """Reset the stage's records to X (the previous stage's best); p has changed."""
-        self.X.x.petsc_vec.copy(self.stage_x)
-        self.point.new_parameters()
-        self.stage_value = self.point.energy(self.stage_energy)
-        self.previous = self.stage_value
+        """Reset the stage's records to the current point (the previous stage's best)."""
+        self.system.vector.copy(self.stage_x)
+        self.point.at(self.system.vector)
+        self.point.new_parameters()  # p has changed
+        self.stage_value = self.previous = self.point.energy(self.stage_energy)
         self.fnorm0 = None
 
     def converged(self, snes: PETSc.SNES, it: int, norms) -> int:
@@ -679,7 +795,7 @@ class _Tracker:
             self.fnorm0 = fnorm
             return reason.ITERATING
         x = snes.getSolution()
-        _assign(x, self.X)
+        self.point.at(x)
         if not self.point.valid():  # not an accepted point (a failed line search ends here)
             return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
         value = self.point.energy(self.stage_energy)
@@ -700,29 +816,16 @@ class _Tracker:
         return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
 
     def finish_stage(self) -> None:
-        """Put the stage's best iterate into X."""
-        self.stage_x.copy(self.X.x.petsc_vec)
-        self.X.x.scatter_forward()
+        """Put the stage's best iterate into the parts."""
+        self.stage_x.copy(self.system.vector)
+        self.system.sync()
 
     def restore_best(self) -> None:
-        """Put the best iterate at the requested p into X and free the copies."""
-        self.best_x.copy(self.X.x.petsc_vec)
-        self.X.x.scatter_forward()
+        """Put the best iterate at the requested p into the parts and free the copies."""
+        self.best_x.copy(self.system.vector)
+        self.system.sync()
         self.best_x.destroy()
         self.stage_x.destroy()
-
-
-def _guarded_residual(X: dolfinx.fem.Function, point: _Point):
-    """The dolfinx residual assembly, or a SNES domain error where a cell is inverted."""
-
-    def residual(snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec, **kargs) -> None:
-        _assign(x, X)
-        if not point.valid():
-            snes.setFunctionDomainError()
-            return
-        dolfinx.fem.petsc.assemble_residual(snes, x, b, **kargs)
-
-    return residual
 
 
 __all__ = ["EnergyResult", "improve", "untangle"]
