@@ -255,7 +255,10 @@ class _Parts:
 
     def any_inverted(self) -> bool:
         """Whether a cell is inverted (the fast check of the trial points; collective)."""
-        return sum(check(X) for check, X in zip(self._checks, self.positions, strict=True)) > 0
+        count = 0  # a loop, not a generator: an error raised in SNES holds no generator frame
+        for check, X in zip(self._checks, self.positions, strict=True):
+            count += check(X)
+        return count > 0
 
     def min_det(self, scales: list | None = None) -> float:
         """Global minimum of D / scale over the parts' checked points."""
@@ -356,7 +359,12 @@ class _MeshSystem:
         self.problem.solve()
 
     def destroy(self) -> None:
-        """Free the problem's PETSc objects."""
+        """Free the problem's PETSc objects now (a traceback may hold the problem)."""
+        if self.problem is not None:
+            problem = self.problem
+            for item in (problem.solver, problem.A, problem.P_mat, problem.b, problem.x):
+                if item is not None:
+                    item.destroy()
         self.problem = None
 
 
