@@ -63,6 +63,12 @@ KRYLOV_OPTIONS = {
     "pc_gamg_agg_nsmooths": 0,  # plain aggregation: half the set-up, twice the (few) iterations
     "snes_max_linear_solve_fail": 10**6,  # a stopped CG is not a failure
 }
+# The polish's Hessians (w^p, p up to 16) span many orders of magnitude: GAMG's default 10
+# Krylov steps underestimate the largest eigenvalue of D^-1 A for its Chebyshev smoothers,
+# the preconditioner is then indefinite and CG stops after 2 or 3 iterations (on the folded
+# recombined channel of 5,201 cells the polish ended at a worst shape of 0.027 instead of
+# LU's 0.766). 20 steps: 0.766 in 21 Newton steps, 2.1 s (LU: 93, 10 s).
+POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_max_it": 20}
 LINEAR_SOLVERS = ("auto", "lu", "krylov")
 
 # Garanzha et al.: weight of the area term against the shape term.
@@ -737,6 +743,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     track = _Tracker(system, point, stage_energy, target_energy,
                      lambda: stage_p[0].value == target_p[0].value, rtol, max_it)
     record.energy_history.append(track.best_value)
+    # read when GAMG makes its levels, in the solve: set for the solves, not at set-up
+    level_options = POLISH_KRYLOV_OPTIONS if linear.get("pc_type") == "gamg" else {}
     options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
                         "snes_max_funcs": 100 * max_it}
     shift, constrained = [0.0], None
@@ -752,7 +760,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
                 track.start_stage()
                 if constrained is not None:
                     constrained.rebase()  # the chart at the stage's start
-                system.solve()
+                with options_scope(prefix, level_options):
+                    system.solve()
                 track.finish_stage()  # the parts <- the stage's best iterate
                 reason = _record(record, snes)
                 shift[0] = _next_shift(shift[0], reason)
