@@ -13,6 +13,9 @@ nodes are held by the Dirichlet conditions.
 * :func:`improve`: from a valid mesh, the sum of w^p (w the Winslow shape measure) minimised
   with every trial step that would fold a cell rejected (a SNES domain error). The energy is
   infinite on folding, so the iterates stay valid; the best one is returned.
+
+The loops (:func:`_untangle`, :func:`_improve`) are written once over an assembly backend:
+:class:`_MeshSystem` here, ``mixed_energy._MixedSystem`` for mixed meshes.
 """
 
 import dataclasses
@@ -67,7 +70,7 @@ KRYLOV_OPTIONS = {
 # Krylov steps underestimate the largest eigenvalue of D^-1 A for its Chebyshev smoothers,
 # the preconditioner is then indefinite and CG stops after 2 or 3 iterations (on the folded
 # recombined channel of 5,201 cells the polish ended at a worst shape of 0.027 instead of
-# LU's 0.766). 20 steps: 0.766 in 21 Newton steps, 2.1 s (LU: 93, 10 s).
+# LU's 0.766). 20 steps: 0.766 in 29 Newton steps, 1.3 s (LU: 93, 5.1 s).
 POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_max_it": 20}
 LINEAR_SOLVERS = ("auto", "lu", "krylov")
 
