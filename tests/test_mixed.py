@@ -428,3 +428,29 @@ def test_krylov_path_untangles_and_polishes_like_lu(meshes):
         field.destroy()
     assert figures["krylov"].inverted_cells == 0
     assert figures["krylov"].worst_shape >= figures["lu"].worst_shape - 1e-3
+
+
+def test_krylov_polish_after_a_poor_untangling_reaches_lu(tmp_path_factory):
+    """The recombined channel of 5,201 cells, folded: CG + GAMG polishes as well as LU.
+
+    Its untangling leaves a worst shape near 0.03, and with GAMG's default 10-step estimate
+    of its smoothers' eigenvalues the polish's preconditioner was indefinite: CG stopped
+    after 2-3 iterations in every Newton step, and the polish ended at 0.027 (LU: 0.766).
+    """
+    from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
+    from ufl_smooth.smooth import POLISH_P, POLISH_RTOL
+
+    name = str(tmp_path_factory.mktemp("fine")) if MPI.COMM_WORLD.rank == 0 else None
+    _, record = corpus.build_pair("dfg-mixed", pathlib.Path(MPI.COMM_WORLD.bcast(name)),
+                                  h=0.02)
+    figures = {}
+    for solver in ("lu", "krylov"):
+        field = MixedField(read_mesh(record.path).mesh)
+        assert untangle_mixed(field, linear_solver=solver).converged
+        polished = improve_mixed(field, p=POLISH_P, rtol=POLISH_RTOL, linear_solver=solver)
+        figures[solver] = MixedQualityMeter(field)()
+        field.destroy()
+    assert polished.linear_solver == "cg-gamg"
+    assert figures["krylov"].inverted_cells == 0
+    assert figures["krylov"].worst_shape >= figures["lu"].worst_shape - 1e-3
+    assert figures["lu"].worst_shape > 0.7
