@@ -91,6 +91,7 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         _robust,
         check_coordinates,
         smooth,
+        stepped_back,
     )
 
     start = time.perf_counter()
@@ -123,7 +124,7 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         after = meter()  # and the parts hold the result
         missing = shortfalls(after, before) if contract else (
             [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-        if contract and not missing and not improved(after, before):
+        if contract and not missing and stepped_back(stages) and not improved(after, before):
             missing = [NOT_IMPROVED]
         converged = after.inverted_cells == 0 and not missing
         result = MixedSmoothResult(

@@ -64,6 +64,7 @@ POLISH_RTOL = 1e-3
 POLISH_P = 16.0
 
 
+REPAIR_STAGE, BACK_OFF_STAGE = "put back the cells made worse", "back off towards the input"
 NOT_IMPROVED = ("no placement better than the input by more than the contract's tolerance "
                 "was found; the input is returned")
 
@@ -269,7 +270,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         figures, nodes = repair(X, x_input, orientation, before, meter, bcs, improve_stage,
                                 f"{prefix}repair_")
         kept = not shortfalls(figures, before)
-        stages.append({"stage": "put back the cells made worse", "converged": kept,
+        stages.append({"stage": REPAIR_STAGE, "converged": kept,
                        "time_s": time.perf_counter() - start, "iterations": 0,
                        "nodes_put_back": nodes, **figures.as_dict()})
         if kept:
@@ -278,9 +279,18 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     start = time.perf_counter()
     step = back_off(X, x_input, meter, before, sliding)
     figures = meter()
-    stages.append({"stage": "back off towards the input", "time_s": time.perf_counter() - start,
+    stages.append({"stage": BACK_OFF_STAGE, "time_s": time.perf_counter() - start,
                    "converged": step > 0, "iterations": 0, "step": step, **figures.as_dict()})
     return run, stages, figures
+
+
+def stepped_back(stages: list) -> bool:
+    """Whether the contract rejected the polished result (repair or back-off ran).
+
+    An input the stages leave unchanged (a fixed point: a uniform grid) is already smooth;
+    only a rejected smoothing that ends at the input is a failure.
+    """
+    return bool(stages) and stages[-1]["stage"] in (REPAIR_STAGE, BACK_OFF_STAGE)
 
 
 def put_back_worse_cells(X: dolfinx.fem.Function, x_input: np.ndarray, orientation,
@@ -483,7 +493,8 @@ def smooth(
                                      harmonic, petsc_options_prefix, sliding=slide)
     missing = shortfalls(after, before) if contract and method == "robust" else (
         [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-    if contract and method == "robust" and not missing and not improved(after, before):
+    if contract and method == "robust" and not missing and stepped_back(stages) and not improved(
+            after, before):  # the smoothing was rejected, and what is left is the input
         X.x.array[:], after = x_input, before
         missing = [NOT_IMPROVED]
     valid = after.inverted_cells == 0
