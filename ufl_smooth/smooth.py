@@ -269,7 +269,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         start, polished = time.perf_counter(), X.x.array.copy()
         figures, nodes = repair(X, x_input, orientation, before, meter, bcs, improve_stage,
                                 f"{prefix}repair_")
-        kept = not shortfalls(figures, before)
+        kept = not shortfalls(figures, before) and improved(figures, before)
         stages.append({"stage": REPAIR_STAGE, "converged": kept,
                        "time_s": time.perf_counter() - start, "iterations": 0,
                        "nodes_put_back": nodes, **figures.as_dict()})
@@ -294,14 +294,16 @@ def stepped_back(stages: list) -> bool:
 
 
 def put_back_worse_cells(X: dolfinx.fem.Function, x_input: np.ndarray, orientation,
-                         before: MeshQuality, max_rounds: int = 1000) -> np.ndarray:
+                         before: MeshQuality, max_rounds: int = 100) -> np.ndarray:
     """Put the input's positions back at the nodes of every cell worse than the input's worst.
 
     A cell whose nodes are all put back is the input's cell again; its neighbours may then be
     worse, and are put back in the next round (the set only grows, so at worst X = input).
     Worse: a shape below the input's worst shape or an angle below its smallest, beyond the
     contract's tolerance (an inverted cell's shape is negative). After ``max_rounds`` rounds
-    all nodes are put back. Returns which local nodes (ghosts too) were put back.
+    (a spread over the whole mesh: about 60 rounds on the engine grid at 10,000 cells, each a pass
+    over all cells) all nodes are put back. Returns which local nodes (ghosts too) were put
+    back.
     """
     V = X.function_space
     mesh, bs = V.mesh, V.dofmap.bs
