@@ -77,17 +77,14 @@ def mixed_model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
 
 def read_mixed_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MixedMshMesh:
     """Read a .msh file of triangles and quadrilaterals (collective; ValueError on all ranks)."""
-    from ufl_smooth.io.msh import model_groups
+    from ufl_smooth.io.msh import model_groups, open_msh
 
     path = pathlib.Path(path)
     data, error = None, None
     if comm.rank == 0:
         try:
             with gmsh_session() as gmsh:
-                try:
-                    gmsh.open(str(path))
-                except Exception as exc:
-                    raise MeshFileError(f"{path}: not a readable gmsh mesh ({exc})") from None
+                open_msh(gmsh, path)
                 data = mixed_model_arrays(gmsh, path)
                 groups = model_groups(gmsh, data[0])[2]
         except MeshFileError as exc:

@@ -77,13 +77,18 @@ def gmsh_session():
         gmsh.finalize()
 
 
+def open_msh(gmsh, path: pathlib.Path) -> None:
+    """Open ``path`` in the gmsh session; MeshFileError (one line) if gmsh cannot read it."""
+    try:
+        gmsh.open(str(path))
+    except Exception as error:
+        raise MeshFileError(f"{path}: not a readable gmsh mesh ({error})") from None
+
+
 def _read_rank0(path: pathlib.Path):
     """Nodes, cells (dolfinx order), cell name, degree and physical groups from a .msh file."""
     with gmsh_session() as gmsh:
-        try:
-            gmsh.open(str(path))
-        except Exception as error:
-            raise MeshFileError(f"{path}: not a readable gmsh mesh ({error})") from None
+        open_msh(gmsh, path)
         arrays = model_arrays(gmsh, path)
         if arrays[3] in ("tetrahedron", "hexahedron"):
             return arrays, (None, None, {})  # 3D physical groups: not read as tags yet
