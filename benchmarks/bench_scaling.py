@@ -21,6 +21,12 @@ memory (maxrss summed over ranks) after the floor and at the end, on ``--ranks``
 gmsh's Relocate2D and Laplace2D on the same mesh (time and quality, up to
 ``--gmsh-max-cells``). ``--quick``: 2,500 cells, one rank. The machine's load (``uptime``)
 is recorded with every row: compare only ratios measured in one run.
+
+3D families (``families3d.py``: ``--family 3d`` for all, or by name: cube-hex, cube-tet,
+duct (folded), solid-tet, cube-hex-q2, solid-tet-p2) run the same way beside the 3D floor
+(P1/Q1 with 3 components, CG + GAMG); their gmsh rows are ``gmsh_optimize_3d``'s optimisers
+that apply (Gmsh and Netgen on P1 tetrahedra, Relocate3D on all, HighOrder and
+HighOrderElastic on order 2), scored by our quality.
 """
 
 import argparse
@@ -47,13 +53,14 @@ def poisson_floor(mesh) -> float:
     import ufl
 
     start = time.perf_counter()
-    V = dolfinx.fem.functionspace(mesh, ("Lagrange", 1, (2,)))
+    d = mesh.topology.dim  # 3D: P1/Q1 with 3 components
+    V = dolfinx.fem.functionspace(mesh, ("Lagrange", 1, (d,)))
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
-    mesh.topology.create_connectivity(1, 2)
+    mesh.topology.create_connectivity(d - 1, d)
     facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
     zero = dolfinx.fem.Function(V)
-    bc = dolfinx.fem.dirichletbc(zero, dolfinx.fem.locate_dofs_topological(V, 1, facets))
-    f = dolfinx.fem.Constant(mesh, np.array([1.0, 1.0]))
+    bc = dolfinx.fem.dirichletbc(zero, dolfinx.fem.locate_dofs_topological(V, d - 1, facets))
+    f = dolfinx.fem.Constant(mesh, np.ones(d))
     problem = dolfinx.fem.petsc.LinearProblem(
         ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx, ufl.inner(f, v) * ufl.dx, bcs=[bc],
         petsc_options_prefix="floor_",
@@ -154,7 +161,6 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
     """Smooth one family mesh with ``method`` beside the floor (run in its own process)."""
     import warnings
 
-    from families import build
     from mpi4py import MPI
 
     import ufl_smooth
@@ -162,7 +168,7 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
     comm = MPI.COMM_WORLD
     start_load = load()
     start = time.perf_counter()
-    mesh = build(family, cells)
+    mesh = build_family(family, cells)
     build_s = time.perf_counter() - start
     poisson_floor(mesh)  # the first call may compile the forms
     floor = poisson_floor(mesh)
@@ -172,7 +178,8 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
         result = ufl_smooth.smooth(mesh, method=method, linear_solver=linear_solver)
     phases = {key: comm.allreduce(value, op=MPI.MAX) for key, value in result.timings.items()}
     return {
-        "family": family, "cells": mesh.topology.index_map(2).size_global, "ranks": comm.size,
+        "family": family, "cells": mesh.topology.index_map(mesh.topology.dim).size_global,
+        "ranks": comm.size,
         "degree": mesh.geometry.cmaps[0].degree, "method": method,
         "nodes": mesh.geometry.index_map().size_global,
         "converged": bool(result.converged), "newton_steps": result.iterations,
@@ -185,6 +192,7 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
                    for s in result.stages],
         "worst_before": result.quality_before["worst_shape"],
         "worst_after": result.quality_after["worst_shape"],
+        "quality_before": result.quality_before, "quality_after": result.quality_after,
         "nsf_ratio": result.quality_after["nsf"] / result.quality_before["nsf"],
         "load_start": start_load, "load_end": load(),
     }
@@ -216,6 +224,91 @@ def one_gmsh(family: str, cells: float) -> dict:
     row["worst_before"] = before.worst_shape
     row["load_end"] = load()
     return row
+
+
+def build_family(family: str, cells: float):
+    """The mesh of a 2D (``families.py``) or 3D (``families3d.py``) family."""
+    from families import build
+    from families3d import FAMILIES_3D, build_3d
+
+    return build_3d(family, cells) if family in FAMILIES_3D else build(family, cells)
+
+
+def family_names(names: list[str] | None) -> list[str]:
+    """The families asked for: all 2D ones if none is named; ``3d`` stands for all 3D ones."""
+    from families import FAMILIES
+    from families3d import FAMILIES_3D
+
+    if not names:
+        return list(FAMILIES)
+    return [f for name in names for f in (FAMILIES_3D if name == "3d" else [name])]
+
+
+def gmsh_methods_3d(mesh) -> tuple[str, ...]:
+    """gmsh's 3D optimisers that apply to ``mesh``: the tetrahedral remeshers on P1
+    tetrahedra, the high-order ones on order 2, Relocate3D on all."""
+    if mesh.geometry.cmaps[0].degree > 1:
+        return ("Relocate3D", "HighOrder", "HighOrderElastic")
+    return ("Gmsh", "Netgen", "Relocate3D") if mesh.basix_cell().name == "tetrahedron" else (
+        "Relocate3D",)
+
+
+def one_gmsh_3d(family: str, cells: float) -> dict:
+    """gmsh's 3D optimisers on one 3D family mesh: time and our quality (serial)."""
+    from ufl_smooth.contract import QualityMeter
+    from ufl_smooth.coordinates import coordinate_function
+    from ufl_smooth.gmsh_optimize import gmsh_optimize_3d
+    from ufl_smooth.orientation import mesh_orientation
+
+    def quality(mesh):
+        X = coordinate_function(mesh)
+        return QualityMeter(X, mesh_orientation(X))()
+
+    mesh = build_family(family, cells)
+    before = quality(mesh)
+    row = {"family": family, "cells": mesh.topology.index_map(3).size_global, "ranks": 1,
+           "method": "gmsh", "gmsh3d": list(gmsh_methods_3d(mesh)), "load_start": load(),
+           "quality_before": before.as_dict(), "worst_before": before.worst_shape}
+    for name in row["gmsh3d"]:
+        start = time.perf_counter()
+        result = gmsh_optimize_3d(mesh, name)
+        total = time.perf_counter() - start
+        after = quality(result.mesh)
+        row[name] = {"optimize_s": result.optimize_time_s, "total_s": total,
+                     "same_cells": result.same_cells,
+                     "cells_after": result.mesh.topology.index_map(3).size_global,
+                     "worst_after": after.worst_shape, "inverted_after": after.inverted_cells,
+                     "min_angle_after": after.min_angle_deg,
+                     # the NSF sums over cells: a ratio only on the same cells
+                     "nsf_ratio": after.nsf / before.nsf if result.same_cells else None}
+    row["load_end"] = load()
+    return row
+
+
+def gmsh_3d_lines(row: dict) -> list[str]:
+    """One printed line per gmsh 3D optimiser of a gmsh row."""
+    lines = []
+    for name in row["gmsh3d"]:
+        r = row[name]
+        nsf = f"NSF x{r['nsf_ratio']:.3f}" if r["nsf_ratio"] is not None else (
+            f"new cells: {r['cells_after']}")
+        lines.append(f"{'':15s}    {row['cells']:8d}   gmsh {name}: {r['optimize_s']:.2f} s, "
+                     f"worst {row['worst_before']:.3f}->{r['worst_after']:.3f}, inverted "
+                     f"{row['quality_before']['inverted_cells']}->{r['inverted_after']}, "
+                     f"min angle {r['min_angle_after']:.1f}, {nsf}")
+    return lines
+
+
+def gmsh_3d_markdown(row: dict) -> str:
+    """A gmsh 3D row as one Markdown table row (the optimisers side by side)."""
+    names = row["gmsh3d"]
+    times = " / ".join(f"{row[n]['optimize_s']:.2f}" for n in names)
+    worst = " / ".join(f"{row[n]['worst_after']:.3f} ({row[n]['inverted_after']} inv.)"
+                       for n in names)
+    return (f"| {row['family']} | {row['cells']:,} | 1 | gmsh {' / '.join(names)} | | | "
+            f"{times} | | | | {row['worst_before']:.3f} "
+            f"({row['quality_before']['inverted_cells']} inv.) -> {worst} | "
+            f"{row['load_start']:.1f} |")
 
 
 def engine_baselines(mesh) -> dict:
@@ -250,7 +343,8 @@ def main() -> None:
     parser.add_argument("--plot", type=pathlib.Path, help="time against size (PNG)")
     parser.add_argument("--linear-solver", nargs="+", default=["auto"],
                         choices=["auto", "lu", "krylov"], help="one row per choice")
-    parser.add_argument("--family", nargs="*", help="the grid families (all if no name)")
+    parser.add_argument("--family", nargs="*",
+                        help="the grid families (all 2D ones if no name; 3d: all 3D ones)")
     parser.add_argument("--family-cells", nargs="+", type=float, default=[1e4, 1e5])
     parser.add_argument("--methods", nargs="*", default=["robust", "paper"])
     parser.add_argument("--ranks", nargs="+", type=int, default=[1, 2])
@@ -261,8 +355,11 @@ def main() -> None:
     parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     parser.add_argument("--one-family", nargs=4, help=argparse.SUPPRESS)
     parser.add_argument("--one-gmsh", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--one-gmsh3d", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--no-gmsh", dest="gmsh", action="store_false",
+                        help="no gmsh rows")
     args = parser.parse_args()
-    if args.one or args.one_family or args.one_gmsh:
+    if args.one or args.one_family or args.one_gmsh or args.one_gmsh3d:
         from mpi4py import MPI
 
         if args.one:
@@ -270,6 +367,8 @@ def main() -> None:
         elif args.one_family:
             family, cells, method, linear = args.one_family
             record = one_family(family, float(cells), method, linear)
+        elif args.one_gmsh3d:
+            record = one_gmsh_3d(args.one_gmsh3d[0], float(args.one_gmsh3d[1]))
         else:
             record = one_gmsh(args.one_gmsh[0], float(args.one_gmsh[1]))
         if MPI.COMM_WORLD.rank == 0:
@@ -328,6 +427,8 @@ FAMILY_HEADER = (f"{'family':15s} {'rk':>2s} {'cells':>8s} {'method':>6s} {'conv
 
 def family_line(row: dict) -> str:
     """One table row of the family benchmark."""
+    if row["method"] == "gmsh" and "gmsh3d" in row:
+        return "\n".join(gmsh_3d_lines(row))
     if row["method"] == "gmsh":
         return "\n".join(
             f"{'':15s}    {row['cells']:8d}   gmsh {name}: {r['optimize_s']:.2f} s, worst "
@@ -345,9 +446,9 @@ def family_line(row: dict) -> str:
 
 def family_main(args) -> None:
     """The family benchmark: every (family, size, ranks, method), each in a fresh process."""
-    from families import FAMILIES
+    from families3d import FAMILIES_3D
 
-    names = args.family or list(FAMILIES)
+    names = family_names(args.family)
     sizes, ranks = ([2500], [1]) if args.quick else (args.family_cells, args.ranks)
     rows = []
     print(FAMILY_HEADER, flush=True)
@@ -362,10 +463,16 @@ def family_main(args) -> None:
                 continue
             rows.append(row)
             print(family_line(row), flush=True)
-        if cells <= args.gmsh_max_cells and family != "dome-q2":  # gmsh: degree 1 only
-            row = run(family, cells, 1, "auto", "--one-gmsh")
-            rows.append(row)
-            print(family_line(row), flush=True)
+        flag = "--one-gmsh3d" if family in FAMILIES_3D else "--one-gmsh"
+        if cells <= args.gmsh_max_cells and family != "dome-q2" and args.gmsh:  # 2D: order 1
+            try:
+                row = run(family, cells, 1, "auto", flag)
+            except subprocess.CalledProcessError as error:  # gmsh may abort (NaN in HighOrder)
+                print(f"{family:15s}  1 {cells:8.0f}   gmsh failed: "
+                      f"{error.stderr.strip().splitlines()[-1:]}", flush=True)
+            else:
+                rows.append(row)
+                print(family_line(row), flush=True)
         if args.json:  # after every size: a long run keeps what it measured
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(rows, indent=1))
@@ -380,6 +487,9 @@ def markdown(rows: list[dict]) -> str:
              "floor [s] | ratio | peak MB (after floor) | worst shape | load |",
              "|---" * 12 + "|"]
     for row in rows:
+        if row["method"] == "gmsh" and "gmsh3d" in row:
+            lines.append(gmsh_3d_markdown(row))
+            continue
         if row["method"] == "gmsh":
             relocate, laplace = row["Relocate2D"], row["Laplace2D"]
             lines.append(
