@@ -375,7 +375,9 @@ def main() -> None:
             print(json.dumps(record))
         return
     if args.markdown:
-        print(markdown([row for path in args.markdown for row in json.loads(path.read_text())]))
+        rows = [row for path in args.markdown for row in json.loads(path.read_text())]
+        print(markdown(rows))
+        print(growth_text(rows))
         return
     if args.family is not None:
         family_main(args)
@@ -523,7 +525,8 @@ def growth_text(rows: list[dict]) -> str:
         lines.append(f"{family} {method} {ranks} rank(s): time ~ N^"
                      f"{math.log(b['time_s'] / a['time_s']) / scale:.2f}, memory ~ N^"
                      f"{math.log(b['peak_memory_mb'] / a['peak_memory_mb']) / scale:.2f} "
-                     f"({a['cells']} -> {b['cells']} cells)")
+                     f"({a['cells']} -> {b['cells']} cells; the floor's time ~ N^"
+                     f"{math.log(b['poisson_floor_s'] / a['poisson_floor_s']) / scale:.2f})")
     return "\n".join(lines)
 
 
