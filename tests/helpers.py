@@ -50,26 +50,36 @@ def interior_perturbation(X, bc):
     return dX
 
 
-def taylor_orders(mesh, target, ghost) -> np.ndarray:
-    """Observed orders of |F(X + h dX) - F(X) - h J dX| over h = 1e-2 / 2^k, k = 0..4."""
-    problem, X, bc = smoothing_problem(mesh, target, ghost)
-    snes = problem.solver
-    x0 = X.x.petsc_vec.copy()
-    F0 = x0.duplicate()
+def remainder_orders(snes, A, x0, dx, h0: float = 1e-2) -> np.ndarray:
+    """Observed orders of |F(x0 + h dx) - F(x0) - h A dx| over h = h0 / 2^k, k = 0..4, with F
+    the residual of ``snes`` and A its Jacobian at x0 (2 for an exact Jacobian)."""
+    F0, F, Adx = x0.duplicate(), x0.duplicate(), x0.duplicate()
     snes.computeFunction(x0, F0)
-    snes.computeJacobian(x0, problem.A)
-    dx = x0.duplicate()
-    dx.array_w[:] = interior_perturbation(X, bc)[: len(dx.array_r)]
-    Jdx = x0.duplicate()
-    problem.A.mult(dx, Jdx)
+    snes.computeJacobian(x0, A)
+    A.mult(dx, Adx)
     remainders = []
-    for h in [1e-2 / 2**k for k in range(5)]:
+    for h in h0 / 2.0 ** np.arange(5):
         x = x0.copy()
         x.axpy(h, dx)
-        F = x0.duplicate()
         snes.computeFunction(x, F)
         F.axpy(-1.0, F0)
-        F.axpy(-h, Jdx)
+        F.axpy(-h, Adx)
         remainders.append(F.norm())
-    problem.destroy()
+        x.destroy()
+    for vector in (F0, F, Adx):
+        vector.destroy()
     return np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
+
+
+def taylor_orders(mesh, target, ghost) -> np.ndarray:
+    """Taylor orders of the smoothing residual's Jacobian (see remainder_orders)."""
+    problem, X, bc = smoothing_problem(mesh, target, ghost)
+    x0 = X.x.petsc_vec.copy()
+    dx = x0.duplicate()
+    dx.array_w[:] = interior_perturbation(X, bc)[: len(dx.array_r)]
+    try:
+        return remainder_orders(problem.solver, problem.A, x0, dx)
+    finally:
+        x0.destroy()
+        dx.destroy()
+        problem.destroy()

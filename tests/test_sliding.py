@@ -8,7 +8,7 @@ import dolfinx.fem.petsc
 import numpy as np
 import pytest
 import ufl
-from helpers import nodes_by_input_index
+from helpers import nodes_by_input_index, remainder_orders
 from mpi4py import MPI
 from ufl_smooth.forms.shape_energy import polish_energy
 
@@ -187,26 +187,14 @@ def constrained_orders(X, boundary, snes, h0=1e-4) -> np.ndarray:
     try:
         wrapper.rebase()
         x0 = X.x.petsc_vec.copy()
-        G0, G, Adx, dx = x0.duplicate(), x0.duplicate(), x0.duplicate(), x0.duplicate()
-        snes.computeFunction(x0, G0)
-        snes.computeJacobian(x0, wrapper.A)
+        dx = x0.duplicate()
         with dx.localForm() as local:
             x = X.x.array.reshape(-1, 2)
             direction = np.column_stack([np.cos(3 * x[:, 0] - 2 * x[:, 1]),
                                          np.sin(4 * x[:, 0] + 5 * x[:, 1])])
             direction[boundary.fixed_nodes] = 0.0
             local.array[:] = direction.ravel()
-        wrapper.A.mult(dx, Adx)
-        remainders = []
-        for h in [h0 / 2**k for k in range(5)]:
-            x = x0.copy()
-            x.axpy(h, dx)
-            snes.computeFunction(x, G)
-            G.axpy(-1.0, G0)
-            G.axpy(-h, Adx)
-            remainders.append(G.norm())
-            x.destroy()
-        return np.log2(np.array(remainders[:-1]) / np.array(remainders[1:]))
+        return remainder_orders(snes, wrapper.A, x0, dx, h0)
     finally:
         wrapper.destroy()
 
