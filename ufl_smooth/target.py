@@ -370,15 +370,18 @@ def _by_dof(values: np.ndarray, Q: dolfinx.fem.FunctionSpace) -> np.ndarray:
     return out.ravel()
 
 
-def _matrix(Q, V, rows, cols, values) -> PETSc.Mat:
+def _matrix(Q, V, rows, cols, values, columns: tuple | None = None) -> PETSc.Mat:
     """The PETSc matrix M from triplets (owned local rows of Q, global columns of V).
 
+    ``columns`` (local, global) replaces V's column sizes (a mixed mesh's node vector).
     PETSc's COO assembly sums repeated (row, column) pairs.
     """
-    qmap, vmap = Q.dofmap.index_map, V.dofmap.index_map
-    d = V.mesh.geometry.dim
-    sizes = ((d * d * qmap.size_local, d * d * qmap.size_global),
-             (d * vmap.size_local, d * vmap.size_global))
+    qmap = Q.dofmap.index_map
+    d = Q.mesh.geometry.dim
+    if columns is None:
+        vmap = V.dofmap.index_map
+        columns = (d * vmap.size_local, d * vmap.size_global)
+    sizes = ((d * d * qmap.size_local, d * d * qmap.size_global), columns)
     M = PETSc.Mat().createAIJ(sizes, comm=Q.mesh.comm)
     first_row = d * d * qmap.local_range[0]
     M.setPreallocationCOO((rows + first_row).astype(PETSc.IntType), cols.astype(PETSc.IntType))
