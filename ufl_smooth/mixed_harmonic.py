@@ -45,17 +45,18 @@ class MixedHarmonicProblem:
         self.field, self.maps = field, maps
         self.T = [None if t is None else dolfinx.fem.Function(t.space) for t in maps]
         update_targets(field, maps, self.T)
-        residuals, pictures, chains = [], [], []
+        residuals, picards, chains = [], [], []
         for X, target, T in zip(field.parts, maps, self.T, strict=True):
             mesh = X.function_space.mesh
             G = current_metric(mesh) if T is None else target_metric(T, target.metric_rule)
             degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmaps[0].degree)
             F = residual(X, ufl.TestFunction(X.function_space), conductivity(G), degree)
             residuals.append(dolfinx.fem.form(F))
-            pictures.append(dolfinx.fem.form(ufl.derivative(F, X)))
-            chains.append(dolfinx.fem.form(ufl.derivative(F, T, ufl.TrialFunction(T.function_space)))
-                          if T is not None and target.depends_on_x else None)
-        self.system = GlobalSystem(field, residuals, pictures)
+            picards.append(dolfinx.fem.form(ufl.derivative(F, X)))
+            chain = T is not None and target.depends_on_x
+            chains.append(dolfinx.fem.form(ufl.derivative(
+                F, T, ufl.TrialFunction(T.function_space))) if chain else None)
+        self.system = GlobalSystem(field, residuals, picards)
         self.K = self.system.A
         self.chains = chains
         self.B = [None if c is None else self._chain_matrix(k, T.function_space)

@@ -1,23 +1,30 @@
-"""``smooth`` on mixed triangle/quadrilateral meshes: the robust method without the paper's stage.
+"""``smooth`` on mixed triangle/quadrilateral meshes.
 
-The stages are those of ``smooth._robust`` (untangle if folded, the w^p polish, the no-worse
-check with the polish from the input and the back-off), run on a
-:class:`~ufl_smooth.mixed.MixedField` with :mod:`ufl_smooth.mixed_energy`'s solvers. The
-paper's method (its target rules across triangle-quadrilateral neighbours) is not available
-on mixed meshes: ``method="paper"`` is refused, and the robust method skips that stage.
+The stages are those of ``smooth._robust`` (untangle if folded, the paper's method, the w^p
+polish, the no-worse check with the polish from the input and the back-off), run on a
+:class:`~ufl_smooth.mixed.MixedField` with :mod:`ufl_smooth.mixed_energy`'s solvers and
+:mod:`ufl_smooth.mixed_harmonic`'s paper stage (target rules across triangle-quadrilateral
+neighbours, :mod:`ufl_smooth.mixed_target`). ``method="paper"`` runs that stage alone.
 """
 
 import dataclasses
-import inspect
 import time
 
-from mpi4py import MPI
+import basix
+import numpy as np
 
-from ufl_smooth.contract import improved, shortfalls
 from ufl_smooth.mixed import MixedField, MixedMesh
 from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
+from ufl_smooth.mixed_harmonic import solve_harmonic_mixed
 from ufl_smooth.mixed_quality import MixedQualityMeter
+from ufl_smooth.mixed_target import part_target
+from ufl_smooth.parallel import raise_if_any
+from ufl_smooth.target import resolve_ghost
 from ufl_smooth.untangle import _linear_solver
+
+# Whether the robust method runs the paper's stage on mixed meshes (DECISIONS.md: measured
+# with benchmarks/bench_mixed.py --paper-stage).
+ROBUST_PAPER_STAGE = False
 
 
 @dataclasses.dataclass
@@ -41,13 +48,13 @@ class MixedSmoothResult:
     quality_after: dict = dataclasses.field(default_factory=dict)
     stages: list = dataclasses.field(default_factory=list)
     shortfalls: list = dataclasses.field(default_factory=list)
-    # the paper's stage does not run: its records are empty
+    # the paper's stage's record (empty when it did not run)
     reason: int = 0
     linear_solves: int = 0
     residual_history: list = dataclasses.field(default_factory=list)
     nsf_history: list = dataclasses.field(default_factory=list)
     steps: list = dataclasses.field(default_factory=list)
-    target: str = "none (no paper stage on mixed meshes)"
+    target: str = ""
     ghost: str = ""
     solver: str = ""
     linear_solver: str = ""
@@ -65,8 +72,9 @@ class MixedSmoothResult:
 
 def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
                  in_place: bool = False, petsc_options_prefix: str = "ufl_smooth_",
-                 strict: bool = False, paper_options: dict | None = None) -> MixedSmoothResult:
-    """Untangle and polish a mixed triangle/quadrilateral mesh, boundary nodes fixed.
+                 strict: bool = False, paper_stage: bool | None = None,
+                 **harmonic) -> MixedSmoothResult:
+    """Smooth and untangle a mixed triangle/quadrilateral mesh (``smooth``'s methods).
 
     Collective. The contract is ``smooth``'s: a valid input comes out valid and no worse
     (inverted cells, NSF, worst shape, min angle over both cell types), a folded one valid;
@@ -76,40 +84,35 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
     Args:
         mesh: a :class:`~ufl_smooth.mixed.MixedMesh` or a file record holding one
             (``ufl_smooth.io.read_mesh`` of a mixed .msh file).
-        method: ``robust`` (``paper`` is refused on mixed meshes).
-        boundary_displacement: not supported on mixed meshes (ValueError if given).
+        method: ``robust`` or ``paper``.
+        boundary_displacement: move the boundary nodes by u(x) first (a callable of x with
+            shape (3, N) returning (2, N)); they then stay there.
         in_place: on success, write the result into the parts' ``geometry.x``.
         petsc_options_prefix: options prefix of the stages' SNES.
         strict: raise instead of warning when the run fails.
-        paper_options: ``smooth``'s options of the paper's stage, which does not run here:
-            ValueError if any differs from its default (it would have no effect).
+        paper_stage: whether the robust method runs the paper's stage (default
+            ``ROBUST_PAPER_STAGE``).
+        **harmonic: ``smooth``'s options of the paper's method (target, ghost, delta,
+            solver, linear_solver, rtol, max_it, petsc_options, monitor); the target is a
+            name, its rule per cell type (``auto``: quads ``neighbour``, triangles
+            ``equilateral``).
     """
-    from ufl_smooth.smooth import (
-        METHODS,
-        NOT_IMPROVED,
-        _report_failure,
-        _robust,
-        check_coordinates,
-        smooth,
-        stepped_back,
-    )
+    from ufl_smooth.smooth import _robust, check_arguments, check_coordinates, finish_run
 
     start = time.perf_counter()
     user = getattr(mesh, "mesh", mesh)
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    if method == "paper":
-        raise ValueError("method='paper' is not available on mixed triangle/quadrilateral "
-                         "meshes (no target rule across triangle-quad neighbours); use "
-                         "method='robust'")
-    if boundary_displacement is not None:
-        raise ValueError("boundary_displacement is not supported on mixed meshes yet")
-    defaults = inspect.signature(smooth).parameters
-    given = [name for name, value in (paper_options or {}).items()
-             if not _is_default(value, defaults[name].default)]
-    if given:
-        raise ValueError(f"{', '.join(given)}: options of the paper's stage, which does not "
-                         "run on mixed triangle/quadrilateral meshes")
+    harmonic = {"target": "auto", "ghost": "continuous", "delta": None, "solver": "auto",
+                "linear_solver": "auto", "rtol": 1e-6, "max_it": 50, "petsc_options": None,
+                "monitor": None} | harmonic
+    check_arguments(method, harmonic["solver"], harmonic["rtol"], harmonic["max_it"])
+    if not isinstance(harmonic["target"], str):
+        raise ValueError("a user target (Function or callable) is not supported on mixed "
+                         "meshes; give a target name")
+    for name in ("quadrilateral", "triangle"):
+        part_target(harmonic["target"], basix.CellType[name])  # refuse a bad name now
+    harmonic["ghost"] = resolve_ghost(harmonic["ghost"])
+    if boundary_displacement is not None and not callable(boundary_displacement):
+        raise ValueError("boundary_displacement on a mixed mesh must be a callable u(x)")
     field = MixedField(user)
     try:
         for X in field.parts:
@@ -117,35 +120,50 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         meter = MixedQualityMeter(field)
         before = meter()
         x_input = field.x.array.copy()
-        contract = before.inverted_cells == 0
-        _, stages, after = _robust(field, None, None, meter, before, x_input, contract, None,
-                                   petsc_options_prefix,
-                                   energies=(untangle_mixed, improve_mixed))
+        if boundary_displacement is not None:
+            displace_boundary(field, boundary_displacement)
+        contract = before.inverted_cells == 0 and boundary_displacement is None
+        if method == "paper":
+            run = solve_harmonic_mixed(field, petsc_options_prefix=petsc_options_prefix,
+                                       **harmonic)
+            stages, after = [], meter()
+        else:
+            use = ROBUST_PAPER_STAGE if paper_stage is None else paper_stage
+            run, stages, after = _robust(
+                field, None, None, meter, before, x_input, contract, harmonic if use else None,
+                petsc_options_prefix,
+                energies=(untangle_mixed, improve_mixed, solve_harmonic_mixed))
         after = meter()  # and the parts hold the result
-        missing = shortfalls(after, before) if contract else (
-            [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-        if contract and not missing and stepped_back(stages) and not improved(after, before):
-            missing = [NOT_IMPROVED]
-        converged = after.inverted_cells == 0 and not missing
-        result = MixedSmoothResult(
-            coordinates=field.parts, mesh=user.with_positions(field.parts),
-            converged=converged, iterations=sum(s["iterations"] for s in stages),
-            inverted_cells_before=before.inverted_cells,
-            inverted_cells_after=after.inverted_cells, method=method, wall_time_s=0.0,
-            inverted_at=meter.inverted_locations() if after.inverted_cells else [],
-            quality_before=before.as_dict(), quality_after=after.as_dict(), stages=stages,
-            shortfalls=missing, linear_solver=_linear_solver(field.vector.getSize(), "auto")[0])
+
+        def describe(valid: bool) -> dict:
+            field.to_parts()
+            return {"coordinates": field.parts, "mesh": user.with_positions(field.parts),
+                    "inverted_at": [] if valid else meter.inverted_locations()}
+
+        result = finish_run(
+            MixedSmoothResult, field, x_input, run, stages, before, after, contract=contract,
+            method=method, strict=strict, start=start, comm=user.comm, describe=describe,
+            iterations=sum(s["iterations"] for s in stages), ghost=harmonic["ghost"],
+            solver=harmonic["solver"], target=harmonic["target"] if run else "",
+            linear_solver=_linear_solver(field.vector.getSize(), "auto")[0])
     finally:
         field.destroy()
-    result.wall_time_s = user.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
-    if not converged:
-        _report_failure(result, strict)
-    elif in_place:
+    if result.converged and in_place:
         for part, new in zip(user.parts, result.mesh.parts, strict=True):
             part.geometry.x[:, :2] = new.geometry.x[:, :2]
     return result
 
 
-def _is_default(value, default) -> bool:
-    """Whether an option has its default value (a Function target never has)."""
-    return value is default or (isinstance(value, str | int | float) and value == default)
+def displace_boundary(field: MixedField, displacement) -> None:
+    """Move the field's boundary nodes (mid-edge nodes included) by ``displacement(x)``."""
+    lo, hi = field.owned
+    x = field.x.array.reshape(-1, 2).copy()
+    fixed = np.flatnonzero(field.mesh.fixed[lo:hi])
+    points = np.zeros((3, len(fixed)))
+    points[:2] = x[fixed].T
+    u = np.asarray(displacement(points), dtype=float)[:2]
+    raise_if_any(field.comm, None if np.all(np.isfinite(u))
+                 else "the boundary displacement is NaN or infinite somewhere")
+    x[fixed] += u.T
+    field.x.array[:] = x.ravel()
+    field.to_parts()

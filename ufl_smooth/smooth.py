@@ -215,13 +215,15 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             ) -> tuple[HarmonicRun | None, list, MeshQuality]:
     """Stages 1-4 of the robust method (module docstring); X holds the result.
 
-    ``energies`` are the untangle and polish solvers (``ufl_smooth.mixed_energy``'s for a
-    mixed mesh, whose X is a ``MixedField``); ``harmonic=None`` skips the paper's stage.
+    ``energies`` are the untangle and polish solvers, and optionally the paper's stage's
+    (``ufl_smooth.mixed_energy``'s and ``mixed_harmonic``'s for a mixed mesh, whose X is a
+    ``MixedField``); ``harmonic=None`` skips the paper's stage.
     With ``sliding``, the polish and the back-off move the boundary nodes along the boundary
     (the untangling and the paper's stage hold them). Returns the paper's run (``None`` if
     untangling failed or it was skipped), the stages and X's figures.
     """
-    untangle_stage, improve_stage = energies
+    untangle_stage, improve_stage, *paper = energies  # a third: the paper's stage's solver
+    paper_stage = paper[0] if paper else solve_harmonic
     polish_bcs = bcs if sliding is None else sliding.bcs
     slid = {} if sliding is None else {"sliding_nodes": sliding.num_sliding}
     polish_options = {} if sliding is None else {"sliding": sliding}
@@ -238,7 +240,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     if harmonic is not None:
         valid, valid_figures = X.x.array.copy(), figures
         start = time.perf_counter()
-        run = solve_harmonic(X, bcs, orientation, petsc_options_prefix=prefix, **harmonic)
+        run = paper_stage(X, bcs, orientation, petsc_options_prefix=prefix, **harmonic)
         figures = meter()
         stages.append(_stage("paper", start, run, figures, kept=run.converged))
         if not run.converged:
@@ -446,14 +448,12 @@ def smooth(
 
         if sliding is not False:
             raise ValueError("sliding boundary nodes are not supported on mixed meshes")
-
         return smooth_mixed(mesh, method=method, boundary_displacement=boundary_displacement,
                             in_place=in_place, petsc_options_prefix=petsc_options_prefix,
-                            strict=strict, paper_options={
-                                "target": target, "ghost": ghost, "solver": solver,
-                                "linear_solver": linear_solver, "rtol": rtol,
-                                "max_it": max_it, "delta": delta,
-                                "petsc_options": petsc_options, "boundary": boundary})
+                            strict=strict, target=target, ghost=boundary or ghost,
+                            solver=solver, linear_solver=linear_solver, rtol=rtol,
+                            max_it=max_it, delta=delta, petsc_options=petsc_options,
+                            monitor=monitor)
     if boundary is not None:
         warnings.warn("smooth(boundary=...) is now smooth(ghost=...)", DeprecationWarning,
                       stacklevel=2)
@@ -493,34 +493,50 @@ def smooth(
     else:
         run, stages, after = _robust(X, bcs, orientation, meter, before, x_input, contract,
                                      harmonic, petsc_options_prefix, sliding=slide)
-    missing = shortfalls(after, before) if contract and method == "robust" else (
+    result = finish_run(
+        SmoothResult, X, x_input, run, stages, before, after, contract=contract, method=method,
+        strict=strict, start=start, comm=mesh.comm, target=str(target), ghost=ghost,
+        solver=solver, describe=lambda valid: {
+            "coordinates": X, "mesh": mesh_with_coordinates(X),
+            "inverted_at": [] if valid else inverted_locations(X, orientation)})
+    if result.converged and in_place:
+        gdim = mesh.geometry.dim
+        user_mesh.geometry.x[:, :gdim] = result.mesh.geometry.x[:, :gdim]
+    return result
+
+
+def finish_run(kind, X, x_input, run: HarmonicRun | None, stages: list, before: MeshQuality,
+               after: MeshQuality, *, contract: bool, method: str, strict: bool, start: float,
+               comm, describe: Callable, **options):
+    """The end of a run on one mesh or a mixed one: the verdict, the result, the warning.
+
+    ``kind`` is the result class, ``describe(valid)`` its fields about X (coordinates, mesh,
+    inverted cells' locations), ``options`` the paper's options it records. A smoothing that
+    the contract rejected and that ends at the input puts X back there, with that shortfall.
+    """
+    robust = contract and method == "robust"
+    missing = shortfalls(after, before) if robust else (
         [f"{after.inverted_cells} inverted cells"] if after.inverted_cells else [])
-    if contract and method == "robust" and not missing and stepped_back(stages) and not improved(
-            after, before):  # the smoothing was rejected, and what is left is the input
+    if robust and not missing and stepped_back(stages) and not improved(after, before):
         X.x.array[:], after = x_input, before
         missing = [NOT_IMPROVED]
     valid = after.inverted_cells == 0
     converged = valid and not missing and (method == "robust" or run.converged)
-    result = SmoothResult(
-        coordinates=X, mesh=mesh_with_coordinates(X), converged=converged,
-        reason=run.reason if run else 0, iterations=run.iterations if run else 0,
-        linear_solves=run.linear_solves if run else 0,
-        residual_history=run.residual_history if run else [],
-        nsf_history=run.nsf_history if run else [], steps=run.steps if run else [],
-        inverted_cells_before=before.inverted_cells, inverted_cells_after=after.inverted_cells,
-        target=run.target if run else str(target), ghost=ghost, solver=solver, method=method,
-        wall_time_s=0.0, timings=run.timings if run else {},
-        linear_solver=run.linear_solver if run else "",
-        inverted_at=inverted_locations(X, orientation) if not valid else [],
-        quality_before=before.as_dict(), quality_after=after.as_dict(), stages=stages,
-        shortfalls=missing,
-    )
-    result.wall_time_s = mesh.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
+    record = {} if run is None else {
+        "reason": run.reason, "iterations": run.iterations, "linear_solves": run.linear_solves,
+        "residual_history": run.residual_history, "nsf_history": run.nsf_history,
+        "steps": run.steps, "target": run.target, "timings": run.timings,
+        "linear_solver": run.linear_solver}
+    defaults = {"reason": 0, "iterations": 0, "linear_solves": 0, "residual_history": [],
+                "nsf_history": [], "steps": [], "timings": {}, "linear_solver": ""}
+    result = kind(**(defaults | options | record | describe(valid)), converged=converged,
+                  inverted_cells_before=before.inverted_cells,
+                  inverted_cells_after=after.inverted_cells, method=method, wall_time_s=0.0,
+                  quality_before=before.as_dict(), quality_after=after.as_dict(),
+                  stages=stages, shortfalls=missing)
+    result.wall_time_s = comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
     if not converged:
-        _report_failure(result, strict)
-    elif in_place:
-        gdim = mesh.geometry.dim
-        user_mesh.geometry.x[:, :gdim] = result.mesh.geometry.x[:, :gdim]
+        _report_failure(result, strict, stacklevel=4)
     return result
 
 
@@ -539,7 +555,7 @@ def failure_message(result: SmoothResult) -> str:
             f"{residual})")
 
 
-def _report_failure(result: SmoothResult, strict: bool) -> None:
+def _report_failure(result: SmoothResult, strict: bool, stacklevel: int = 3) -> None:
     if strict:
         raise SmoothingError(failure_message(result))
-    warnings.warn(failure_message(result), SmoothingWarning, stacklevel=3)
+    warnings.warn(failure_message(result), SmoothingWarning, stacklevel=stacklevel)
