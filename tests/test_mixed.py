@@ -274,14 +274,18 @@ def test_msh_round_trip_keeps_nodes_elements_and_groups(meshes, tmp_path_factory
 
 
 @pytest.mark.mpi
-def test_paper_method_is_refused_on_mixed_meshes(meshes):
+def test_options_without_effect_are_refused(meshes):
     source = read_mesh(meshes["dfg-mixed"][0].path)
-    with pytest.raises(ValueError, match="not available on mixed"):
-        ufl_smooth.smooth(source, method="paper")
-    with pytest.raises(ValueError, match="not supported on mixed"):
-        ufl_smooth.smooth(source, boundary_displacement=lambda x: 0 * x[:2])
     with pytest.raises(ValueError, match="target, max_it: options of the paper's stage"):
         ufl_smooth.smooth(source, target="neighbour", max_it=10)
+    with pytest.raises(ValueError, match="user target"):
+        ufl_smooth.smooth(source, method="paper", target=lambda X: None)
+    with pytest.raises(ValueError, match="unknown target"):
+        ufl_smooth.smooth(source, method="paper", target="nonsense")
+    with pytest.raises(ValueError, match="callable"):
+        ufl_smooth.smooth(source, boundary_displacement=np.zeros(2))
+    with pytest.raises(ValueError, match="sliding"):
+        ufl_smooth.smooth(source, sliding=True)
 
 
 def test_in_place_moves_the_input_mesh(meshes):
@@ -316,9 +320,10 @@ def test_cli_smooths_and_reports_mixed_meshes(meshes, tmp_path):
     assert folded_quality.returncode == 3
     assert f"inverted cells: {folded.inverted}" in folded_quality.stdout
     paper = subprocess.run([*command, str(clean.path), "-o", str(tmp_path / "p.msh"),
-                            "--method", "paper"], capture_output=True, text=True)
-    assert paper.returncode == 1 and len(paper.stderr.strip().splitlines()) == 1
-    assert "not available on mixed" in paper.stderr
+                            "--method", "paper", "--target", "neighbour"],
+                           capture_output=True, text=True)
+    assert paper.returncode == 0, paper.stderr
+    assert "done (paper)" in paper.stderr and (tmp_path / "p.msh").is_file()
 
 
 def _write_model(path: pathlib.Path, blocks: list) -> None:
@@ -454,3 +459,187 @@ def test_krylov_polish_after_a_poor_untangling_reaches_lu(tmp_path_factory):
     assert figures["krylov"].inverted_cells == 0
     assert figures["krylov"].worst_shape >= figures["lu"].worst_shape - 1e-3
     assert figures["lu"].worst_shape > 0.7
+
+
+# --- The paper's method across triangle-quad neighbours (ufl_smooth.mixed_target) ----------
+
+def _paper_problem(field, target="neighbour", ghost="continuous"):
+    from ufl_smooth.mixed_harmonic import MixedHarmonicProblem
+    from ufl_smooth.mixed_target import build_mixed_targets
+
+    return MixedHarmonicProblem(field, build_mixed_targets(field, target, ghost))
+
+
+def _direction(field, h0: float) -> PETSc.Vec:
+    """A random direction, the same on any number of ranks, zero at the boundary."""
+    lo, hi = field.owned
+    dx = field.vector.duplicate()
+    dx.array[:] = np.random.default_rng(7).uniform(-1.0, 1.0, 2 * field.mesh.num_nodes)[
+        2 * lo:2 * hi] * h0
+    dx.array[field.fixed_local] = 0.0
+    return dx
+
+
+@pytest.mark.parametrize("case", _marks(["dfg-mixed", "dfg-mixed-p2"]))
+@pytest.mark.parametrize(("target", "ghost"), [("neighbour", "continuous"),
+                                               ("paper-triangle", "normal"),
+                                               ("orthogonal", "spacing")])
+def test_taylor_paper_jacobian_across_cell_types(meshes, case, target, ghost):
+    """K + sum_k (dF_k/dT_k) M_k is the derivative of the global residual (order 2).
+
+    The targets of the quads and triangles beside each other depend on the other part's
+    nodes; without the chain rule (Picard) the order is 1.
+    """
+    field = MixedField(read_mesh(meshes[case][0].path).mesh)
+    problem = _paper_problem(field, target, ghost)
+    x0, dx = field.vector.copy(), _direction(field, 1e-3)
+    b0, bh, Jdx, xh = (x0.duplicate() for _ in range(4))
+    orders = {}
+    try:
+        for newton in (True, False):
+            problem.residual(None, x0, b0)
+            problem.jacobian(x0, newton)
+            problem.J.mult(dx, Jdx)
+            errors = []
+            for h in 0.5 ** np.arange(0, 6):
+                x0.copy(xh)
+                xh.axpy(h, dx)
+                problem.residual(None, xh, bh)
+                bh.axpy(-1.0, b0)
+                bh.axpy(-h, Jdx)
+                errors.append(bh.norm())
+            orders[newton] = np.log2(np.array(errors[:-1]) / errors[1:])
+    finally:
+        for v in (x0, dx, b0, bh, Jdx, xh):
+            v.destroy()
+        problem.destroy()
+        field.destroy()
+    assert np.all(orders[True][-3:] >= 1.9), orders
+    assert np.all(orders[False][-3:] < 1.2), orders  # the chain rule matters
+
+
+@pytest.mark.mpi
+def test_paper_newton_converges_quadratically(meshes):
+    """Full Newton steps of the paper's method on a mixed mesh: r_k+1 ~ C r_k^2."""
+    from ufl_smooth.mixed_harmonic import solve_harmonic_mixed
+
+    field = MixedField(read_mesh(meshes["tfi-unstructured-mixed"][0].path).mesh)
+    assert solve_harmonic_mixed(field, target="neighbour", rtol=1e-10).converged
+    field.x.array[:] += _direction(field, 4e-3).array  # near the solution (cells of 0.08)
+    run = solve_harmonic_mixed(field, target="neighbour", solver="newton", rtol=1e-14,
+                               petsc_options={"snes_linesearch_type": "basic"})
+    field.destroy()
+    r = np.array([value for value in run.residual_history if value > 1e-11])
+    assert run.converged and len(r) >= 4, run.residual_history
+    constants = r[1:] / r[:-1] ** 2
+    assert constants[1:].max() <= 10 * constants[1:].min(), (r, constants)
+    order = np.log(r[-1] / r[-2]) / np.log(r[-2] / r[-3])
+    assert order >= 1.8, (r, order)
+
+
+def squares_beside_triangles(nx: int = 4, nq: int = 3, nt: int = 3, right: bool = False):
+    """Unit squares below y = 0 and a block of triangles above: nodes and cells (gmsh order).
+
+    The triangles are isosceles of base and height 1 (apex above the midpoint of the base,
+    rows offset by half a cell, slanted sides), or with ``right`` squares cut by a diagonal.
+    """
+    x, index = [], {}
+
+    def node(p):
+        key = (round(p[0], 9), round(p[1], 9))
+        if key not in index:
+            index[key] = len(x)
+            x.append(p)
+        return index[key]
+
+    quads = [[node((i, k)), node((i + 1, k)), node((i + 1, k + 1)), node((i, k + 1))]
+             for k in range(-nq, 0) for i in range(nx)]
+    triangles = []
+    for j in range(nt):
+        s, t = (0.0, 0.0) if right else (j / 2, (j + 1) / 2)
+        for i in range(nx):
+            b0, b1 = node((s + i, j)), node((s + i + 1, j))
+            t0, t1 = node((t + i, j + 1)), node((t + i + 1, j + 1))
+            triangles += ([[b0, b1, t1], [b0, t1, t0]] if right
+                          else [[b0, b1, t0], [b1, t1, t0]])
+    return np.array(x, dtype=float), {"quadrilateral": np.array(quads),
+                                      "triangle": np.array(triangles)}
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("right", [False, True])
+def test_fixed_point_squares_beside_triangles(right):
+    """Squares beside isosceles triangles of their height are the neighbour target's solution.
+
+    Every neighbour centre is then the point reflection of the own centre through the shared
+    facet (across the types after the rescaling of ``mixed_target.CROSS_TYPE``), so T = J on
+    every cell and Eq. 33 holds at the input. Squares beside right triangles are not a fixed
+    point: a right triangle's centroid is a sixth of the edge off the edge's normal.
+    """
+    from ufl_smooth.mixed import create_mixed_mesh
+
+    comm = MPI.COMM_WORLD
+    x, cells = squares_beside_triangles(right=right)
+    mesh = create_mixed_mesh(comm, x if comm.rank == 0 else None,
+                             cells if comm.rank == 0 else None, 1)
+    field = MixedField(mesh)
+    problem = _paper_problem(field)
+    b = field.vector.duplicate()
+    problem.residual(None, field.vector, b)
+    residual = b.norm()
+    b.destroy()
+    problem.destroy()
+    field.destroy()
+    result = ufl_smooth.smooth(mesh, method="paper", target="neighbour")
+    moved = np.abs(all_nodes(result.mesh) - all_nodes(mesh)).max()
+    assert result.converged and result.inverted_cells_after == 0
+    if right:  # measured: |F| = 0.445, nodes move by up to 0.218 of a cell
+        assert residual > 0.1 and moved > 0.1, (residual, moved)
+    else:
+        assert residual <= 1e-13 and moved <= 1e-12, (residual, moved)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("folded", [False, True])
+def test_paper_serial_equals_parallel(meshes, folded):
+    path = meshes["dfg-mixed"][int(folded)].path
+    _, world = _smooth(path, method="paper", target="neighbour")
+    _, alone = _smooth(path, MPI.COMM_SELF, method="paper", target="neighbour",
+                       petsc_options_prefix=f"paperself{MPI.COMM_WORLD.rank}_")
+    assert world.converged and alone.converged
+    assert world.iterations == alone.iterations
+    assert np.abs(all_nodes(world.mesh) - all_nodes(alone.mesh)).max() <= 1e-10
+
+
+@pytest.mark.parametrize("case", _marks([c for c in CASES if c not in ORDER_TWO]))
+def test_paper_method_on_mixed_corpus(meshes, case):
+    """method='paper' (neighbour target): valid from clean and folded inputs alike (order 1).
+
+    It is not "no worse": the neighbour metric lowers the worst cell of the clean recombined
+    channel from 0.636 to 0.092 (the robust method's polish lifts it to 0.767). At order 2 it
+    leaves cells inverted at their quadrature points (DECISIONS.md; the robust method then
+    drops its result).
+    """
+    for record in meshes[case]:
+        _, result = _smooth(record.path, method="paper", target="neighbour")
+        assert result.converged and result.inverted_cells_after == 0, result.shortfalls
+        assert result.target == "neighbour" and result.residual_history
+
+
+@pytest.mark.parametrize("case", _marks(CASES))
+def test_robust_with_the_paper_stage_keeps_the_contract(meshes, case):
+    """The robust method with the paper's stage: clean valid and no worse, folded valid."""
+    from ufl_smooth.mixed_smooth import smooth_mixed
+
+    clean, folded = meshes[case]
+    for record in (clean, folded):
+        source = read_mesh(record.path)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
+            result = smooth_mixed(source, paper_stage=True)
+        assert "paper" in [s["stage"] for s in result.stages]
+        assert result.converged and result.inverted_cells_after == 0, result.shortfalls
+        if record is clean:
+            before, after = (MeshQuality(**q) for q in (result.quality_before,
+                                                         result.quality_after))
+            assert not shortfalls(after, before)

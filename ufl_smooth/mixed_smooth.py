@@ -25,6 +25,10 @@ from ufl_smooth.untangle import _linear_solver
 # Whether the robust method runs the paper's stage on mixed meshes (DECISIONS.md: measured
 # with benchmarks/bench_mixed.py --paper-stage).
 ROBUST_PAPER_STAGE = False
+# ``smooth``'s defaults of the paper's options
+PAPER_DEFAULTS = {"target": "auto", "ghost": "continuous", "delta": None, "solver": "auto",
+                  "linear_solver": "auto", "rtol": 1e-6, "max_it": 50, "petsc_options": None,
+                  "monitor": None}
 
 
 @dataclasses.dataclass
@@ -101,9 +105,14 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
 
     start = time.perf_counter()
     user = getattr(mesh, "mesh", mesh)
-    harmonic = {"target": "auto", "ghost": "continuous", "delta": None, "solver": "auto",
-                "linear_solver": "auto", "rtol": 1e-6, "max_it": 50, "petsc_options": None,
-                "monitor": None} | harmonic
+    use = method == "robust" and (ROBUST_PAPER_STAGE if paper_stage is None else paper_stage)
+    given = [name for name, value in harmonic.items()
+             if name != "monitor" and not _is_default(value, PAPER_DEFAULTS[name])]
+    if method == "robust" and not use and given:
+        raise ValueError(f"{', '.join(given)}: options of the paper's stage, which the robust "
+                         "method skips on mixed meshes (paper_stage=False); use "
+                         "method='paper' or paper_stage=True")
+    harmonic = PAPER_DEFAULTS | harmonic
     check_arguments(method, harmonic["solver"], harmonic["rtol"], harmonic["max_it"])
     if not isinstance(harmonic["target"], str):
         raise ValueError("a user target (Function or callable) is not supported on mixed "
@@ -128,7 +137,6 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
                                        **harmonic)
             stages, after = [], meter()
         else:
-            use = ROBUST_PAPER_STAGE if paper_stage is None else paper_stage
             run, stages, after = _robust(
                 field, None, None, meter, before, x_input, contract, harmonic if use else None,
                 petsc_options_prefix,
@@ -167,3 +175,8 @@ def displace_boundary(field: MixedField, displacement) -> None:
     x[fixed] += u.T
     field.x.array[:] = x.ravel()
     field.to_parts()
+
+
+def _is_default(value, default) -> bool:
+    """Whether an option has its default value (a Function target never has)."""
+    return value is default or (isinstance(value, str | int | float) and value == default)
