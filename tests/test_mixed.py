@@ -643,3 +643,33 @@ def test_robust_with_the_paper_stage_keeps_the_contract(meshes, case):
             before, after = (MeshQuality(**q) for q in (result.quality_before,
                                                          result.quality_after))
             assert not shortfalls(after, before)
+
+
+def _rotate_hole(degrees: float, centre=corpus.DFG["centre"], radius=corpus.DFG["radius"]):
+    """u(x): the nodes of the channel's hole rotated about its centre, the others kept."""
+    angle = np.radians(degrees)
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+
+    def u(x):
+        r = x[:2] - np.array(centre)[:, None]
+        on_hole = np.linalg.norm(r, axis=0) <= radius * (1 + 1e-6)
+        return np.where(on_hole, rotation @ r - r, 0.0)
+
+    return u
+
+
+@pytest.mark.parametrize("case", _marks(["dfg-mixed", "dfg-mixed-p2"]))
+@pytest.mark.parametrize("degrees", [40.0, 90.0])
+def test_rotated_hole_comes_out_valid(meshes, case, degrees):
+    """The hole's boundary rotated (an ALE step): valid, the boundary where it was put."""
+    u = _rotate_hole(degrees)
+    source = read_mesh(meshes[case][0].path)
+    x0 = all_nodes(source.mesh)
+    fixed = source.mesh.fixed
+    target = x0[fixed] + u(np.vstack([x0[fixed].T, 0 * x0[fixed, 0]])).T
+    result = ufl_smooth.smooth(source, boundary_displacement=u)
+    assert result.converged and result.inverted_cells_after == 0
+    assert result.stages[0]["stage"] == "untangle"  # the rotation folded cells
+    x1 = all_nodes(result.mesh)
+    assert np.abs(x1[fixed] - target).max() <= 1e-12
+    assert np.abs(target - x0[fixed]).max() > 0.03  # the hole did turn (radius 0.05)
