@@ -9,7 +9,8 @@ run with the boundary fixed (``gmsh_optimize``'s set-up; order 1 only). ``--scal
 instead times the energy stages with LU and with CG + GAMG on the folded channel at finer
 sizes. Reported: inverted cells, worst and mean shape (mean ratio of triangles, min corner
 scaled Jacobian of quadrilaterals), minimum angle, NSF relative to the input's, time, and how
-far boundary nodes moved.
+far boundary nodes moved. ``--paper-stage`` adds the robust method with the paper's stage
+and the paper's method alone (neighbour target across triangle-quad neighbours).
 """
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
@@ -84,8 +85,13 @@ def gmsh_rank0(path: pathlib.Path, method: str) -> tuple:
                            method, 10)
 
 
-def bench(record) -> list[dict]:
-    """The input, ours and gmsh's optimisers on one mesh."""
+def bench(record, paper: bool = False) -> list[dict]:
+    """The input, ours and gmsh's optimisers on one mesh (``paper``: ours also with the stage).
+
+    With ``paper``, "ours + paper" is the robust method with the paper's stage
+    (``smooth_mixed(paper_stage=True)``) and "paper" the paper's method alone (neighbour
+    target), beside the default.
+    """
     comm = MPI.COMM_WORLD
     source = read_mesh(record.path)
     x0 = gather_mixed_coordinates(source.mesh)
@@ -101,6 +107,19 @@ def bench(record) -> list[dict]:
                  "time_s": result.wall_time_s, "boundary_moved": comm.bcast(moved),
                  "stages": [{k: s[k] for k in ("stage", "time_s", "iterations")}
                             for s in result.stages], **measure(result.mesh, before["nsf"])})
+    if paper:
+        from ufl_smooth.mixed_smooth import smooth_mixed
+
+        for name, options in (("ours + paper", {"paper_stage": True}),
+                              ("paper", {"method": "paper", "target": "neighbour"})):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
+                result = smooth_mixed(read_mesh(record.path), **options)
+            rows.append({**base, "method": name, "converged": result.converged,
+                         "time_s": result.wall_time_s,
+                         "stages": [{k: s.get(k) for k in ("stage", "time_s", "iterations",
+                                                            "kept")} for s in result.stages],
+                         **measure(result.mesh, before["nsf"])})
     for method in METHODS:
         if record.order > 1:
             rows.append({**base, "method": method, "status": "n/a: degree 2"})
@@ -115,7 +134,8 @@ def bench(record) -> list[dict]:
 
 def summary(rows: list[dict]) -> str:
     """One line per mesh: worst shape (inverted cells) and time of every method."""
-    methods = ["input", "ours", *METHODS]
+    methods = [m for m in ("input", "ours", "ours + paper", "paper", *METHODS)
+               if any(r["method"] == m for r in rows)]
     lines = ["| mesh | cells | " + " | ".join(methods) + " |",
              "|---|---|" + "---|" * len(methods)]
     for mesh in dict.fromkeys(r["mesh"] for r in rows):
@@ -162,6 +182,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--quick", action="store_true", help="coarser meshes (the tests' sizes)")
+    parser.add_argument("--paper-stage", action="store_true",
+                        help="also the robust method with the paper's stage, and paper mode")
     parser.add_argument("--scaling", type=float, nargs="+", metavar="H",
                         help="instead: the folded channel at these sizes, LU against CG + GAMG")
     args = parser.parse_args()
@@ -182,7 +204,7 @@ def main() -> None:
             records += corpus.build_pair(name, folder, **(corpus.SMALL[name] if args.quick
                                                           else {}))
         records += corpus._on_rank0(comm, build_p2, folder, 0.08 if args.quick else 0.05)
-        rows = [row for record in records for row in bench(record)]
+        rows = [row for record in records for row in bench(record, args.paper_stage)]
     if comm.rank == 0:
         for r in rows:
             print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()
