@@ -673,3 +673,22 @@ def test_rotated_hole_comes_out_valid(meshes, case, degrees):
     x1 = all_nodes(result.mesh)
     assert np.abs(x1[fixed] - target).max() <= 1e-12
     assert np.abs(target - x0[fixed]).max() > 0.03  # the hole did turn (radius 0.05)
+
+
+@pytest.mark.mpi
+def test_paper_krylov_path_agrees_with_lu(meshes):
+    """GMRES + PicardSquared on the global K (used above 20,000 unknowns) forced on a small mesh.
+
+    Measured: 5 Newton steps against LU's 4; the nodes agree to 1.4e-8 (the stop is rtol 1e-6).
+    """
+    from ufl_smooth.mixed_harmonic import solve_harmonic_mixed
+
+    nodes = {}
+    for solver in ("lu", "krylov"):
+        field = MixedField(read_mesh(meshes["dfg-mixed"][0].path).mesh)
+        run = solve_harmonic_mixed(field, target="neighbour", linear_solver=solver)
+        assert run.converged and run.inverted_cells == 0
+        nodes[solver] = all_nodes(field.mesh.with_positions(field.parts))
+        field.destroy()
+    assert run.linear_solver == "gmres-picard-squared"
+    assert np.abs(nodes["lu"] - nodes["krylov"]).max() <= 1e-6
