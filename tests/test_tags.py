@@ -11,6 +11,7 @@ from mpi4py import MPI
 
 import ufl_smooth
 from ufl_smooth.cli import main
+from ufl_smooth.coordinates import boundary_dofs, coordinate_function
 from ufl_smooth.io import MshMesh, gmsh_session, read_mesh, write_mesh
 
 CELLS = {"left": 1, "right": 2}
@@ -228,3 +229,149 @@ def test_xdmf_to_msh_carries_the_tags_as_physical_groups(files, name):
     assert _counts(again.facet_tags, again.mesh) == _expected(counts, FACETS.values())
     lengths = [_measure(again.mesh, again.facet_tags, FACETS[n]) for n in OUTER]
     assert lengths == pytest.approx([2.0, 2.0, 1.0, 1.0], abs=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3D: volume groups as cell tags, surface groups as facet tags
+
+FACETS_3D = {"bottom": 10, "top": 11, "west": 12, "east": 13, "sides": 14, "interface": 20}
+OUTER_3D = ("bottom", "top", "west", "east", "sides")
+AREAS_3D = {"bottom": 2.0, "top": 2.0, "west": 1.0, "east": 1.0, "sides": 4.0}
+
+
+def _two_cubes(path, order=1, hexahedra=False):
+    """[0, 2] x [0, 1]^2 as two unit cubes meshed by gmsh (tetrahedra, or hexahedra by
+    extruding a recombined square), with volume and surface groups; {tag: elements}."""
+    with gmsh_session() as gmsh:
+        gmsh.model.add("two cubes")
+        occ = gmsh.model.occ
+        if hexahedra:
+            squares = [(2, occ.addRectangle(x, 0, 0, 1, 1)) for x in (0, 1)]
+            occ.fragment(squares[:1], squares[1:])
+            occ.extrude(squares, 0, 0, 1, numElements=[3], recombine=True)
+            gmsh.option.setNumber("Mesh.RecombineAll", 1)
+        else:
+            occ.fragment([(3, occ.addBox(0, 0, 0, 1, 1, 1))], [(3, occ.addBox(1, 0, 0, 1, 1, 1))])
+        occ.synchronize()
+        volumes = sorted(gmsh.model.getEntities(3), key=lambda e: occ.getCenterOfMass(*e)[0])
+        for (_, volume), (name, tag) in zip(volumes, CELLS.items(), strict=True):
+            gmsh.model.addPhysicalGroup(3, [volume], tag, name)
+        surfaces = {}
+        for _, surface in gmsh.model.getEntities(2):
+            cx, cy, cz = occ.getCenterOfMass(2, surface)
+            name = ("bottom" if cz < 1e-9 else "top" if cz > 1 - 1e-9 else "west" if cx < 1e-9
+                    else "east" if cx > 2 - 1e-9 else "interface" if abs(cx - 1) < 1e-9
+                    else "sides")
+            surfaces.setdefault(name, []).append(surface)
+        for name, tag in FACETS_3D.items():
+            gmsh.model.addPhysicalGroup(2, surfaces[name], tag, name)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 0.5)
+        gmsh.model.mesh.generate(3)
+        gmsh.model.mesh.setOrder(order)
+        counts = {tag: sum(len(gmsh.model.mesh.getElements(dim, e)[1][0])
+                           for e in gmsh.model.getEntitiesForPhysicalGroup(dim, tag))
+                  for dim, tag in gmsh.model.getPhysicalGroups()}
+        gmsh.write(str(path))
+        return counts
+
+
+@pytest.fixture(scope="module")
+def files3d(tmp_path_factory):
+    comm = MPI.COMM_WORLD
+    folder = pathlib.Path(comm.bcast(str(tmp_path_factory.mktemp("tags3d")) if comm.rank == 0
+                                     else None))
+    counts = None
+    if comm.rank == 0:
+        counts = {"tets": _two_cubes(folder / "tets.msh"),
+                  "tets-p2": _two_cubes(folder / "tets-p2.msh", order=2),
+                  "hexes": _two_cubes(folder / "hexes.msh", hexahedra=True)}
+    return types.SimpleNamespace(path=folder, counts=comm.bcast(counts))
+
+
+def _check_3d_tags(mesh, cell_tags, facet_tags, counts):
+    """Tag counts as gmsh's groups, unit volumes, the outer faces' areas, the interface's."""
+    assert cell_tags.dim == 3 and facet_tags.dim == 2
+    assert _counts(cell_tags, mesh) == _expected(counts, CELLS.values())
+    assert _counts(facet_tags, mesh) == _expected(counts, FACETS_3D.values())
+    volumes = [_measure(mesh, cell_tags, t) for t in CELLS.values()]
+    assert sum(volumes) == pytest.approx(2.0, abs=1e-12)
+    areas = [_measure(mesh, facet_tags, FACETS_3D[n]) for n in OUTER_3D]
+    assert areas == pytest.approx([AREAS_3D[n] for n in OUTER_3D], abs=1e-12)
+    return volumes, _measure(mesh, facet_tags, FACETS_3D["interface"], interior=True)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", ["tets", "tets-p2", "hexes"])
+def test_3d_physical_groups_become_tags_and_survive_smoothing(files3d, name):
+    """Volume groups are cell tags, surface groups facet tags (read on 1 or 2 ranks); on the
+    smoothed mesh (the same topology; order 2: the input) and in its .xdmf they tag the same
+    entities."""
+    source = read_mesh(files3d.path / f"{name}.msh")
+    counts = files3d.counts[name]
+    assert source.cell_tags.name == "cell_tags" and source.facet_tags.name == "facet_tags"
+    assert source.physical_groups == {**{n: (3, t) for n, t in CELLS.items()},
+                                      **{n: (2, t) for n, t in FACETS_3D.items()}}
+    volumes, interface = _check_3d_tags(source.mesh, source.cell_tags, source.facet_tags, counts)
+    assert volumes == pytest.approx([1.0, 1.0], abs=1e-12) and interface == pytest.approx(1.0)
+    smoothed = source.mesh
+    if name != "tets-p2":  # the paper's method, fast (the contract is tested elsewhere)
+        result = ufl_smooth.smooth(source.mesh, method="paper")
+        assert result.converged and result.inverted_cells_after == 0
+        smoothed = result.mesh
+        moved = np.abs(smoothed.geometry.x - source.mesh.geometry.x).max(initial=0)
+        assert source.mesh.comm.allreduce(moved, op=MPI.MAX) > 1e-3
+    out = files3d.path / f"{name}-{MPI.COMM_WORLD.size}-smoothed.xdmf"
+    write_mesh(source, smoothed, out)
+    mesh, cell_tags, facet_tags = _read_with_dolfinx(out)
+    _check_3d_tags(mesh, cell_tags, facet_tags, counts)
+    again = read_mesh(out)  # the project's reader takes 3D tags from .xdmf too
+    _check_3d_tags(again.mesh, again.cell_tags, again.facet_tags, counts)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("name", ["tets", "tets-p2"])
+def test_3d_xdmf_to_msh_carries_the_tags_as_physical_groups(files3d, name):
+    """.msh -> .xdmf -> .msh (a new file, facets as triangles of 3 or 6 nodes) keeps them."""
+    size = MPI.COMM_WORLD.size
+    first = files3d.path / f"to-msh-{name}{size}.xdmf"
+    second = files3d.path / f"to-msh-{name}{size}.msh"
+    source = read_mesh(files3d.path / f"{name}.msh")
+    write_mesh(source, source.mesh, first)
+    middle = read_mesh(first)
+    write_mesh(middle, middle.mesh, second)
+    again = read_mesh(second)
+    _check_3d_tags(again.mesh, again.cell_tags, again.facet_tags, files3d.counts[name])
+
+
+@pytest.mark.mpi
+def test_3d_facet_tags_choose_the_boundary_that_moves(files3d):
+    """The facets tagged ``top`` move by 0.1 in z (a Function on their dofs, as in a mesh
+    motion); the rest of the boundary stays, the interior follows, no cell inverts."""
+    source = read_mesh(files3d.path / "tets.msh")
+    mesh = source.mesh
+    X = coordinate_function(mesh)
+    V = X.function_space
+    top = dolfinx.fem.locate_dofs_topological(V, 2, source.facet_tags.find(FACETS_3D["top"]))
+    u = dolfinx.fem.Function(V)
+    u.x.array.reshape(-1, 3)[top, 2] = 0.1
+    result = ufl_smooth.smooth(mesh, boundary_displacement=u)
+    assert result.converged and result.inverted_cells_after == 0
+    shift = (result.coordinates.x.array - X.x.array).reshape(-1, 3)
+    kept = np.setdiff1d(boundary_dofs(X) // 3, top)
+    assert len(kept) > 0
+    error = max(np.abs(shift[top] - [0, 0, 0.1]).max(initial=0),
+                np.abs(shift[kept]).max(initial=0))
+    assert mesh.comm.allreduce(error, op=MPI.MAX) <= 1e-12
+    interior = np.setdiff1d(np.arange(len(shift)), boundary_dofs(X) // 3)
+    moved = np.abs(shift[interior]).max(initial=0)
+    assert mesh.comm.allreduce(moved, op=MPI.MAX) > 1e-3  # the interior followed
+    volume = [_measure(result.mesh, source.cell_tags, t) for t in CELLS.values()]
+    assert sum(volume) == pytest.approx(2.2, abs=1e-12)
+    assert _measure(result.mesh, source.facet_tags, FACETS_3D["top"]) == pytest.approx(2.0)
+
+
+@pytest.mark.mpi
+def test_3d_sliding_is_refused_in_one_line(files3d):
+    source = read_mesh(files3d.path / "tets.msh")
+    with pytest.raises(ValueError, match="2D meshes only"):
+        ufl_smooth.smooth(source.mesh, sliding=True, facet_tags=source.facet_tags)

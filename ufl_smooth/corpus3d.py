@@ -49,6 +49,7 @@ from ufl_smooth.meshes import create_mesh, fold_vertices
 CORNERS = {"tetrahedron": 4, "hexahedron": 8}
 PLATE_HOLES = [(0.55, 0.5, 0.2), (1.4, 0.45, 0.25)]  # (x, y, r) in the 2 x 1 plate
 CAVITY = (0.6, 0.5, 0.5, 0.22)  # the boolean solid's spherical cavity (x, y, z, r)
+BORE = (1.4, 0.5, 0.12)  # and its bore along z (x, y, r)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -91,6 +92,15 @@ def _radius_names(inner: float) -> Callable:
     def names(box, domain_box, tol: float = 1e-5) -> str:
         return "inner" if max(np.abs(box)) <= inner + tol else "outer"
     return names
+
+
+def _solid_names(box, domain_box, tol: float = 1e-3) -> str:
+    """``cavity`` (in the sphere's box), ``bore`` (in the bore's x, y box) or ``outer``."""
+    x, y, z, r = CAVITY
+    if np.all(np.abs(np.array(box) - [x, y, z, x, y, z]) <= r + tol):
+        return "cavity"
+    bore = np.array([BORE[0] - BORE[2], BORE[1] - BORE[2], BORE[0] + BORE[2], BORE[1] + BORE[2]])
+    return "bore" if np.all(np.abs(np.take(box, [0, 1, 3, 4]) - bore) <= tol) else "outer"
 
 
 def _ball_names(box, domain_box, tol: float = 1e-5) -> str:
@@ -136,7 +146,7 @@ def boolean_solid(gmsh, h: float = 0.2) -> dict:
     boss = occ.addCylinder(1.4, 0.5, 1.0, 0.0, 0.0, 0.4, 0.3)
     (solid,), _ = occ.fuse([(3, box)], [(3, boss)])
     cavity = occ.addSphere(*CAVITY)
-    bore = occ.addCylinder(1.4, 0.5, -0.1, 0.0, 0.0, 1.6, 0.12)
+    bore = occ.addCylinder(BORE[0], BORE[1], -0.1, 0.0, 0.0, 1.6, BORE[2])
     occ.cut([solid], [(3, cavity), (3, bore)])
     occ.synchronize()
     x, y, z, r = CAVITY
@@ -152,7 +162,7 @@ def boolean_solid(gmsh, h: float = 0.2) -> dict:
     _background(gmsh, threshold)
     _size_from_fields_only(gmsh)
     gmsh.model.mesh.generate(3)
-    _physical_groups(gmsh, _box_names)
+    _physical_groups(gmsh, _solid_names)
     return {"sphere": CAVITY}
 
 

@@ -5,7 +5,8 @@ an error on the rank that writes is raised on every rank.
 
 Tags (:class:`MshMesh`'s ``cell_tags`` and ``facet_tags``, named so in every file):
 
-- .msh in: from the 2D (cells) and 1D (facets) physical groups, as ``model_to_mesh`` makes them;
+- .msh in: from the physical groups of the cells' dimension (cells) and of one less (facets),
+  as ``model_to_mesh`` makes them (2D and 1D groups of a 2D mesh, 3D and 2D of a 3D one);
   .msh out from .msh in: the input's physical groups themselves (the file is the input's).
 - .xdmf in and out: the MeshTags Grids ``cell_tags`` and ``facet_tags`` beside the Grid
   ``mesh``, read by ``XDMFFile.read_meshtags``.
@@ -29,6 +30,7 @@ from ufl_smooth.io.msh import (
     gmsh_session,
     model_arrays,
     read_msh,
+    tag_names,
     write_msh,
     write_new_msh,
 )
@@ -39,7 +41,8 @@ SUFFIXES = (".msh", ".xdmf", ".bp")
 __all__ = [
     "GMSH_CELLS", "SUFFIXES", "TAG_NAMES", "MeshFileError", "MshMesh", "atomic_folder",
     "atomic_path", "carried_tags", "gather_coordinates", "gmsh_session", "model_arrays",
-    "on_rank_zero", "read_mesh", "read_msh", "write_mesh", "write_msh", "write_new_msh",
+    "on_rank_zero", "read_mesh", "read_msh", "tag_names", "write_mesh", "write_msh",
+    "write_new_msh",
 ]
 
 
@@ -77,4 +80,5 @@ def write_mesh(source: MshMesh, mesh: dolfinx.mesh.Mesh, path: str | os.PathLike
         write_msh(source, mesh, path)
     else:
         tags = carried_tags(source, mesh)
-        write_new_msh(mesh, path, cell_tags=tags.get(2), facet_tags=tags.get(1))
+        tdim = mesh.topology.dim
+        write_new_msh(mesh, path, cell_tags=tags.get(tdim), facet_tags=tags.get(tdim - 1))

@@ -1,13 +1,13 @@
 """gmsh .msh input and output that keep nodes, cells, node numbering and physical groups.
 
 The file is read with the gmsh API on rank 0: every 2D cell, whatever its physical groups, or
-every 3D cell if the file has any (tetrahedra of 4 or 10 nodes, hexahedra of 8 or 27 nodes;
-the physical groups of a 3D file are kept in the file written, not read as tags yet).
+every 3D cell if the file has any (tetrahedra of 4 or 10 nodes, hexahedra of 8 or 27 nodes).
 The physical groups become dolfinx tags as :func:`dolfinx.io.gmsh.model_to_mesh` makes them:
-``cell_tags`` (2D groups) and ``facet_tags`` (1D groups), distributed to the ranks that own
-the entities. A cell in no 2D group has no tag; an element in several groups of its dimension
-keeps the lowest tag; 1D elements that are not edges of the 2D cells, and 0D groups, are left
-out.
+``cell_tags`` (groups of the cells' dimension: 2D, or 3D in a 3D file) and ``facet_tags``
+(groups of one dimension less: 1D, or 2D in a 3D file), distributed to the ranks that own
+the entities. A cell in no group of its dimension has no tag; an element in several groups
+of its dimension keeps the lowest tag; facet elements that are not facets of the cells
+(or of another shape), and groups of lower dimensions, are left out.
 Writing reopens the input, moves its nodes and saves it, so everything but the coordinates is
 the input's own; the file is written to a temporary name and renamed (never half-written).
 """
@@ -30,8 +30,16 @@ GMSH_CELLS = {2: ("triangle", 1), 3: ("quadrilateral", 1), 9: ("triangle", 2),
               5: ("hexahedron", 1), 12: ("hexahedron", 2)}
 
 
-# The tags' names in MshMesh and in the files written (dolfinx.io.gmsh.MeshData's names)
+# The tags' names in MshMesh and in the files written (dolfinx.io.gmsh.MeshData's names), by
+# the dimension of the entities they tag: TAG_NAMES for 2D meshes, tag_names(tdim) for any.
 TAG_NAMES = {2: "cell_tags", 1: "facet_tags"}
+# Vertices of a facet of each cell
+FACET_VERTICES = {"triangle": 2, "quadrilateral": 2, "tetrahedron": 3, "hexahedron": 4}
+
+
+def tag_names(tdim: int) -> dict[int, str]:
+    """``{tdim: "cell_tags", tdim - 1: "facet_tags"}``: the tags' names by entity dimension."""
+    return {tdim: "cell_tags", tdim - 1: "facet_tags"}
 
 
 class MeshFileError(ValueError):
@@ -90,29 +98,35 @@ def _read_rank0(path: pathlib.Path):
     with gmsh_session() as gmsh:
         open_msh(gmsh, path)
         arrays = model_arrays(gmsh, path)
-        if arrays[3] in ("tetrahedron", "hexahedron"):
-            return arrays, (None, None, {})  # 3D physical groups: not read as tags yet
-        return arrays, model_groups(gmsh, arrays[0])
+        cell = arrays[3]
+        tdim = 3 if cell in ("tetrahedron", "hexahedron") else 2
+        return arrays, model_groups(gmsh, arrays[0], tdim, FACET_VERTICES[cell])
 
 
-def model_groups(gmsh, node_tags: np.ndarray) -> tuple[np.ndarray | None, tuple | None, dict]:
+def model_groups(gmsh, node_tags: np.ndarray, tdim: int = 2, facet_vertices: int = 2
+                 ) -> tuple[np.ndarray | None, tuple | None, dict]:
     """The physical groups of the current model on the mesh :func:`model_arrays` makes.
 
     Args:
         gmsh: The gmsh module, with the model current.
         node_tags: The sorted gmsh node tags of the mesh's nodes (:func:`model_arrays`' first).
+        tdim: The cells' dimension (2 or 3).
+        facet_vertices: The vertices of a facet of the cells (2, or 3 for tetrahedra, 4 for
+            hexahedra): facet elements of another shape are left out.
 
     Returns:
-        ``(cells, facets, groups)``: the 2D physical tag of each cell (-1: none; gmsh's physical
-        tags are positive), or None without 2D groups; ``(vertices, values)``, the facets of
-        the 1D groups as two rows of the mesh's node array and their tags, or None without 1D
-        groups; the named physical groups ``{name: (dim, tag)}``. An element in several groups
-        of its dimension has the lowest tag.
+        ``(cells, facets, groups)``: the physical tag of each cell from the groups of dimension
+        ``tdim`` (-1: none; gmsh's physical tags are positive), or None without such groups;
+        ``(vertices, values)``, the facets of the groups of dimension ``tdim - 1`` as rows of
+        the mesh's node array (their vertices) and their tags, or None without such groups;
+        the named physical groups ``{name: (dim, tag)}``. An element in several groups of its
+        dimension has the lowest tag.
     """
     import dolfinx.io.gmsh
 
     physical = sorted(gmsh.model.getPhysicalGroups(), key=lambda group: group[1])
-    groups, found = {}, {1: [], 2: []}
+    fdim = tdim - 1
+    groups, found = {}, {fdim: [], tdim: []}
     for dim, tag in physical:
         name = gmsh.model.getPhysicalName(dim, tag)
         if name:
@@ -120,8 +134,11 @@ def model_groups(gmsh, node_tags: np.ndarray) -> tuple[np.ndarray | None, tuple 
         for entity in gmsh.model.getEntitiesForPhysicalGroup(dim, tag) if dim in found else []:
             types, elements, nodes = gmsh.model.mesh.getElements(dim, int(entity))
             for gmsh_type, ids, enodes in zip(types, elements, nodes, strict=True):
-                count = gmsh.model.mesh.getElementProperties(gmsh_type)[3]
-                found[dim].append((ids, enodes.reshape(-1, count)[:, :2], tag))
+                properties = gmsh.model.mesh.getElementProperties(gmsh_type)
+                count, vertices = properties[3], properties[5]
+                if dim == fdim and vertices != facet_vertices:
+                    continue  # not the shape of the cells' facets
+                found[dim].append((ids, enodes.reshape(-1, count)[:, :vertices], tag))
     ids, values, nodes = {}, {}, {}
     for dim, pieces in found.items():
         ids[dim], first = np.unique(  # groups in tag order: the first, lowest, tag wins
@@ -129,21 +146,22 @@ def model_groups(gmsh, node_tags: np.ndarray) -> tuple[np.ndarray | None, tuple 
             return_index=True)
         values[dim] = np.concatenate([np.full(len(p[0]), p[2], dtype=np.int32) for p in pieces]
                                      or [np.empty(0, dtype=np.int32)])[first]
+        width = facet_vertices if dim == fdim else 1
         nodes[dim] = np.concatenate([p[1] for p in pieces]
-                                    or [np.empty((0, 2), dtype=np.uint64)])[first]
+                                    or [np.empty((0, width), dtype=np.uint64)])[first]
     cells = None
-    if any(d == 2 for d, _ in physical):
-        _, (all_ids, *_), _ = gmsh.model.mesh.getElements(dim=2)  # model_arrays' cell order
+    if any(d == tdim for d, _ in physical):
+        _, (all_ids, *_), _ = gmsh.model.mesh.getElements(dim=tdim)  # model_arrays' order
         order = np.argsort(all_ids)
-        where = np.minimum(np.searchsorted(all_ids, ids[2], sorter=order), len(order) - 1)
-        ours = all_ids[order[where]] == ids[2]
+        where = np.minimum(np.searchsorted(all_ids, ids[tdim], sorter=order), len(order) - 1)
+        ours = all_ids[order[where]] == ids[tdim]
         cells = np.full(len(all_ids), -1, dtype=np.int32)
-        cells[order[where[ours]]] = values[2][ours]
+        cells[order[where[ours]]] = values[tdim][ours]
     facets = None
-    if any(d == 1 for d, _ in physical):
-        rows = np.minimum(np.searchsorted(node_tags, nodes[1]), len(node_tags) - 1)
-        known = np.all(node_tags[rows] == nodes[1], axis=1)  # not a 1D element off the cells
-        facets = (rows[known].astype(np.int64), values[1][known])
+    if any(d == fdim for d, _ in physical):
+        rows = np.minimum(np.searchsorted(node_tags, nodes[fdim]), len(node_tags) - 1)
+        known = np.all(node_tags[rows] == nodes[fdim], axis=1)  # not an element off the cells
+        facets = (rows[known].astype(np.int64), values[fdim][known])
     return cells, facets, groups
 
 
@@ -224,7 +242,8 @@ def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMes
         tags, x, cells = arrays[:3]
     else:
         tags, x, cells = None, np.empty((0, 2)), np.empty((0, 0), dtype=np.int64)
-        facets = (np.empty((0, 2), dtype=np.int64), np.empty(0, dtype=np.int32))
+        facets = (np.empty((0, FACET_VERTICES[cell]), dtype=np.int64),
+                  np.empty(0, dtype=np.int32))
     mesh = create_mesh(comm, cells, x, cell, degree)
     cell_tags = _scatter_cell_tags(mesh, cell_values) if has_cells else None
     facet_tags = _distribute_facet_tags(mesh, *facets) if has_facets else None
@@ -237,23 +256,25 @@ def _scatter_cell_tags(mesh: dolfinx.mesh.Mesh, values: np.ndarray | None) -> do
     pieces = mesh.comm.gather(index, root=0)
     local = mesh.comm.scatter(None if values is None else [values[i] for i in pieces], root=0)
     cells = np.flatnonzero(local != -1).astype(np.int32)
-    tags = dolfinx.mesh.meshtags(mesh, 2, cells, local[cells])
-    tags.name = TAG_NAMES[2]
+    tdim = mesh.topology.dim
+    tags = dolfinx.mesh.meshtags(mesh, tdim, cells, local[cells])
+    tags.name = tag_names(tdim)[tdim]
     return tags
 
 
 def _distribute_facet_tags(mesh: dolfinx.mesh.Mesh, vertices: np.ndarray,
                            values: np.ndarray) -> dolfinx.mesh.MeshTags:
-    """Tags of facets given by two rows of the mesh's input nodes, on their owners."""
+    """Tags of facets given by their vertices (rows of the mesh's input nodes), on their owners."""
     import dolfinx.graph
     import dolfinx.io
 
-    mesh.topology.create_connectivity(1, 2)
-    local, local_values = dolfinx.io.distribute_entity_data(mesh, 1, vertices, values)
+    fdim = mesh.topology.dim - 1
+    mesh.topology.create_connectivity(fdim, fdim + 1)
+    local, local_values = dolfinx.io.distribute_entity_data(mesh, fdim, vertices, values)
     tags = dolfinx.mesh.meshtags_from_entities(
-        mesh, 1, dolfinx.graph.adjacencylist(local), local_values.astype(np.int32, copy=False)
+        mesh, fdim, dolfinx.graph.adjacencylist(local), local_values.astype(np.int32, copy=False)
     )
-    tags.name = TAG_NAMES[1]
+    tags.name = tag_names(fdim + 1)[fdim]
     return tags
 
 
@@ -333,9 +354,10 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
                   cell_tags=None, facet_tags=None) -> None:
     """Write a dolfinx mesh as a new .msh file.
 
-    Without tags: one discrete surface in the physical group ``physical``. With ``cell_tags``
-    (and ``facet_tags``), one discrete surface (curve) per tag value, each its physical group
-    of that value; untagged cells go into the group ``physical``.
+    Without tags: one discrete surface (volume, in 3D) in the physical group ``physical``.
+    With ``cell_tags`` (and ``facet_tags``), one discrete surface or volume (curve or surface)
+    per tag value, each its physical group of that value; untagged cells go into the group
+    ``physical``.
     """
     import dolfinx.io.gmsh
 
@@ -344,8 +366,8 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
     cells, cell_values = _gathered_entities(mesh, tdim, cell_tags, default=physical)
     facets = (None, None)
     if facet_tags is not None:
-        mesh.topology.create_connectivity(1, 2)
-        facets = _gathered_entities(mesh, 1, facet_tags)
+        mesh.topology.create_connectivity(tdim - 1, tdim)
+        facets = _gathered_entities(mesh, tdim - 1, facet_tags)
 
     def write() -> None:
         cell, degree = mesh.basix_cell().name, mesh.geometry.cmaps[0].degree
@@ -368,17 +390,33 @@ def write_new_msh(mesh: dolfinx.mesh.Mesh, path: str | os.PathLike, physical: in
                                                   (group[:, inverse] + 1).ravel())
                 gmsh.model.addPhysicalGroup(tdim, [surface], int(value))
             if facets[0] is not None:
-                line_type = 1 if degree == 1 else 8  # 2- and 3-node lines, vertices first
+                facet_type, facet_order = _gmsh_facet_type(cell, degree, facets[0].shape[1])
                 for value in np.unique(facets[1]):
-                    curve = gmsh.model.addDiscreteEntity(1)
+                    entity = gmsh.model.addDiscreteEntity(tdim - 1)
                     group = facets[0][facets[1] == value]
                     elements = np.arange(next_element, next_element + len(group))
                     next_element += len(group)
-                    gmsh.model.mesh.addElementsByType(curve, line_type, elements,
-                                                      (group + 1).ravel())
-                    gmsh.model.addPhysicalGroup(1, [curve], int(value))
+                    gmsh.model.mesh.addElementsByType(entity, facet_type, elements,
+                                                      (group[:, facet_order] + 1).ravel())
+                    gmsh.model.addPhysicalGroup(tdim - 1, [entity], int(value))
             gmsh.write(str(tmp))
 
     on_rank_zero(mesh.comm, write)
 
 
+
+
+def _gmsh_facet_type(cell: str, degree: int, nodes: int) -> tuple[int, np.ndarray]:
+    """The gmsh element type of ``cell``'s facets and the order of dolfinx's facet nodes in it.
+
+    Lines of 2 and 3 nodes have the vertices first in both numberings; triangles and
+    quadrilaterals (3D cells' facets) are permuted as :func:`dolfinx.io.gmsh.cell_perm_array`.
+    """
+    import dolfinx.io.gmsh
+
+    if cell in ("triangle", "quadrilateral"):
+        return (1 if degree == 1 else 8), np.arange(nodes)
+    facet = "triangle" if cell == "tetrahedron" else "quadrilateral"
+    gmsh_type = {v: k for k, v in GMSH_CELLS.items()}[(facet, degree)]
+    perm = dolfinx.io.gmsh.cell_perm_array(dolfinx.mesh.to_type(facet), nodes)
+    return gmsh_type, np.argsort(perm)

@@ -20,7 +20,7 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.io.files import atomic_folder
-from ufl_smooth.io.msh import TAG_NAMES, MeshFileError, MshMesh
+from ufl_smooth.io.msh import MeshFileError, MshMesh, tag_names
 from ufl_smooth.meshes import with_planar_geometry
 from ufl_smooth.parallel import any_rank
 
@@ -38,7 +38,7 @@ def _grid_names(path: pathlib.Path, comm: MPI.Comm) -> list[str]:
 
 
 def read_xdmf(path: pathlib.Path, comm: MPI.Comm) -> MshMesh:
-    """A 2D or 3D mesh from an XDMF file, ghosted by shared facets, and its tags (2D only).
+    """A 2D or 3D mesh from an XDMF file, ghosted by shared facets, and its tags.
 
     The Grids ``cell_tags`` and ``facet_tags`` become ``cell_tags`` and ``facet_tags``; the
     mesh has no gmsh node tags.
@@ -51,24 +51,25 @@ def read_xdmf(path: pathlib.Path, comm: MPI.Comm) -> MshMesh:
         with dolfinx.io.XDMFFile(comm, str(path), "r") as xdmf:
             mesh = xdmf.read_mesh(ghost_mode=dolfinx.mesh.GhostMode.shared_facet)
             mesh.topology.create_connectivity(mesh.topology.dim - 1, mesh.topology.dim)
-            for dim, name in TAG_NAMES.items() if mesh.topology.dim == 2 else ():
+            for dim, name in tag_names(mesh.topology.dim).items():
                 if name in names:
                     tags[dim] = xdmf.read_meshtags(mesh, name)
     except Exception as error:
         message = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise MeshFileError(f"{path}: not a readable XDMF mesh ({message})") from None
-    if mesh.topology.dim == 3:  # 3D: the mesh alone (tags are not read in 3D yet)
-        return MshMesh(mesh, None, path)
+    tdim = mesh.topology.dim
+    for dim, name in tag_names(tdim).items():
+        if dim in tags and tags[dim].dim != dim:
+            raise MeshFileError(f"{path}: the Grid '{name}' tags {tags[dim].dim}D entities, "
+                                f"not {'cells' if dim == tdim else 'facets'}")
+    if tdim == 3:
+        return MshMesh(mesh, None, path, tags.get(3), tags.get(2))
     if mesh.geometry.dim == 3 and comm.allreduce(
         np.abs(mesh.geometry.x[:, 2]).max(initial=0.0), op=MPI.MAX
     ) > 0.0:
         raise MeshFileError(f"{path}: nodes are not in the plane z = 0; a 2D mesh is needed")
-    if mesh.topology.dim != 2:
-        raise MeshFileError(f"{path}: a {mesh.topology.dim}D mesh; ufl-smooth smooths 2D meshes")
-    for dim, name in TAG_NAMES.items():
-        if dim in tags and tags[dim].dim != dim:
-            raise MeshFileError(f"{path}: the Grid '{name}' tags {tags[dim].dim}D entities, "
-                                f"not {'cells' if dim == 2 else 'facets'}")
+    if tdim != 2:
+        raise MeshFileError(f"{path}: a {tdim}D mesh; ufl-smooth smooths 2D and 3D meshes")
     # XDMF stores z = 0 as a third coordinate; the smoother works on 2D geometry.
     planar = with_planar_geometry(mesh, mesh.geometry.x)
     tags = {dim: _tags_on(planar, t) for dim, t in tags.items()}
@@ -76,11 +77,11 @@ def read_xdmf(path: pathlib.Path, comm: MPI.Comm) -> MshMesh:
 
 
 def _tags_on(mesh: dolfinx.mesh.Mesh, tags: dolfinx.mesh.MeshTags) -> dolfinx.mesh.MeshTags:
-    """``tags`` (on ``mesh``'s topology) as tags of ``mesh``, named by ``TAG_NAMES``."""
+    """``tags`` (on ``mesh``'s topology) as tags of ``mesh``, named by ``tag_names``."""
     if tags.dim != mesh.topology.dim:
         mesh.topology.create_connectivity(tags.dim, mesh.topology.dim)
     carried = dolfinx.mesh.meshtags(mesh, tags.dim, tags.indices, tags.values)
-    carried.name = TAG_NAMES[tags.dim]
+    carried.name = tag_names(mesh.topology.dim)[tags.dim]
     return carried
 
 
@@ -105,7 +106,7 @@ def carried_tags(source: MshMesh, mesh: dolfinx.mesh.Mesh) -> dict[int, dolfinx.
     tags = {t.dim: t for t in (source.cell_tags, source.facet_tags) if t is not None}
     if not tags:
         return {}
-    if not _same_topology(source.mesh, mesh, sorted({2, *tags})):
+    if not _same_topology(source.mesh, mesh, sorted({mesh.topology.dim, *tags})):
         warnings.warn("the mesh written has not the input's topology: its tags are left out",
                       stacklevel=3)
         return {}
@@ -115,9 +116,9 @@ def carried_tags(source: MshMesh, mesh: dolfinx.mesh.Mesh) -> dict[int, dolfinx.
 def _cell_field(mesh: dolfinx.mesh.Mesh, tags: dolfinx.mesh.MeshTags) -> dolfinx.fem.Function:
     """The cell tags as a DG0 function named ``cell_tags`` (NaN on untagged cells)."""
     V = dolfinx.fem.functionspace(mesh, ("DG", 0))
-    field = dolfinx.fem.Function(V, name=TAG_NAMES[2])
+    field = dolfinx.fem.Function(V, name="cell_tags")
     field.x.array[:] = np.nan
-    owned = tags.indices < mesh.topology.index_map(2).size_local
+    owned = tags.indices < mesh.topology.index_map(mesh.topology.dim).size_local
     field.x.array[V.dofmap.list[tags.indices[owned], 0]] = tags.values[owned]
     field.x.scatter_forward()
     return field
@@ -141,11 +142,12 @@ def write_xdmf_or_vtx(mesh: dolfinx.mesh.Mesh, path: pathlib.Path,
                 xdmf.write_mesh(mesh)
                 geometry = f"/Xdmf/Domain/Grid[@Name='{mesh.name}']/Geometry"
                 for dim in sorted(tags, reverse=True):
-                    tags[dim].name = TAG_NAMES[dim]
+                    tags[dim].name = tag_names(mesh.topology.dim)[dim]
                     xdmf.write_meshtags(tags[dim], mesh.geometry, geometry_xpath=geometry)
-        elif 2 in tags:
+        elif mesh.topology.dim in tags:
             with dolfinx.io.VTXWriter(mesh.comm, str(folder / path.name),
-                                      _cell_field(mesh, tags[2]), engine="BP4") as vtx:
+                                      _cell_field(mesh, tags[mesh.topology.dim]),
+                                      engine="BP4") as vtx:
                 vtx.write(0.0)
         else:
             with dolfinx.io.VTXWriter(mesh.comm, str(folder / path.name), mesh,
