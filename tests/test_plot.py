@@ -107,7 +107,8 @@ def test_order_two_cells_are_drawn_curved(folder, name):
 
 @pytest.mark.serial
 def test_no_global_matplotlib_state(tmp_path):
-    """Importing and drawing keep the caller's backend, and pyplot is never imported."""
+    """Importing and drawing (2D and 3D) keep the caller's backend, and pyplot is never
+    imported."""
     script = f"""
 import sys
 import matplotlib
@@ -116,6 +117,8 @@ import ufl_smooth.plot
 from ufl_smooth import gallery
 mesh = gallery.perturbed_square(5)
 ufl_smooth.plot.before_after(mesh, mesh, {str(tmp_path / "p.png")!r}, dpi=30)
+cube = gallery.perturbed_cube(3)
+ufl_smooth.plot.before_after(cube, cube, {str(tmp_path / "c.png")!r}, dpi=30)
 assert matplotlib.get_backend() == backend == "svg", (backend, matplotlib.get_backend())
 assert "matplotlib.pyplot" not in sys.modules
 print("ok")
@@ -139,6 +142,60 @@ def test_cli_plot_size_and_dpi(folder):
     size = MPI.COMM_WORLD.size
     source, out, plot = (folder / f"cli{size}{s}" for s in (".msh", "-out.msh", ".png"))
     write_new_msh(gallery.swan(11), source)
+    assert main([str(source), "-o", str(out), "-q", "--plot", str(plot),
+                 "--plot-size", "6x4.5", "--dpi", "50"]) == 0
+    MPI.COMM_WORLD.barrier()
+    assert png_size(plot) == (300, 225)
+
+
+# ---------------------------------------------------------------------------------------------
+# 3D: the boundary surface and a view clipped through the worst cell (ufl_smooth.plot3d)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(("cell", "order", "faces_per_square"),
+                         [("hexahedron", 1, 1), ("tetrahedron", 1, 2), ("tetrahedron", 2, 2)])
+def test_3d_boundary_and_clipped_views(folder, cell, order, faces_per_square):
+    """The boundary view has the cube's 6 (n - 1)^2 squares (two triangles each for Kuhn
+    tetrahedra), all on the cube's faces; the clipped view cuts through the worst cell, which
+    is the inverted one and is drawn red; the picture has the asked size."""
+    from ufl_smooth.coordinates import coordinate_function
+    from ufl_smooth.orientation import mesh_orientation
+    from ufl_smooth.plot3d import gather_solid
+    from ufl_smooth.quality import count_inverted
+
+    n = 5
+    mesh = gallery.perturbed_cube(n, cell, 0.15, order=order, folds=1 if order == 1 else 0)
+    X = coordinate_function(mesh)
+    orientation = mesh_orientation(X)
+    inverted = count_inverted(X, orientation)
+    assert (inverted > 0) == (order == 1)
+    solid = gather_solid(mesh, orientation)
+    path = folder / f"solid-{cell}{order}-{MPI.COMM_WORLD.size}.png"
+    before_after(mesh, mesh, path, colour=True, size=(6, 5), dpi=40)
+    MPI.COMM_WORLD.barrier()
+    assert png_size(path) == (240, 200)
+    if MPI.COMM_WORLD.rank != 0:
+        assert solid is None
+        return
+    assert len(solid.quality) == mesh.topology.index_map(3).size_global
+    polygons, owner = solid.boundary()
+    assert len(polygons) == 6 * (n - 1) ** 2 * faces_per_square
+    on_a_side = np.any(np.all(np.isclose(polygons, 0.0) | np.isclose(polygons, 1.0), axis=1),
+                       axis=1)
+    assert on_a_side.all()
+    cut, cut_owner, x_c = solid.clipped()
+    worst = solid.worst()
+    assert worst in cut_owner and x_c == pytest.approx(solid.centres[worst, 0])
+    assert np.all(solid.centres[cut_owner, 0] <= x_c)
+    assert solid.inverted[worst] == (inverted > 0)
+
+
+@pytest.mark.mpi
+def test_cli_plot_of_a_3d_mesh(folder):
+    size = MPI.COMM_WORLD.size
+    source, out, plot = (folder / f"cli3d{size}{s}" for s in (".msh", "-out.msh", ".png"))
+    write_new_msh(gallery.perturbed_cube(5, "tetrahedron", 0.15, folds=2), source)
     assert main([str(source), "-o", str(out), "-q", "--plot", str(plot),
                  "--plot-size", "6x4.5", "--dpi", "50"]) == 0
     MPI.COMM_WORLD.barrier()

@@ -211,9 +211,6 @@ def run_smooth(argv: list[str]) -> int:
     source = read_mesh(args.input)
     if hasattr(source.mesh, "parts"):  # a mixed triangle/quadrilateral mesh
         _check_mixed_options(args, output)
-    elif args.plot is not None and source.mesh.topology.dim == 3:
-        raise CliError("--plot draws 2D meshes; this mesh is 3D (write .xdmf or .bp for "
-                       "ParaView)")
     with warnings.catch_warnings():  # the CLI reports a failure itself
         warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
         warnings.simplefilter("ignore", DeprecationWarning)

@@ -6,7 +6,8 @@ its backend). The figure follows the domain's aspect ratio; each mesh gets a ful
 close-up of its worst cells (inverted first, then lowest scaled Jacobian). Higher-order cells
 are drawn with their curved edges, sampled from the cell's own Lagrange map.
 
-The cell outlines are gathered on rank 0, which draws; other ranks draw nothing.
+The cell outlines are gathered on rank 0, which draws; other ranks draw nothing. 3D meshes are
+drawn by :mod:`ufl_smooth.plot3d` (the boundary surface and a clipped view).
 """
 
 import dataclasses
@@ -210,6 +211,9 @@ def before_after(before: dolfinx.mesh.Mesh, after: dolfinx.mesh.Mesh, path, titl
                  orientation=None, colour=False, size=None, dpi=120) -> None:
     """Save the two meshes, each with a close-up of its worst cells, as a PNG (collective).
 
+    3D meshes get their boundary and a view clipped through the worst cell instead
+    (:mod:`ufl_smooth.plot3d`).
+
     ``orientation`` is the input's, per cell (it decides which cells count as inverted in
     both). ``size`` is (width, height) in inches: by default the figure fits in
     ``DEFAULT_BOX`` with the domain's aspect ratio; ``dpi`` is the resolution, so the PNG is
@@ -218,6 +222,14 @@ def before_after(before: dolfinx.mesh.Mesh, after: dolfinx.mesh.Mesh, path, titl
     titles = titles or ("input", "smoothed")
     if orientation is None:
         orientation = mesh_orientation(coordinate_function(before))
+    if before.topology.dim == 3:  # the boundary and a clipped view (ufl_smooth.plot3d)
+        from ufl_smooth import plot3d
+
+        solids = [plot3d.gather_solid(before, orientation),
+                  plot3d.gather_solid(after, orientation)]
+        on_rank_zero(before.comm, lambda: plot3d.save(solids, pathlib.Path(path), titles,
+                                                      colour, size, dpi))
+        return
     meshes = [gather_cells(before, orientation), gather_cells(after, orientation)]
     # Rank 0 draws and writes; an error there (say, a full disk) is raised on every rank.
     on_rank_zero(before.comm, lambda: _save(meshes, pathlib.Path(path), titles, colour, size,

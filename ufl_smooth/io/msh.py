@@ -138,7 +138,8 @@ def model_groups(gmsh, node_tags: np.ndarray, tdim: int = 2, facet_vertices: int
                 count, vertices = properties[3], properties[5]
                 if dim == fdim and vertices != facet_vertices:
                     continue  # not the shape of the cells' facets
-                found[dim].append((ids, enodes.reshape(-1, count)[:, :vertices], tag))
+                width = vertices if dim == fdim else 1  # cells: their ids alone are used
+                found[dim].append((ids, enodes.reshape(-1, count)[:, :width], tag))
     ids, values, nodes = {}, {}, {}
     for dim, pieces in found.items():
         ids[dim], first = np.unique(  # groups in tag order: the first, lowest, tag wins
