@@ -150,3 +150,28 @@ def test_shell_cells_gmsh_inverts_cannot_be_mended_with_the_boundary_fixed(recor
         again = jacobian_determinants(X)[bad] * orientation[bad, None]
         stuck = np.isclose(again, det, rtol=1e-12, atol=0) & (det <= 0)
         assert np.all(np.any(stuck, axis=1))
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("suffix", [".msh", ".xdmf"])
+def test_gallery_writes_the_3d_corpus_with_its_groups(tmp_path_factory, suffix):
+    """``ufl-smooth gallery boolean-solid-folded -o FILE``: gmsh's mesh, folded, with its
+    volume and surface groups as tags (.msh: the file itself; .xdmf: the tags' Grids)."""
+    from ufl_smooth.cli import main
+    from ufl_smooth.io import read_mesh
+
+    comm = MPI.COMM_WORLD
+    folder = pathlib.Path(comm.bcast(str(tmp_path_factory.mktemp("gallery3d"))
+                                     if comm.rank == 0 else None))
+    out = folder / f"solid{suffix}"
+    assert main(["gallery", "boolean-solid-folded", "-o", str(out)]) == 0
+    comm.barrier()
+    source = read_mesh(out)
+    assert source.mesh.topology.dim == 3 and source.cell_tags.dim == 3
+    values = comm.allgather(set(source.facet_tags.values.tolist()))
+    assert set().union(*values) == {10, 11, 12}  # bore, cavity, outer
+    X = coordinate_function(source.mesh)
+    assert count_inverted(X, mesh_orientation(X)) > 0
+    assert not [p for p in folder.iterdir() if p.name.startswith(".")]  # no temporary left
+    assert main(["gallery", "boolean-solid", "--n", "4", "-o", str(folder / "x.msh")]) == 1
+    assert not (folder / "x.msh").exists()

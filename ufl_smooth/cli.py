@@ -127,15 +127,18 @@ def smooth_parser() -> argparse.ArgumentParser:
 
 def gallery_parser() -> argparse.ArgumentParser:
     """Options of ``ufl-smooth gallery NAME -o FILE.msh``."""
-    from ufl_smooth.gallery import BUILDERS
+    from ufl_smooth.gallery import BUILDERS, CORPUS_3D
 
-    parser = _Parser(prog="ufl-smooth gallery", description="Write a test grid as a mesh file.")
-    parser.add_argument("name", choices=sorted(BUILDERS))
+    parser = _Parser(prog="ufl-smooth gallery", description="Write a test grid as a mesh file.",
+                     epilog=f"gmsh 3D meshes with physical groups (their size and order fixed, "
+                     f"no --n or --order): {', '.join(CORPUS_3D)}.")
+    parser.add_argument("name", choices=sorted({*BUILDERS, *CORPUS_3D}))
     parser.add_argument("-o", "--output", type=pathlib.Path, required=True,
                         help=f"output mesh ({', '.join(GALLERY_SUFFIXES)}, by suffix)")
     parser.add_argument("--n", type=int, default=None,
                         help="resolution (nodes per side for TFI grids; see the builder)")
-    parser.add_argument("--order", type=int, choices=(1, 2), default=1, help="element order")
+    parser.add_argument("--order", type=int, choices=(1, 2), default=None,
+                        help="element order (default 1)")
     return parser
 
 
@@ -301,7 +304,7 @@ def _point(point) -> str:
 
 def run_gallery(argv: list[str]) -> int:
     """Write a gallery grid as .msh (or .xdmf, .bp)."""
-    from ufl_smooth.gallery import BUILDERS
+    from ufl_smooth.gallery import BUILDERS, CORPUS_3D, write_corpus_case
     from ufl_smooth.io import MshMesh, write_mesh, write_new_msh
 
     args = gallery_parser().parse_args(argv)
@@ -311,7 +314,13 @@ def run_gallery(argv: list[str]) -> int:
                        f"{', '.join(GALLERY_SUFFIXES)})")
     if not output.parent.is_dir():
         raise CliError(f"{output.parent}: output folder does not exist")
-    kwargs = {"order": args.order} | ({} if args.n is None else {"n": args.n})
+    if args.name in CORPUS_3D:
+        if args.n is not None or args.order is not None:
+            raise CliError(f"ufl-smooth gallery: {args.name} is a gmsh mesh of fixed size "
+                           "and order: --n and --order do not apply")
+        write_corpus_case(args.name, output)
+        return 0
+    kwargs = {"order": args.order or 1} | ({} if args.n is None else {"n": args.n})
     mesh = BUILDERS[args.name](**kwargs)
     if output.suffix == ".msh":
         write_new_msh(mesh, output)

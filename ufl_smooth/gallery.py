@@ -545,3 +545,53 @@ def bunched_annulus(n: int = 6, order: int = 1, comm: MPI.Comm = MPI.COMM_WORLD)
     r, theta = np.hypot(x[:, 0], x[:, 1]), np.arctan2(x[:, 1], x[:, 0])
     theta = theta + 0.6 * np.sin(theta)
     return with_planar_geometry(mesh, np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1))
+
+
+# The 3D gmsh corpus (ufl_smooth.corpus3d) for the command line: each case and its folded
+# variant, written from gmsh's own .msh file, so that the physical groups come along.
+def _corpus_3d() -> dict[str, tuple[str, bool]]:
+    """Gallery name -> (corpus3d case, folded)."""
+    from ufl_smooth import corpus3d
+
+    names = {name: (name, False) for name in corpus3d.CASES}
+    return names | {f"{name}-folded": (name, True) for name in corpus3d.CASES
+                    if name not in corpus3d.UNFOLDABLE}
+
+
+CORPUS_3D = _corpus_3d()
+
+
+def write_corpus_case(name: str, output, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """Write the 3D corpus case ``name`` (a key of :data:`CORPUS_3D`) to ``output`` (collective).
+
+    .msh is gmsh's file itself (its physical groups included); .xdmf and .bp are written from
+    it with the groups as cell and facet tags.
+    """
+    import pathlib
+    import shutil
+    import tempfile
+
+    from ufl_smooth import corpus3d
+    from ufl_smooth.io import atomic_path, on_rank_zero, read_mesh, write_mesh
+
+    case, folded = CORPUS_3D[name]
+    output = pathlib.Path(output)
+    folder = comm.bcast(tempfile.mkdtemp(prefix=".ufl-smooth-gallery-", dir=output.parent)
+                        if comm.rank == 0 else None)
+    try:
+        records = (corpus3d.build_pair(case, folder, comm) if folded
+                   else (corpus3d.build(case, folder, comm=comm),))
+        path = records[-1].path
+        if output.suffix == ".msh":
+            def copy() -> None:
+                with atomic_path(output) as tmp:
+                    shutil.copyfile(path, tmp)
+
+            on_rank_zero(comm, copy)
+        else:
+            source = read_mesh(path, comm)
+            write_mesh(source, source.mesh, output)
+    finally:
+        comm.barrier()
+        if comm.rank == 0:
+            shutil.rmtree(folder, ignore_errors=True)
