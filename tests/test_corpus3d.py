@@ -153,17 +153,16 @@ def test_shell_cells_gmsh_inverts_cannot_be_mended_with_the_boundary_fixed(recor
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("suffix", [".msh", ".xdmf"])
-def test_gallery_writes_the_3d_corpus_with_its_groups(tmp_path_factory, suffix):
-    """``ufl-smooth gallery boolean-solid-folded -o FILE``: gmsh's mesh, folded, with its
-    volume and surface groups as tags (.msh: the file itself; .xdmf: the tags' Grids)."""
+def test_gallery_writes_the_3d_corpus_with_its_groups(tmp_path_factory):
+    """``ufl-smooth gallery boolean-solid-folded -o FILE.msh``: gmsh's own file, folded, read
+    with its volume and surface groups as tags (.xdmf output: tests/test_tags.py)."""
     from ufl_smooth.cli import main
     from ufl_smooth.io import read_mesh
 
     comm = MPI.COMM_WORLD
     folder = pathlib.Path(comm.bcast(str(tmp_path_factory.mktemp("gallery3d"))
                                      if comm.rank == 0 else None))
-    out = folder / f"solid{suffix}"
+    out = folder / "solid.msh"
     assert main(["gallery", "boolean-solid-folded", "-o", str(out)]) == 0
     comm.barrier()
     source = read_mesh(out)
@@ -175,3 +174,10 @@ def test_gallery_writes_the_3d_corpus_with_its_groups(tmp_path_factory, suffix):
     assert not [p for p in folder.iterdir() if p.name.startswith(".")]  # no temporary left
     assert main(["gallery", "boolean-solid", "--n", "4", "-o", str(folder / "x.msh")]) == 1
     assert not (folder / "x.msh").exists()
+    assert main(["gallery", "boolean-solid", "-o", str(folder / "solid.xdmf")]) == 0
+    again = read_mesh(folder / "solid.xdmf")
+    assert again.cell_tags.dim == 3 and again.facet_tags.dim == 2
+    total = comm.allreduce(np.sum(again.facet_tags.indices
+                                  < again.mesh.topology.index_map(2).size_local))
+    assert total == comm.allreduce(np.sum(source.facet_tags.indices
+                                          < source.mesh.topology.index_map(2).size_local))
