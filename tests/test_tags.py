@@ -284,7 +284,8 @@ def files3d(tmp_path_factory):
     if comm.rank == 0:
         counts = {"tets": _two_cubes(folder / "tets.msh"),
                   "tets-p2": _two_cubes(folder / "tets-p2.msh", order=2),
-                  "hexes": _two_cubes(folder / "hexes.msh", hexahedra=True)}
+                  "hexes": _two_cubes(folder / "hexes.msh", hexahedra=True),
+                  "hexes-q2": _two_cubes(folder / "hexes-q2.msh", order=2, hexahedra=True)}
     return types.SimpleNamespace(path=folder, counts=comm.bcast(counts))
 
 
@@ -301,7 +302,7 @@ def _check_3d_tags(mesh, cell_tags, facet_tags, counts):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("name", ["tets", "tets-p2", "hexes"])
+@pytest.mark.parametrize("name", ["tets", "tets-p2", "hexes", "hexes-q2"])
 def test_3d_physical_groups_become_tags_and_survive_smoothing(files3d, name):
     """Volume groups are cell tags, surface groups facet tags (read on 1 or 2 ranks); on the
     smoothed mesh (the same topology; order 2: the input) and in its .xdmf they tag the same
@@ -314,7 +315,7 @@ def test_3d_physical_groups_become_tags_and_survive_smoothing(files3d, name):
     volumes, interface = _check_3d_tags(source.mesh, source.cell_tags, source.facet_tags, counts)
     assert volumes == pytest.approx([1.0, 1.0], abs=1e-12) and interface == pytest.approx(1.0)
     smoothed = source.mesh
-    if name != "tets-p2":  # the paper's method, fast (the contract is tested elsewhere)
+    if not name.endswith("2"):  # the paper's method, fast (the contract is tested elsewhere)
         result = ufl_smooth.smooth(source.mesh, method="paper")
         assert result.converged and result.inverted_cells_after == 0
         smoothed = result.mesh
@@ -329,9 +330,10 @@ def test_3d_physical_groups_become_tags_and_survive_smoothing(files3d, name):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("name", ["tets", "tets-p2"])
+@pytest.mark.parametrize("name", ["tets", "tets-p2", "hexes", "hexes-q2"])
 def test_3d_xdmf_to_msh_carries_the_tags_as_physical_groups(files3d, name):
-    """.msh -> .xdmf -> .msh (a new file, facets as triangles of 3 or 6 nodes) keeps them."""
+    """.msh -> .xdmf -> .msh (a new file, facets as triangles of 3 or 6 nodes, quadrilaterals
+    of 4 or 9) keeps them."""
     size = MPI.COMM_WORLD.size
     first = files3d.path / f"to-msh-{name}{size}.xdmf"
     second = files3d.path / f"to-msh-{name}{size}.msh"
