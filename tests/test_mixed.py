@@ -518,6 +518,84 @@ def test_taylor_paper_jacobian_across_cell_types(meshes, case, target, ghost):
     assert np.all(orders[False][-3:] < 1.2), orders  # the chain rule matters
 
 
+def _rule_by_hand(field: MixedField, x: np.ndarray) -> list[np.ndarray]:
+    """Each part's T from the rule's text, the neighbours found by brute force (all ranks).
+
+    The cell across an edge is the other cell with both its corners; its centre is the mean
+    of its map; one of the other type is moved to m_f + kappa (c - m_f) (kappa 3/2 for a quad
+    seeing a triangle, 2/3 the other way); on the boundary the ghost is 2 m_f - c_own.
+    """
+    import basix
+
+    from ufl_smooth.mixed import node_indices
+    from ufl_smooth.reference import centre_weights
+    from ufl_smooth.target import _NEIGHBOUR
+
+    degree = field.mesh.degree
+    cells, names = [], []
+    for X in field.parts:
+        owned = X.function_space.mesh.topology.index_map(2).size_local
+        cells.append(node_indices(X)[X.function_space.dofmap.list[:owned]])
+        names.append(X.function_space.mesh.basix_cell())
+    every = [np.concatenate(c) for c in zip(*field.comm.allgather(cells), strict=True)]
+    edge_weights = np.array([0.5, 0.5]) if degree == 1 else np.array([1, 1, 4]) / 6
+    sides = {}  # sorted corner pair -> [(part, row in every[part])]
+    for k, (nodes, cell) in enumerate(zip(every, names, strict=True)):
+        for a, b in basix.topology(cell)[1]:
+            for row, key in enumerate(np.sort(nodes[:, [a, b]], axis=1)):
+                sides.setdefault(tuple(key), []).append((k, row))
+    targets = []
+    for nodes, cell in zip(cells, names, strict=True):
+        quad = cell == basix.CellType.quadrilateral
+        corners = 4 if quad else 3
+        T = np.empty((len(nodes), 2, 2))
+        for c, own in enumerate(nodes):
+            centre = centre_weights(cell, degree) @ x[own]
+            points = []
+            for f, (a, b) in enumerate(basix.topology(cell)[1]):
+                facet = [own[a], own[b]] + ([own[corners + f]] if degree == 2 else [])
+                m_f = edge_weights @ x[facet]
+                other = [(j, r) for j, r in sides[tuple(sorted((own[a], own[b])))]
+                         if not np.array_equal(every[j][r], own)]
+                if not other:
+                    points.append(2 * m_f - centre)
+                    continue
+                j, r = other[0]
+                c_nb = centre_weights(names[j], degree) @ x[every[j][r]]
+                if names[j] != cell:  # the other type: rescaled about the edge's mean
+                    c_nb = m_f + (1.5 if quad else 2.0 / 3.0) * (c_nb - m_f)
+                points.append(c_nb)
+            T[c] = (_NEIGHBOUR[cell] @ np.array([*points, centre])).T
+        targets.append(T)
+    return targets
+
+
+@pytest.mark.parametrize("case", _marks(["dfg-mixed", "dfg-mixed-p2", "tfi-mixed-p2"]))
+def test_targets_across_cell_types_are_the_rule(meshes, case):
+    """T_k = M_k X of every cell, the interface cells' included, equals the rule by hand.
+
+    Checked at perturbed interior nodes (the rule must hold off the input too).
+    """
+    from ufl_smooth.mixed_target import build_mixed_targets, update_targets
+
+    field = MixedField(read_mesh(meshes[case][0].path).mesh)
+    dx = _direction(field, 2e-3)
+    field.vector.axpy(1.0, dx)
+    field.to_parts()
+    maps = build_mixed_targets(field, "neighbour")
+    T = [dolfinx.fem.Function(m.space) for m in maps]
+    update_targets(field, maps, T)
+    expected = _rule_by_hand(field, all_nodes(field.mesh.with_positions(field.parts)))
+    for k, (t, target) in enumerate(zip(T, maps, strict=True)):
+        owned = len(expected[k])
+        tdofs = target.space.dofmap.list[:owned, 0]
+        ours = t.x.array.reshape(-1, 2, 2)[tdofs]
+        assert np.abs(ours - expected[k]).max() <= 1e-13 * np.abs(expected[k]).max(), case
+        target.destroy()
+    dx.destroy()
+    field.destroy()
+
+
 @pytest.mark.mpi
 def test_paper_newton_converges_quadratically(meshes):
     """Full Newton steps of the paper's method on a mixed mesh: r_k+1 ~ C r_k^2."""
