@@ -596,6 +596,64 @@ def test_targets_across_cell_types_are_the_rule(meshes, case):
     field.destroy()
 
 
+def _split_into_triangles(path) -> tuple:
+    """Nodes and P2 triangles (gmsh order) of a mixed P2 .msh, each Q2 quad cut along (0, 2).
+
+    The Q2 centre node is the mid node of the cut; no node moves (rank 0).
+    """
+    mesh = _gmsh_mesh(path)
+    row = {int(t): i for i, t in enumerate(mesh["tags"])}
+    pieces = []
+    for kind in (9, 10):  # gmsh's 6-node triangle and 9-node quadrilateral
+        cells = np.vectorize(row.get)(mesh["elements"][kind][1].astype(np.int64)).reshape(
+            -1, 9 if kind == 10 else 6)
+        if kind == 10:  # corners 0-3, mid nodes of (0, 1), (1, 2), (2, 3), (3, 0), centre
+            pieces += [cells[:, [0, 1, 2, 4, 5, 8]], cells[:, [0, 2, 3, 8, 6, 7]]]
+        else:
+            pieces.append(cells)
+    return mesh["x"][:, :2], np.concatenate(pieces)
+
+
+@pytest.mark.mpi
+def test_paper_p2_folds_as_on_the_equivalent_triangle_mesh(meshes):
+    """The paper's method's P2 folds are the method's, not the interface's (DECISIONS.md).
+
+    On tfi-mixed-p2 every cell it leaves inverted is a triangle among triangles; with the
+    quads cut into triangles the mixed path and the single-type path (target.py, harmonic.py)
+    give the same nodes and the same inverted cells (measured: 17, as on the mixed mesh).
+    """
+    import dolfinx.io.gmsh
+
+    from ufl_smooth.meshes import create_mesh
+    from ufl_smooth.mixed import create_mixed_mesh
+    from ufl_smooth.mixed_target import facet_partners
+    from ufl_smooth.quality import inverted_cells
+
+    comm = MPI.COMM_WORLD
+    path = meshes["tfi-mixed-p2"][0].path
+    source = read_mesh(path).mesh
+    result = ufl_smooth.smooth(source, method="paper", target="neighbour")
+    field = MixedField(result.mesh)
+    partners = facet_partners(field)
+    for k, (X, o) in enumerate(zip(field.parts, field.orientations, strict=True)):
+        kind = partners[k][0][inverted_cells(X, o)]
+        assert np.all((kind == k) | (kind < 0))  # no inverted cell beside the other type
+    field.destroy()
+
+    x, triangles = _split_into_triangles(path) if comm.rank == 0 else (None, None)
+    perm = dolfinx.io.gmsh.cell_perm_array(dolfinx.mesh.CellType.triangle, 6)
+    both = [ufl_smooth.smooth(mesh, method="paper", target="neighbour") for mesh in (
+        create_mixed_mesh(comm, x, {"triangle": triangles}, 2),
+        create_mesh(comm, None if triangles is None else triangles[:, perm], x, "triangle", 2))]
+    single = np.full((source.num_nodes, 2), np.nan)
+    geometry = both[1].mesh.geometry
+    for indices, values in comm.allgather((geometry.input_global_indices, geometry.x[:, :2])):
+        single[indices] = values
+    assert np.abs(all_nodes(both[0].mesh) - single).max() <= 1e-10
+    assert both[0].inverted_cells_after == both[1].inverted_cells_after
+    assert both[1].iterations == both[0].iterations
+
+
 @pytest.mark.mpi
 def test_paper_newton_converges_quadratically(meshes):
     """Full Newton steps of the paper's method on a mixed mesh: r_k+1 ~ C r_k^2."""
