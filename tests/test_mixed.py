@@ -631,8 +631,8 @@ def test_paper_p2_folds_as_on_the_equivalent_triangle_mesh(meshes):
 
     comm = MPI.COMM_WORLD
     path = meshes["tfi-mixed-p2"][0].path
-    source = read_mesh(path).mesh
-    result = ufl_smooth.smooth(source, method="paper", target="neighbour")
+    source, result = _smooth(path, method="paper", target="neighbour")
+    source = source.mesh
     field = MixedField(result.mesh)
     partners = facet_partners(field)
     for k, (X, o) in enumerate(zip(field.parts, field.orientations, strict=True)):
@@ -642,9 +642,12 @@ def test_paper_p2_folds_as_on_the_equivalent_triangle_mesh(meshes):
 
     x, triangles = _split_into_triangles(path) if comm.rank == 0 else (None, None)
     perm = dolfinx.io.gmsh.cell_perm_array(dolfinx.mesh.CellType.triangle, 6)
-    both = [ufl_smooth.smooth(mesh, method="paper", target="neighbour") for mesh in (
-        create_mixed_mesh(comm, x, {"triangle": triangles}, 2),
-        create_mesh(comm, None if triangles is None else triangles[:, perm], x, "triangle", 2))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
+        both = [ufl_smooth.smooth(mesh, method="paper", target="neighbour") for mesh in (
+            create_mixed_mesh(comm, x, {"triangle": triangles}, 2),
+            create_mesh(comm, None if triangles is None else triangles[:, perm], x,
+                        "triangle", 2))]
     single = np.full((source.num_nodes, 2), np.nan)
     geometry = both[1].mesh.geometry
     for indices, values in comm.allgather((geometry.input_global_indices, geometry.x[:, :2])):
