@@ -756,7 +756,7 @@ def test_paper_method_on_mixed_corpus(meshes, case):
 
     It is not "no worse": the neighbour metric lowers the worst cell of the clean recombined
     channel from 0.636 to 0.092 (the robust method's polish lifts it to 0.767). At order 2 it
-    leaves cells inverted at their quadrature points (DECISIONS.md; the robust method then
+    leaves cells inverted, as on single-type P2 meshes (DECISIONS.md; the robust method then
     drops its result).
     """
     for record in meshes[case]:
