@@ -1,11 +1,14 @@
 """Linear solves of the robust default on the folded swans and the degenerate L-shaped grid.
 
-Run: ``python benchmarks/bench_folded.py [--json FILE]``. For the swans 21^2, 31^2, 41^2
-(``gallery.swan``, folded TFI grids) and the corpus L-shaped TFI grid (``l-tfi``: one cell
-with a 180-degree corner, det J = 0, so it counts as folded), it runs ``smooth(mesh)``
-and prints the linear solves (Newton steps) of every stage: untangle (and its number of
-barrier parameters eps), the paper's method, the polish, and their sum, which the speed
-issue asks to be at most 15.
+Run: ``python benchmarks/bench_folded.py [--corpus] [--quick] [--json FILE]``. For the swans
+21^2, 31^2, 41^2 (``gallery.swan``, folded TFI grids) and the corpus L-shaped TFI grid
+(``l-tfi``: one cell with a 180-degree corner, det J = 0, so it counts as folded), it runs
+``smooth(mesh)`` and prints the linear solves (Newton steps) of every stage: untangle (and
+its number of barrier parameters eps), the paper's method (its Jacobians), the polish, the
+repair's polishes, and their sum, which the speed issue asks to be at most 15; and the
+quality reached (worst shape, smallest angle, NSF against the input's). ``--corpus`` adds
+every single-type corpus mesh, clean, folded and with a moved hole (``--quick``: the
+corpus's small sizes), so that a change in the stages is seen on the quality too.
 """
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
@@ -21,15 +24,31 @@ from ufl_smooth import corpus, gallery
 from ufl_smooth.io import read_mesh
 
 LIMIT = 15
+SINGLE_TYPE = [name for name in corpus.CASES if "mixed" not in name]
+
+
+def _folder() -> str:
+    return MPI.COMM_WORLD.bcast(tempfile.mkdtemp() if MPI.COMM_WORLD.rank == 0 else None)
 
 
 def meshes():
-    """(name, mesh) of the cases."""
+    """(name, mesh) of the issue's cases."""
     for n in (21, 31, 41):
         yield f"swan {n}^2", gallery.swan(n)
-    folder = MPI.COMM_WORLD.bcast(tempfile.mkdtemp() if MPI.COMM_WORLD.rank == 0 else None)
-    case = corpus.build("l-tfi", folder)
+    case = corpus.build("l-tfi", _folder())
     yield "L-shaped (l-tfi)", read_mesh(case.path).mesh
+
+
+def corpus_meshes(quick: bool):
+    """(name, mesh) of every single-type corpus mesh: clean, folded, moved holes."""
+    folder = _folder()
+    for name in SINGLE_TYPE:
+        size = corpus.SMALL.get(name, {}) if quick else {}
+        for record in corpus.build_pair(name, folder, **size):
+            yield record.name, read_mesh(record.path).mesh
+    for name, (base, _, _) in corpus.MOTIONS.items():
+        size = corpus.SMALL.get(base, {}) if quick else {}
+        yield name, read_mesh(corpus.build(name, folder, **size).path).mesh
 
 
 def measure(name: str, mesh) -> dict:
@@ -38,31 +57,42 @@ def measure(name: str, mesh) -> dict:
         warnings.simplefilter("ignore")
         result = ufl_smooth.smooth(mesh)
     stages = {s["stage"]: s["iterations"] for s in result.stages}
-    stages["paper"] = result.linear_solves  # its iterations are its accepted steps
+    if "paper" in stages:
+        stages["paper"] = result.linear_solves  # its iterations are its accepted steps
     barrier = [s.get("solves", 0) for s in result.stages if s["stage"] == "untangle"]
+    before, after = result.quality_before, result.quality_after
     return {"mesh": name, "converged": bool(result.converged),
+            "cells": result.report()["cells"],
             "untangle_eps_solves": barrier[0] if barrier else 0,
             "inverted_before": result.inverted_cells_before,
             "inverted_after": result.inverted_cells_after,
-            "worst_after": result.quality_after["worst_shape"], "solves": stages,
-            "total_solves": sum(stages.values()), "time_s": result.wall_time_s}
+            "worst_before": before["worst_shape"], "worst_after": after["worst_shape"],
+            "min_angle_after": after["min_angle_deg"],
+            "nsf_ratio": after["nsf"] / before["nsf"] if before["nsf"] else None,
+            "solves": stages, "total_solves": sum(stages.values()),
+            "time_s": result.wall_time_s}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--json", type=pathlib.Path)
+    parser.add_argument("--corpus", action="store_true", help="the single-type corpus too")
+    parser.add_argument("--quick", action="store_true", help="the corpus's small sizes")
     args = parser.parse_args()
     rows = []
-    for name, mesh in meshes():
+    cases = list(meshes())
+    for name, mesh in cases + (list(corpus_meshes(args.quick)) if args.corpus else []):
         row = measure(name, mesh)
         rows.append(row)
         if MPI.COMM_WORLD.rank == 0:
             parts = ", ".join(f"{k} {v}" for k, v in row["solves"].items())
             parts += f" (untangle: {row['untangle_eps_solves']} values of eps)"
-            print(f"{name:18s} converged {row['converged']!s:5s} inverted "
-                  f"{row['inverted_before']:3d} -> {row['inverted_after']}  solves: {parts}; "
-                  f"total {row['total_solves']} ({'<=' if row['total_solves'] <= LIMIT else '>'}"
-                  f" {LIMIT})  {row['time_s']:.2f} s", flush=True)
+            mark = "<=" if row["total_solves"] <= LIMIT else ">"
+            print(f"{name:30s} {row['converged']!s:5s} inverted {row['inverted_before']:3d} -> "
+                  f"{row['inverted_after']}  worst {row['worst_before']:.4f} -> "
+                  f"{row['worst_after']:.4f}, angle {row['min_angle_after']:.2f}, NSF x "
+                  f"{row['nsf_ratio']:.4f}; solves: {parts}; total {row['total_solves']} "
+                  f"({mark} {LIMIT})  {row['time_s']:.2f} s", flush=True)
     if args.json and MPI.COMM_WORLD.rank == 0:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1))

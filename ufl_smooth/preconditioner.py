@@ -42,6 +42,7 @@ INNER_DEFAULTS = {
 ITERATIONS_PER_DIGIT = 15
 LU_LAG = 3
 DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory grows fast
+_EXP = {"scaled": False}
 
 
 class PicardSquared:
@@ -64,6 +65,7 @@ class PicardSquared:
         self._since_factor = 0
         self._max_it = None  # the outer KSP's own limit
         self._digits = 1.0  # digits the last Newton solve had to gain
+        self._scale = None
 
     def next_solve(self, ksp: PETSc.KSP, first: bool) -> None:
         """Judge the Newton solve ``ksp`` just did (unless ``first``) and cap the next one.
@@ -127,6 +129,8 @@ class PicardSquared:
         if self.direct and self.squared:
             self._set_up_direct(pc)
             return
+        if _EXP["scaled"] and self.squared:
+            self._set_scale(pc)
         # GAMG reads its level options at every set-up: the defaults are there while it does.
         with self._defaults:
             if first:
@@ -135,6 +139,22 @@ class PicardSquared:
             self._K_s = K.createSubMatrix(x, x, submat=self._K_s)
             self._inner.setOperators(self._K_s)
             self._inner.setUp()
+
+    def _set_scale(self, pc: PETSc.PC) -> None:
+        """D with diag(K D^-1 K) = diag(J) row by row: D_i = sum_j K_ij^2 / J_ii."""
+        import numpy as np
+
+        J, K = pc.getOperators()
+        indptr, _, values = K.getValuesCSR()
+        squares = np.add.reduceat(values**2, indptr[:-1]) if len(values) else np.zeros(0)
+        squares[indptr[:-1] == indptr[1:]] = 0.0
+        if self._scale is None:
+            self._scale = K.createVecLeft()
+        diagonal = J.getDiagonal()
+        d = np.abs(diagonal.array_r)
+        scale = np.where(d > 0, squares / np.where(d > 0, d, 1.0), 1.0)
+        self._scale.array_w[:] = scale / np.exp(np.mean(np.log(scale)))
+        diagonal.destroy()
 
     def _solve_components(self, b: PETSc.Vec, x: PETSc.Vec) -> None:
         for component in self._components:
@@ -149,12 +169,15 @@ class PicardSquared:
             self._lu.solve(b, x)
         elif self.squared:
             self._solve_components(b, self._work)
+            if _EXP["scaled"]:
+                self._work.pointwiseMult(self._work, self._scale)
             self._solve_components(self._work, x)
         else:
             self._solve_components(b, x)
 
     def destroy(self, pc: PETSc.PC) -> None:
         """Free the inner solver and its matrix."""
-        for obj in [self._inner, self._lu, self._K_s, self._work, *(self._components or [])]:
+        for obj in [self._inner, self._lu, self._K_s, self._work, self._scale,
+                    *(self._components or [])]:
             if obj is not None:
                 obj.destroy()

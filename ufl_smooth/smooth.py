@@ -17,6 +17,7 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
 """
 
 import dataclasses
+import functools
 import time
 import warnings
 from collections.abc import Callable, Collection
@@ -62,6 +63,14 @@ POLISH_RTOL = 1e-3
 # two-surface Delaunay mesh 0.758 -> 0.788, t11 0.501 -> 0.532, recombined channel 0.639 ->
 # 0.686); p = 32 was worse on quadrilaterals (t11 0.407, U grid 0.533).
 POLISH_P = 16.0
+# The robust default's energy stages stop when their purpose is served, not at the minimiser
+# (``benchmarks/bench_folded.py --corpus``, 44 meshes: 2,866 Newton steps in all before,
+# 2,283 after, no worst cell lower by more than 1e-4): the untangling at the first valid
+# iterate, with at most 3 Newton steps per barrier parameter (more updates of eps, each
+# cheaper); the polish when a stage of its continuation in p lowers the worst cell (the
+# swans: 60, 39, 36 steps to a result that was then undone; now 11).
+ROBUST_UNTANGLE = functools.partial(untangle, max_it=3, until_valid=True)
+ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 
 
 REPAIR_STAGE, BACK_OFF_STAGE = "put back the cells made worse", "back off towards the input"
@@ -210,7 +219,8 @@ def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> d
 
 
 def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,
-            harmonic: dict | None, prefix: str, energies: tuple = (untangle, improve),
+            harmonic: dict | None, prefix: str,
+            energies: tuple = (ROBUST_UNTANGLE, ROBUST_POLISH),
             sliding: SlidingBoundary | None = None,
             ) -> tuple[HarmonicRun | None, list, MeshQuality]:
     """Stages 1-4 of the robust method (module docstring); X holds the result.
@@ -267,11 +277,11 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             return run, stages, figures
     if isinstance(X, dolfinx.fem.Function) and sliding is None:  # one cell type
         start, polished = time.perf_counter(), X.x.array.copy()
-        figures, nodes = repair(X, x_input, orientation, before, meter, bcs, improve_stage,
-                                f"{prefix}repair_")
+        figures, nodes, iterations = repair(X, x_input, orientation, before, meter, bcs,
+                                            improve_stage, f"{prefix}repair_")
         kept = not shortfalls(figures, before) and improved(figures, before)
         stages.append({"stage": REPAIR_STAGE, "converged": kept,
-                       "time_s": time.perf_counter() - start, "iterations": 0,
+                       "time_s": time.perf_counter() - start, "iterations": iterations,
                        "nodes_put_back": nodes, **figures.as_dict()})
         if kept:
             return run, stages, figures
@@ -328,15 +338,17 @@ def put_back_worse_cells(X: dolfinx.fem.Function, x_input: np.ndarray, orientati
 
 
 def repair(X, x_input, orientation, before: MeshQuality, meter: QualityMeter, bcs: list,
-           polish, prefix: str, rounds: int = 3) -> tuple[MeshQuality, int]:
+           polish, prefix: str, rounds: int = 3) -> tuple[MeshQuality, int, int]:
     """Put back the cells made worse, then polish the others with those held; repeat.
 
     Where a polish lowered a few cells below the input's worst (a 45-degree corner cell at
     44.99 degrees), putting their nodes back keeps the gain elsewhere, and a polish with them
-    held smooths the seam that leaves. Returns X's figures and the nodes put back.
+    held smooths the seam that leaves. Returns X's figures, the nodes put back and the
+    polishes' Newton steps.
     """
     comm = X.function_space.mesh.comm
     back = np.zeros(len(X.x.array) // X.function_space.dofmap.bs, dtype=bool)
+    iterations = 0
     for k in range(rounds):
         back |= put_back_worse_cells(X, x_input, orientation, before)
         figures = meter()
@@ -345,10 +357,10 @@ def repair(X, x_input, orientation, before: MeshQuality, meter: QualityMeter, bc
         fixed = dolfinx.fem.Function(X.function_space)
         fixed.x.array[:] = X.x.array
         held = dolfinx.fem.dirichletbc(fixed, np.flatnonzero(back).astype(np.int32))
-        polish(X, [*bcs, held], orientation, p=POLISH_P, rtol=POLISH_RTOL,
-               petsc_options_prefix=prefix)
+        iterations += polish(X, [*bcs, held], orientation, p=POLISH_P, rtol=POLISH_RTOL,
+                             petsc_options_prefix=prefix).iterations
     owned = X.function_space.dofmap.index_map.size_local
-    return figures, comm.allreduce(int(np.count_nonzero(back[:owned])), op=MPI.SUM)
+    return figures, comm.allreduce(int(np.count_nonzero(back[:owned])), op=MPI.SUM), iterations
 
 
 def back_off(X, x_input: np.ndarray, meter: QualityMeter, before: MeshQuality,

@@ -45,6 +45,7 @@ from ufl_smooth.quality import (
     count_inverted,
     determinants,
     jacobian_determinants,
+    worst_shapes,
 )
 
 LU_OPTIONS = {
@@ -271,6 +272,12 @@ class _Parts:
         """Global number of inverted cells of all parts (``quality.count_inverted``)."""
         return sum(count_inverted(X, o) for X, o in zip(self.positions, self.orientations,
                                                           strict=True))
+
+    def worst_shape(self) -> float:
+        """Global minimum of the cells' shapes (``quality.worst_shapes``) over the parts."""
+        local = min(float(worst_shapes(X, o).min(initial=np.inf))
+                    for X, o in zip(self.positions, self.orientations, strict=True))
+        return self.comm.allreduce(local, op=MPI.MIN)
 
     def any_inverted(self) -> bool:
         """Whether a cell is inverted (the fast check of the trial points; collective)."""
@@ -567,6 +574,31 @@ def _next_eps(eps: float, d: float, sigma: float) -> float:
     return max(EPS_FLOOR, 2.0 * np.sqrt(mu * (mu - d))) if d < mu else EPS_FLOOR
 
 
+class _StopWhenValid:
+    """Convergence test of :func:`untangle`'s solves that also stops at the first valid iterate.
+
+    Otherwise PETSc's default: ||F|| <= rtol ||F0|| or ``max_it`` steps.
+    """
+
+    def __init__(self, point, rtol: float, max_it: int):
+        self.point, self.rtol, self.max_it = point, rtol, max_it
+
+    def __call__(self, snes, it: int, norms) -> int:
+        _, _, fnorm = norms
+        reason = PETSc.SNES.ConvergedReason
+        if not np.isfinite(fnorm):
+            return reason.DIVERGED_FNORM_NAN
+        if it == 0:
+            self.fnorm0 = fnorm
+            return reason.ITERATING
+        self.point.at(snes.getSolution())
+        if self.point.valid():
+            return reason.CONVERGED_ITS
+        if fnorm <= self.rtol * self.fnorm0:
+            return reason.CONVERGED_FNORM_RELATIVE
+        return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
+
+
 def _exponents(p: float) -> list[float]:
     """The continuation in p of :func:`improve`: 1, 2, 4, ... up to p (or p alone if p <= 1)."""
     stages = [1.0]
@@ -586,6 +618,7 @@ def untangle(
     theta: float = THETA,
     linear_solver: str = "auto",
     petsc_options_prefix: str = "ufl_smooth_untangle_",
+    until_valid: bool = False,
 ) -> EnergyResult:
     """Remove inverted cells by minimising Garanzha's regularised barrier (X updated in place).
 
@@ -610,16 +643,20 @@ def untangle(
         linear_solver: ``auto`` (MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, inexact
             Newton with CG + GAMG above), ``lu`` or ``krylov``.
         petsc_options_prefix: options prefix of the SNES.
+        until_valid: end at the first Newton iterate with no inverted cell, not at the end of
+            its solve (what the robust default needs: a valid start for its next stages, not
+            the barrier's minimiser).
 
     Returns:
         The record of the run; ``converged`` is True iff no cell is left inverted.
     """
     return _untangle(_MeshSystem(X, bcs, orientation), max_solves=max_solves, max_it=max_it,
-                     theta=theta, linear_solver=linear_solver, prefix=petsc_options_prefix)
+                     theta=theta, linear_solver=linear_solver, prefix=petsc_options_prefix,
+                     until_valid=until_valid)
 
 
 def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solver: str,
-              prefix: str) -> EnergyResult:
+              prefix: str, until_valid: bool = False) -> EnergyResult:
     """:func:`untangle` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's)."""
     start = time.perf_counter()
     solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
@@ -652,6 +689,8 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
     try:
         snes = system.start(*setup.derivatives(energies), prefix)
         _configure(system, snes, point, energy, prefix, options, shift, check=False)
+        if until_valid:
+            snes.setConvergenceTest(_StopWhenValid(point, 1e-6, max_it))
         record.min_det_history.append(d)
         for _ in range(max_solves):
             for e in eps:
@@ -693,6 +732,7 @@ def improve(
     linear_solver: str = "auto",
     petsc_options_prefix: str = "ufl_smooth_improve_",
     sliding=None,
+    watch_worst: bool = False,
 ) -> EnergyResult:
     """Polish the worst cells of a valid mesh: minimise sum of w^p (X updated in place).
 
@@ -725,6 +765,10 @@ def improve(
         petsc_options_prefix: options prefix of the SNES.
         sliding: a :class:`~ufl_smooth.sliding.SlidingBoundary`: its nodes slide along the
             boundary curve (``bcs`` then holds only its fixed nodes, ``sliding.bcs``).
+        watch_worst: end the continuation in p after a stage (from the second on) whose best
+            iterate has a lower worst cell shape (``quality.worst_shapes``) than the stage
+            before: the higher exponents then serve the energy's worst cell (w), not the
+            shape measure the robust default judges the polish by.
 
     Returns:
         The record of the run: ``solves`` is the number of SNES solves (stages and their
@@ -732,11 +776,12 @@ def improve(
         energy at the requested p of the input and of every accepted Newton iterate.
     """
     return _improve(_MeshSystem(X, bcs, orientation), p=p, max_it=max_it, rtol=rtol,
-                    linear_solver=linear_solver, prefix=petsc_options_prefix, sliding=sliding)
+                    linear_solver=linear_solver, prefix=petsc_options_prefix, sliding=sliding,
+                    watch_worst=watch_worst)
 
 
 def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, prefix: str,
-             sliding=None) -> EnergyResult:
+             sliding=None, watch_worst: bool = False) -> EnergyResult:
     """:func:`improve` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's)."""
     start = time.perf_counter()
     solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
@@ -769,6 +814,7 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
         _configure(system, snes, point, stage_energy, prefix, options, shift, check=True)
         snes.setConvergenceTest(track.converged)
         constrained = sliding.attach(snes) if sliding is not None else None
+        previous_worst = None
         for q in _exponents(p):
             for c in stage_p:
                 c.value = q
@@ -783,6 +829,11 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
                 shift[0] = _next_shift(shift[0], reason)
                 if reason != PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
                     break
+            if watch_worst:  # the stage's best iterate is in the parts now
+                worst = setup.worst_shape()
+                if previous_worst is not None and worst < previous_worst:
+                    break
+                previous_worst = worst
         record.converged = record.reasons[-1] > 0
     finally:
         if constrained is not None:
