@@ -1,4 +1,4 @@
-"""A scalable preconditioner for the exact Newton Jacobian: two Picard solves, P^-1 = K^-1 K^-1.
+"""A scalable preconditioner for the exact Newton Jacobian: two Picard solves, P^-1 = K^-1 D K^-1.
 
 Why it works: at a fixed target the flux of Eq. 33 is the cofactor of grad_xi X, whose
 divergence vanishes (Piola), so in the Newton Jacobian J = K + (dF/dT) M the second-order
@@ -7,7 +7,11 @@ parts of the two terms cancel and J acts like K D^-1 K, a fourth-order operator 
 (``benchmarks/bench_linear.py``), but K, the Picard matrix, is an SPD reference-space
 diffusion with the same operator for x and y, which AMG solves well. So the preconditioner
 applies K_s^-1 twice, K_s being the x-x block of K, to each coordinate component.
-In a Picard step (J = K) it applies K_s^-1 once.
+In a Picard step (J = K) it applies K_s^-1 once. Between the two solves a diagonal D
+(:meth:`PicardSquared._set_scale`) makes diag(K D^-1 K) match diag(J): where the metric is
+graded or stretched D is far from constant (on the 1e4-cell boundary layer without the LU
+switch below: 15 to 42 GMRES iterations per Newton step, 8 steps, against 30 per step, capped,
+and no convergence in 50 steps with D = I).
 
 Used as a PETSc python PC on the pair (J, K); the inner solver has the options prefix
 ``<pc prefix>picard_`` (default: one GAMG V-cycle with SOR smoothing).
@@ -23,6 +27,8 @@ as long as J has at most ``DIRECT_MAX_UNKNOWNS`` rows.
 
 import math
 
+import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from ufl_smooth.options import OptionsScope
@@ -42,11 +48,10 @@ INNER_DEFAULTS = {
 ITERATIONS_PER_DIGIT = 15
 LU_LAG = 3
 DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory grows fast
-_EXP = {"scaled": False}
 
 
 class PicardSquared:
-    """PETSc python PC: ``K_s^-1 K_s^-1`` per coordinate component (``K_s^-1`` unsquared).
+    """PETSc python PC: ``K_s^-1 D K_s^-1`` per coordinate component (``K_s^-1`` unsquared).
 
     Its preconditioning matrix must be the Picard matrix K (interleaved x, y unknowns).
     ``direct`` becomes True when a Newton solve was too slow (:meth:`next_solve`); Newton
@@ -129,7 +134,7 @@ class PicardSquared:
         if self.direct and self.squared:
             self._set_up_direct(pc)
             return
-        if _EXP["scaled"] and self.squared:
+        if self.squared:
             self._set_scale(pc)
         # GAMG reads its level options at every set-up: the defaults are there while it does.
         with self._defaults:
@@ -141,9 +146,11 @@ class PicardSquared:
             self._inner.setUp()
 
     def _set_scale(self, pc: PETSc.PC) -> None:
-        """D with diag(K D^-1 K) = diag(J) row by row: D_i = sum_j K_ij^2 / J_ii."""
-        import numpy as np
+        """D of P = K D^-1 K, row by row diag(P) ~ diag(J): D_i = sum_j K_ij^2 / |J_ii|.
 
+        (diag(K D^-1 K)_i = sum_j K_ij^2 / D_j, with D_j ~ D_i nearby.) Scaled to geometric
+        mean 1, so that GMRES's residuals keep their size; 1 where J_ii = 0.
+        """
         J, K = pc.getOperators()
         indptr, _, values = K.getValuesCSR()
         squares = np.add.reduceat(values**2, indptr[:-1]) if len(values) else np.zeros(0)
@@ -152,8 +159,11 @@ class PicardSquared:
             self._scale = K.createVecLeft()
         diagonal = J.getDiagonal()
         d = np.abs(diagonal.array_r)
-        scale = np.where(d > 0, squares / np.where(d > 0, d, 1.0), 1.0)
-        self._scale.array_w[:] = scale / np.exp(np.mean(np.log(scale)))
+        usable = (d > 0) & (squares > 0)
+        scale = np.where(usable, squares / np.where(usable, d, 1.0), 1.0)
+        comm = K.getComm().tompi4py()
+        mean = comm.allreduce(float(np.log(scale).sum()), op=MPI.SUM) / K.getSize()[0]
+        self._scale.array_w[:] = scale / np.exp(mean)
         diagonal.destroy()
 
     def _solve_components(self, b: PETSc.Vec, x: PETSc.Vec) -> None:
@@ -164,13 +174,12 @@ class PicardSquared:
             x.restoreSubVector(component, x_c)
 
     def apply(self, pc: PETSc.PC, b: PETSc.Vec, x: PETSc.Vec) -> None:
-        """Set x = K^-1 K^-1 b (or K^-1 b in a Picard step, J^-1 b after the switch)."""
+        """Set x = K^-1 D K^-1 b (or K^-1 b in a Picard step, J^-1 b after the switch)."""
         if self.direct and self.squared:
             self._lu.solve(b, x)
         elif self.squared:
             self._solve_components(b, self._work)
-            if _EXP["scaled"]:
-                self._work.pointwiseMult(self._work, self._scale)
+            self._work.pointwiseMult(self._work, self._scale)
             self._solve_components(self._work, x)
         else:
             self._solve_components(b, x)
