@@ -88,6 +88,8 @@ SHIFT_START = 0.1
 STAGE_RETRIES = 3
 # The last eps of Garanzha's schedule (in units of the target determinant).
 EPS_FLOOR = 1e-9
+# The least share sigma of the barrier parameter's decrease per solve (Garanzha et al.: 1/10).
+SIGMA_FLOOR = 0.1
 
 
 @dataclasses.dataclass
@@ -710,7 +712,7 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
             if inverted == 0:
                 break
             shift[0] = _next_shift(shift[0], reason)
-            sigma = max(1.0 - E_now / E_prev, 0.1) if E_prev > 0 else 0.1
+            sigma = max(1.0 - E_now / E_prev, SIGMA_FLOOR) if E_prev > 0 else SIGMA_FLOOR
             eps_value = _next_eps(eps_value, d, sigma)
     finally:
         system.destroy()
