@@ -6,10 +6,6 @@ beside the 3D vector Poisson floor measured there:
 
 - ``default``: the automatic linear solver (GMRES + ``PicardSquared`` above 20,000 unknowns);
 - ``lu``: MUMPS LU for every Newton step;
-- ``picard3``: GMRES + :class:`PicardSquared3D`, ``PicardSquared`` with its component
-  index sets taken by the matrix's block size (``PicardSquared`` splits the unknowns into
-  two interleaved components, which in 3D mixes x, y and z; this variant measures what the
-  3D split would give, without changing the library);
 - ``robust``: the robust default, stage by stage.
 
 Printed: time, ratio to the floor, per-phase seconds (target update, residual and Jacobian
@@ -26,44 +22,8 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 
 from mpi4py import MPI  # noqa: E402, F401  (before petsc4py)
-from petsc4py import PETSc  # noqa: E402
 
-from ufl_smooth.options import NEWTON_KRYLOV_OPTIONS, OptionsScope  # noqa: E402
-from ufl_smooth.preconditioner import INNER_DEFAULTS, PicardSquared  # noqa: E402
-
-VARIANTS = ("default", "lu", "picard3", "robust")
-
-
-class PicardSquared3D(PicardSquared):
-    """``PicardSquared`` with one index set per coordinate of the matrix's block size."""
-
-    def setUp(self, pc: PETSc.PC) -> None:  # noqa: N802  (petsc4py's name)
-        """As ``PicardSquared.setUp``, with ``bs`` interleaved components instead of two."""
-        if self._inner is None:
-            _, K = pc.getOperators()
-            bs = K.getBlockSize()
-            start, end = K.getOwnershipRange()
-            self._components = [PETSc.IS().createStride((end - start) // bs, start + c, bs,
-                                                        comm=K.comm) for c in range(bs)]
-            self._inner = PETSc.KSP().create(K.comm)
-            prefix = f"{pc.getOptionsPrefix() or ''}picard_"
-            self._inner.setOptionsPrefix(prefix)
-            given = PETSc.Options(prefix)
-            self._defaults = OptionsScope(prefix, {key: value for key, value in
-                                                   INNER_DEFAULTS.items()
-                                                   if not given.hasName(key)})
-            self._work = K.createVecLeft()
-            with self._defaults:
-                self._inner.setFromOptions()
-        if self.direct and self.squared:
-            self._set_up_direct(pc)
-            return
-        _, K = pc.getOperators()
-        with self._defaults:
-            x = self._components[0]
-            self._K_s = K.createSubMatrix(x, x, submat=self._K_s)
-            self._inner.setOperators(self._K_s)
-            self._inner.setUp()
+VARIANTS = ("default", "lu", "robust")
 
 
 def one(family: str, cells: float, variant: str) -> dict:
@@ -82,9 +42,6 @@ def one(family: str, cells: float, variant: str) -> dict:
     kwargs = {"method": "robust" if variant == "robust" else "paper"}
     if variant == "lu":
         kwargs["linear_solver"] = "lu"
-    if variant == "picard3":
-        kwargs["petsc_options"] = NEWTON_KRYLOV_OPTIONS | {
-            "pc_python_type": "profile3d.PicardSquared3D"}
     start_load = load()
     with KrylovLog() as log, warnings.catch_warnings():
         warnings.simplefilter("ignore")

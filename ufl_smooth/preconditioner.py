@@ -53,7 +53,8 @@ DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory gr
 class PicardSquared:
     """PETSc python PC: ``K_s^-1 D K_s^-1`` per coordinate component (``K_s^-1`` unsquared).
 
-    Its preconditioning matrix must be the Picard matrix K (interleaved x, y unknowns).
+    Its preconditioning matrix must be the Picard matrix K (interleaved x, y (, z) unknowns,
+    block size d).
     ``direct`` becomes True when a Newton solve was too slow (:meth:`next_solve`); Newton
     steps then use the lagged LU of J.
     """
@@ -119,9 +120,10 @@ class PicardSquared:
         first = self._inner is None
         if first:
             start, end = K.getOwnershipRange()
+            d = K.getBlockSize()  # interleaved x, y (, z): one component in every d rows
             self._components = [
-                PETSc.IS().createStride((end - start) // 2, start + c, 2, comm=K.comm)
-                for c in (0, 1)
+                PETSc.IS().createStride((end - start) // d, start + c, d, comm=K.comm)
+                for c in range(d)
             ]
             self._inner = PETSc.KSP().create(K.comm)
             prefix = f"{pc.getOptionsPrefix() or ''}picard_"

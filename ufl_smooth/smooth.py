@@ -354,7 +354,11 @@ def repair(X, x_input, orientation, before: MeshQuality, meter: QualityMeter, bc
     for k in range(rounds):
         back |= put_back_worse_cells(X, x_input, orientation, before)
         figures = meter()
-        if k == rounds - 1 or figures.inverted_cells or not shortfalls(figures, before):
+        # No cell worse than the input's worst: the shortfall is the whole mesh's NSF, which
+        # a polish with nothing held would only repeat (the back-off is next).
+        nothing_back = not any_rank(comm, bool(back.any()))
+        if (nothing_back or k == rounds - 1 or figures.inverted_cells
+                or not shortfalls(figures, before)):
             break
         fixed = dolfinx.fem.Function(X.function_space)
         fixed.x.array[:] = X.x.array
