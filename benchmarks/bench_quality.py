@@ -9,7 +9,8 @@ reports: converged (ours only), inverted cells, worst and mean shape (minimum co
 Jacobian for quadrilaterals, mean ratio for triangles; negative when inverted), minimum
 corner angle, the smoothness functional relative to the input's, time, and how far boundary
 nodes moved. Mixed triangle/quadrilateral meshes are measured by ``bench_mixed.py``'s
-``bench`` (paper mode is not available on them). ``--quick`` uses coarser meshes.
+``bench`` (paper mode there: ``method="paper", target="neighbour"``, 50 iterations).
+``--quick`` uses coarser meshes.
 """
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
@@ -112,13 +113,13 @@ def bench_mesh(record: corpus.CorpusMesh) -> list[dict]:
     base = {"mesh": record.name, "cells": record.cells, "cell_types": "+".join(
         t[:4] for t in record.cell_types), "order": record.order, "folded": record.folded}
     methods = ["input", *OURS, *METHODS]
-    if record.mixed:  # ours and gmsh's through bench_mixed.py; no paper mode on mixed meshes
+    if record.mixed:  # ours (default and paper mode) and gmsh's through bench_mixed.py
         from bench_mixed import bench
 
-        rows = [{**base, **row, "status": row.get("status", "ok"),
-                 "method": "ours-default" if row["method"] == "ours" else row["method"]}
-                for row in bench(record)]
-        return rows[:2] + [{**base, "method": "ours-paper", "status": "n/a: mixed"}] + rows[2:]
+        names = {"ours": "ours-default", "paper": "ours-paper"}
+        return [{**base, **row, "status": row.get("status", "ok"),
+                 "method": names.get(row["method"], row["method"])}
+                for row in bench(record, paper=True) if row["method"] != "ours + paper"]
     mesh = read_msh(record.path).mesh
     X0 = coordinate_function(mesh)
     orientation = mesh_orientation(X0)

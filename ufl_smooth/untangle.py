@@ -90,6 +90,9 @@ STAGE_RETRIES = 3
 EPS_FLOOR = 1e-9
 # The least share sigma of the barrier parameter's decrease per solve (Garanzha et al.: 1/10).
 SIGMA_FLOOR = 0.1
+# A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
+# stages dip by 0.05 % before they rise by 18 %).
+WORST_DIP = 5e-3
 
 
 @dataclasses.dataclass
@@ -767,10 +770,12 @@ def improve(
         petsc_options_prefix: options prefix of the SNES.
         sliding: a :class:`~ufl_smooth.sliding.SlidingBoundary`: its nodes slide along the
             boundary curve (``bcs`` then holds only its fixed nodes, ``sliding.bcs``).
-        watch_worst: end the continuation in p after a stage (from the second on) whose best
-            iterate has a lower worst cell shape (``quality.worst_shapes``) than the stage
-            before: the higher exponents then serve the energy's worst cell (w), not the
-            shape measure the robust default judges the polish by.
+        watch_worst: end the continuation in p after two stages in a row (from the second on)
+            whose best iterates lower the worst cell shape (``quality.worst_shapes``) by more
+            than ``WORST_DIP`` of the stage before's: the higher exponents then serve the
+            energy's worst cell (w), not the shape measure the robust default judges the polish
+            by. One dip is not enough: on gmsh's t11 quads the stages go 0.468, 0.462, 0.473,
+            0.501, 0.532.
 
     Returns:
         The record of the run: ``solves`` is the number of SNES solves (stages and their
@@ -816,7 +821,7 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
         _configure(system, snes, point, stage_energy, prefix, options, shift, check=True)
         snes.setConvergenceTest(track.converged)
         constrained = sliding.attach(snes) if sliding is not None else None
-        previous_worst = None
+        previous_worst, dips = None, 0
         for q in _exponents(p):
             for c in stage_p:
                 c.value = q
@@ -833,7 +838,9 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
                     break
             if watch_worst:  # the stage's best iterate is in the parts now
                 worst = setup.worst_shape()
-                if previous_worst is not None and worst < previous_worst:
+                dips = dips + 1 if previous_worst is not None and (
+                    worst < previous_worst - WORST_DIP * abs(previous_worst)) else 0
+                if dips == 2:
                     break
                 previous_worst = worst
         record.converged = record.reasons[-1] > 0
