@@ -1,9 +1,14 @@
 """Shared test utilities."""
 
+import warnings
+
 import numpy as np
 from mpi4py import MPI
 
-from ufl_smooth.coordinates import boundary_condition, coordinate_function
+import ufl_smooth
+from ufl_smooth.contract import QualityMeter
+from ufl_smooth.coordinates import boundary_condition, boundary_dofs, coordinate_function
+from ufl_smooth.io import read_msh
 from ufl_smooth.options import LU_OPTIONS
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.problem import SmoothingProblem
@@ -25,6 +30,22 @@ def nodes_by_input_index(mesh) -> dict:
 
 def max_over_ranks(value: float) -> float:
     return MPI.COMM_WORLD.allreduce(value, op=MPI.MAX)
+
+
+def smooth_msh(path):
+    """``smooth`` the mesh of a .msh file (warnings quiet) and check that its boundary nodes
+    stayed put to 1e-12. Returns the result, the input's quality figures and orientation."""
+    mesh = read_msh(path).mesh
+    X = coordinate_function(mesh)
+    orientation = mesh_orientation(X)
+    before = QualityMeter(X, orientation)()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
+        result = ufl_smooth.smooth(mesh)
+    dofs = boundary_dofs(X)
+    moved = np.abs(result.coordinates.x.array[dofs] - X.x.array[dofs]).max(initial=0.0)
+    assert max_over_ranks(moved) <= 1e-12
+    return result, before, orientation
 
 
 def smoothing_problem(mesh, target="neighbour", ghost="continuous", policy=None):

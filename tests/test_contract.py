@@ -11,15 +11,13 @@ import warnings
 
 import numpy as np
 import pytest
-from helpers import nodes_by_input_index
+from helpers import nodes_by_input_index, smooth_msh
 from mpi4py import MPI
 
 import ufl_smooth
 from ufl_smooth import corpus
-from ufl_smooth.contract import QualityMeter, shortfalls
-from ufl_smooth.coordinates import boundary_dofs, coordinate_function
+from ufl_smooth.contract import shortfalls
 from ufl_smooth.io import read_msh
-from ufl_smooth.orientation import mesh_orientation
 
 SINGLE_TYPE = [name for name, build in corpus.CASES.items()
                if name not in ("dfg-mixed", "tfi-unstructured-mixed", "boundary-layer",
@@ -50,20 +48,6 @@ def _record(cases, name: str, folded: bool):
     return cases[key]
 
 
-def _smooth(path):
-    mesh = read_msh(path).mesh
-    X = coordinate_function(mesh)
-    orientation = mesh_orientation(X)
-    before = QualityMeter(X, orientation)()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
-        result = ufl_smooth.smooth(mesh)
-    dofs = boundary_dofs(X)
-    moved = np.abs(result.coordinates.x.array[dofs] - X.x.array[dofs]).max(initial=0.0)
-    assert MPI.COMM_WORLD.allreduce(moved, op=MPI.MAX) <= 1e-12
-    return result, before
-
-
 def _marks(names):
     return [pytest.param(n, marks=pytest.mark.mpi) if n in PARALLEL else n for n in names]
 
@@ -75,7 +59,7 @@ FOLDED = ([(n, True) for n in SINGLE_TYPE] + [(n, False) for n in corpus.DEGENER
 
 @pytest.mark.parametrize("name", _marks(n for n in SINGLE_TYPE if n not in corpus.DEGENERATE))
 def test_clean_mesh_comes_out_valid_and_no_worse(cases, name):
-    result, before = _smooth(_record(cases, name, False).path)
+    result, before, _ = smooth_msh(_record(cases, name, False).path)
     assert result.converged, result.shortfalls
     assert result.inverted_cells_after == 0
     after = result.quality_after
@@ -87,7 +71,7 @@ def test_clean_mesh_comes_out_valid_and_no_worse(cases, name):
     pytest.param(n, f, marks=pytest.mark.mpi) if n in PARALLEL else (n, f) for n, f in FOLDED])
 def test_folded_mesh_comes_out_valid(cases, name, folded):
     record = _record(cases, name, folded)
-    result, before = _smooth(record.path)
+    result, before, _ = smooth_msh(record.path)
     assert before.inverted_cells > 0
     assert result.converged and result.inverted_cells_after == 0
 

@@ -7,15 +7,14 @@ and folded: folded (or gmsh-invalid) inputs come out valid, clean ones valid and
 """
 
 import pathlib
-import warnings
 
 import numpy as np
 import pytest
+from helpers import smooth_msh
 from mpi4py import MPI
 
-import ufl_smooth
 from ufl_smooth import corpus3d
-from ufl_smooth.contract import QualityMeter, shortfalls
+from ufl_smooth.contract import shortfalls
 from ufl_smooth.coordinates import boundary_dofs, coordinate_function
 from ufl_smooth.io import gmsh_session, read_msh
 from ufl_smooth.orientation import mesh_orientation
@@ -97,14 +96,7 @@ def test_physical_groups_cover_the_boundary(records):
 
 
 def _smooth(record):
-    mesh, X, orientation = _measure(record.path)
-    before = QualityMeter(X, orientation)()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
-        result = ufl_smooth.smooth(mesh)
-    dofs = boundary_dofs(X)
-    moved = np.abs(result.coordinates.x.array[dofs] - X.x.array[dofs]).max(initial=0.0)
-    assert MPI.COMM_WORLD.allreduce(moved, op=MPI.MAX) <= 1e-12
+    result, before, orientation = smooth_msh(record.path)
     # valid at nodes and quadrature points, counted by the input's orientation
     assert count_inverted(result.coordinates, orientation) == 0
     return result, before
