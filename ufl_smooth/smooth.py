@@ -65,10 +65,10 @@ POLISH_RTOL = 1e-3
 POLISH_P = 16.0
 # The robust default's energy stages stop when their purpose is served, not at the minimiser
 # (``benchmarks/bench_folded.py --corpus``, 44 meshes: 2,902 Newton steps in all before,
-# 2,315 after, the worst cells equal to 1e-4 but on one): the untangling at the first valid
-# iterate, with at most 3 Newton steps per barrier parameter (more updates of eps, each
-# cheaper); the polish when a stage of its continuation in p lowers the worst cell (the
-# swans: 60, 39, 36 steps to a result that was then undone; now 11, 12, 13).
+# 2,298 after, the worst cells equal to 1e-4): the untangling at the first valid iterate,
+# with at most 3 Newton steps per barrier parameter (more updates of eps, each cheaper); the
+# polish after two stages of its continuation in p that lower the worst cell (the swans: 60,
+# 39, 36 steps to a result that was then undone; now 15, 16, 17).
 ROBUST_UNTANGLE = functools.partial(untangle, max_it=3, until_valid=True)
 ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 
