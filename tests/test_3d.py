@@ -84,9 +84,11 @@ def test_taylor_jacobian(cell, target, ghost, order):
 
 
 def test_newton_quadratic():
-    """Newton with the exact Jacobian converges quadratically on a perturbed hexahedral grid."""
+    """Newton with the exact Jacobian converges quadratically on a perturbed hexahedral grid
+    (exact linear solves: the Krylov path's inexact Newton is superlinear by design)."""
     mesh = gallery.perturbed_cube(7, "hexahedron", 0.3)
-    result = ufl_smooth.smooth(mesh, method="paper", solver="newton", rtol=1e-10)
+    result = ufl_smooth.smooth(mesh, method="paper", solver="newton", rtol=1e-10,
+                               linear_solver="lu")
     assert result.converged and result.iterations <= 6
     r = np.array(result.residual_history) / result.residual_history[0]
     k = np.flatnonzero((r[1:] > 1e-13) & (r[:-1] < 1e-1))

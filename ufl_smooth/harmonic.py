@@ -62,14 +62,14 @@ class _Options:
 
 
 def option_sets(depends_on_x, num_unknowns, *, solver, linear_solver, rtol, atol, max_it,
-                user) -> list[_Options]:
+                user, dim: int = 2) -> list[_Options]:
     """The option sets to try in turn: the chosen linear solver, then LU if ``auto`` chose Krylov.
 
     Inexact Newton steps globalise worse on strongly folded input, so an unconverged Krylov
     run is started again with LU, whose steps are exact.
     """
     user = dict(user or {})
-    name, linear = linear_solver_options(depends_on_x, num_unknowns, rtol, linear_solver)
+    name, linear = linear_solver_options(depends_on_x, num_unknowns, rtol, linear_solver, dim)
     if names_linear_solver(user):
         name = "user"
     common = {"solver": solver, "rtol": rtol, "atol": atol, "max_it": max_it, "user": user}
@@ -170,7 +170,7 @@ def solve_harmonic(
         atol = 1e-12 * X.x.petsc_vec.norm()
         sets = option_sets(depends_on_x, X.x.petsc_vec.getSize(), solver=solver,
                            linear_solver=linear_solver, rtol=rtol, atol=atol, max_it=max_it,
-                           user=petsc_options)
+                           user=petsc_options, dim=X.function_space.mesh.topology.dim)
         x0 = X.x.array.copy()
         attempts = []
         for options in sets:

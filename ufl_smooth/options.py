@@ -66,6 +66,12 @@ KRYLOV_THRESHOLD = 50_000
 # Above this many unknowns the exact Newton Jacobian is solved by GMRES + PicardSquared
 # instead of LU, whose time grows like N^1.4 and whose factors outgrow memory.
 NEWTON_KRYLOV_THRESHOLD = 20_000
+# In 3D the LU of J fills in far more (each node couples to the nodes of the cells across the
+# faces of its cells): on perturbed hexahedral cubes the paper's method took 0.22 / 0.54 /
+# 1.55 / 5.9 s with LU against 0.15 / 0.27 / 0.50 / 1.28 s with GMRES + PicardSquared at
+# 1,029 / 2,187 / 3,993 / 10,125 unknowns, and 3.96 s against 1.04 s on the folded duct's
+# 3,993 (one run; the same results).
+NEWTON_KRYLOV_THRESHOLD_3D = 1_000
 
 SNES_DEFAULTS = {"snes_type": "newtonls", "snes_linesearch_type": "basic", "snes_stol": 0.0}
 LU_OPTIONS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
@@ -82,11 +88,12 @@ NEWTON_KRYLOV_OPTIONS = {
 
 
 def linear_solver_options(depends_on_x: bool, num_unknowns: int, rtol: float,
-                          choice: str = "auto") -> tuple[str, dict]:
+                          choice: str = "auto", dim: int = 2) -> tuple[str, dict]:
     """(name, PETSc options) of the linear solver for a problem of this kind and size.
 
     ``choice`` is ``auto``, ``lu`` or ``krylov``. With the exact Newton Jacobian (targets that
-    depend on X), ``auto`` takes MUMPS LU up to ``NEWTON_KRYLOV_THRESHOLD`` unknowns and
+    depend on X), ``auto`` takes MUMPS LU up to ``NEWTON_KRYLOV_THRESHOLD`` unknowns
+    (``NEWTON_KRYLOV_THRESHOLD_3D`` on a mesh of dimension ``dim`` = 3) and
     GMRES preconditioned by two Picard solves
     (:class:`~ufl_smooth.preconditioner.PicardSquared`) above it: GAMG, ILU(1) and the
     paper's FGMRES + ASM/ILU(1) applied to J itself all stall (``benchmarks/bench_linear.py``).
@@ -95,7 +102,8 @@ def linear_solver_options(depends_on_x: bool, num_unknowns: int, rtol: float,
     if choice not in LINEAR_SOLVERS:
         raise ValueError(f"unknown linear solver {choice!r}; choose from "
                          f"{', '.join(LINEAR_SOLVERS)}")
-    threshold = NEWTON_KRYLOV_THRESHOLD if depends_on_x else KRYLOV_THRESHOLD
+    newton = NEWTON_KRYLOV_THRESHOLD_3D if dim == 3 else NEWTON_KRYLOV_THRESHOLD
+    threshold = newton if depends_on_x else KRYLOV_THRESHOLD
     if choice == "lu" or (choice == "auto" and num_unknowns <= threshold):
         return "lu-mumps", dict(LU_OPTIONS)
     if depends_on_x:
