@@ -14,7 +14,7 @@ import pathlib
 import numpy as np
 from mpi4py import MPI
 
-from ufl_smooth.io.msh import GMSH_CELLS, MeshFileError, gmsh_session, write_positions
+from ufl_smooth.io.msh import GMSH_CELLS, MeshFileError, model_groups, write_positions
 from ufl_smooth.mixed import MixedMesh, create_mixed_mesh
 
 
@@ -75,27 +75,20 @@ def mixed_model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
     return tags[used], coords[order][used, :2], cells, degrees.pop()
 
 
-def read_mixed_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MixedMshMesh:
-    """Read a .msh file of triangles and quadrilaterals (collective; ValueError on all ranks)."""
-    from ufl_smooth.io.msh import model_groups, open_msh
+def mixed_rank0(gmsh, path: pathlib.Path) -> tuple:
+    """The arrays (:func:`mixed_model_arrays`) and physical groups of the model open in gmsh."""
+    data = mixed_model_arrays(gmsh, path)
+    return data, model_groups(gmsh, data[0])[2]
 
-    path = pathlib.Path(path)
-    data, error = None, None
-    if comm.rank == 0:
-        try:
-            with gmsh_session() as gmsh:
-                open_msh(gmsh, path)
-                data = mixed_model_arrays(gmsh, path)
-                groups = model_groups(gmsh, data[0])[2]
-        except MeshFileError as exc:
-            error = str(exc)
-        except Exception as exc:  # keep the other ranks from waiting on a crashed reader
-            error = f"{path}: cannot read the mesh ({type(exc).__name__}: {exc})"
-    error = comm.bcast(error, root=0)
-    if error:
-        raise MeshFileError(error)
+
+def mixed_msh_mesh(path: pathlib.Path, comm: MPI.Comm, rank0: tuple | None) -> MixedMshMesh:
+    """The mixed mesh of what rank 0 read (:func:`mixed_rank0`; ``None`` on other ranks).
+
+    :func:`ufl_smooth.io.read_msh` reads every .msh file and calls this for a mixed one.
+    """
+    data, groups = rank0 if comm.rank == 0 else (None, None)
     tags, x, cells, degree = data if comm.rank == 0 else (None, None, None, None)
-    degree, groups = comm.bcast((degree, groups if comm.rank == 0 else None), root=0)
+    degree, groups = comm.bcast((degree, groups), root=0)
     try:
         mesh = create_mixed_mesh(comm, x, cells, degree)
     except ValueError as exc:

@@ -93,14 +93,24 @@ def open_msh(gmsh, path: pathlib.Path) -> None:
         raise MeshFileError(f"{path}: not a readable gmsh mesh ({error})") from None
 
 
-def _read_rank0(path: pathlib.Path):
-    """Nodes, cells (dolfinx order), cell name, degree and physical groups from a .msh file."""
+def _read_rank0(path: pathlib.Path) -> tuple:
+    """(arrays and physical groups, None), or (None, mixed_rank0's) for triangles and quads.
+
+    The arrays are the nodes, cells (dolfinx order), cell name and degree; a file of both
+    triangles and quadrilaterals is read by :func:`~ufl_smooth.io.mixed_msh.mixed_rank0` in
+    the same gmsh session (the file is opened once either way).
+    """
     with gmsh_session() as gmsh:
         open_msh(gmsh, path)
-        arrays = model_arrays(gmsh, path)
+        try:
+            arrays = model_arrays(gmsh, path)
+        except MixedCellsError:
+            from ufl_smooth.io.mixed_msh import mixed_rank0
+
+            return None, mixed_rank0(gmsh, path)
         cell = arrays[3]
         tdim = 3 if cell in ("tetrahedron", "hexahedron") else 2
-        return arrays, model_groups(gmsh, arrays[0], tdim, FACET_VERTICES[cell])
+        return (arrays, model_groups(gmsh, arrays[0], tdim, FACET_VERTICES[cell])), None
 
 
 def model_groups(gmsh, node_tags: np.ndarray, tdim: int = 2, facet_vertices: int = 2
@@ -180,8 +190,8 @@ def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
         raise MeshFileError(f"{path}: no 2D or 3D cells (a 1D mesh or an empty file?); "
                             "ufl-smooth smooths 2D and 3D meshes")
     if len(types) > 1:
-        raise MixedCellsError(f"{path}: mixed cell types {list(types)}; read it with "
-                              "ufl_smooth.io.mixed_msh.read_mixed_msh")
+        raise MixedCellsError(f"{path}: mixed cell types {list(types)} (read_msh reads them as "
+                              "a MixedMesh)")
     gmsh_type, nodes = int(types[0]), nodes[0]
     if gmsh_type not in GMSH_CELLS:
         name = gmsh.model.mesh.getElementProperties(gmsh_type)[0]
@@ -209,31 +219,29 @@ def model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
 def read_msh(path: str | os.PathLike, comm: MPI.Comm = MPI.COMM_WORLD) -> MshMesh:
     """Read every 2D cell (or every 3D cell) of a gmsh .msh file into a ghosted dolfinx mesh.
 
-    A file with both triangles and quadrilaterals is read by
-    :func:`ufl_smooth.io.mixed_msh.read_mixed_msh` (its ``mesh`` is a ``MixedMesh``).
+    A file with both triangles and quadrilaterals gives a
+    :class:`~ufl_smooth.io.mixed_msh.MixedMshMesh` (its ``mesh`` is a ``MixedMesh``).
     """
     path = pathlib.Path(path)
-    data, error, mixed = None, None, False
+    data, mixed, error = None, None, None
     if comm.rank == 0:
         try:
             if not path.is_file():
                 raise MeshFileError(f"{path}: no such file")
             if path.stat().st_size == 0:
                 raise MeshFileError(f"{path}: the file is empty")
-            data = _read_rank0(path)
-        except MixedCellsError:
-            mixed = True
+            data, mixed = _read_rank0(path)
         except MeshFileError as exc:
             error = str(exc)
         except Exception as exc:  # keep the other ranks from waiting on a crashed reader
             error = f"{path}: cannot read the mesh ({type(exc).__name__}: {exc})"
-    error, mixed = comm.bcast((error, mixed), root=0)
+    error, is_mixed = comm.bcast((error, mixed is not None), root=0)
     if error:
         raise MeshFileError(error)
-    if mixed:
-        from ufl_smooth.io.mixed_msh import read_mixed_msh
+    if is_mixed:
+        from ufl_smooth.io.mixed_msh import mixed_msh_mesh
 
-        return read_mixed_msh(path, comm)
+        return mixed_msh_mesh(path, comm, mixed)
     arrays, (cell_values, facets, groups) = data if comm.rank == 0 else (None, (None,) * 3)
     cell, degree, groups, has_cells, has_facets = comm.bcast(
         None if data is None else (*arrays[3:], groups, cell_values is not None,
