@@ -7,7 +7,6 @@ clean and with interior vertices pushed across a neighbour (``meshes.fold_vertic
 
 import pathlib
 
-import dolfinx
 import numpy as np
 import pytest
 from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem, taylor_orders
@@ -19,7 +18,6 @@ from ufl_smooth import gallery
 from ufl_smooth.coordinates import boundary_condition, coordinate_function
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import count_inverted
-from ufl_smooth.target import tensor_space
 
 pytestmark = pytest.mark.mpi
 CELLS = ["hexahedron", "tetrahedron"]
@@ -94,19 +92,6 @@ def test_newton_quadratic():
     k = np.flatnonzero((r[1:] > 1e-13) & (r[:-1] < 1e-1))
     assert len(k) >= 1
     assert (np.log(r[k + 1]) / np.log(r[k])).min() >= 1.8
-
-
-def test_user_target_function():
-    """A DG0 3x3 target Function equal to the regular tetrahedron acts like ``equilateral``."""
-    mesh = gallery.perturbed_cube(5, "tetrahedron", 0.15)
-    T = dolfinx.fem.Function(tensor_space(mesh))
-    T.x.array.reshape(-1, 9)[:] = np.array(REGULAR_TETRAHEDRON).ravel()
-    reference = ufl_smooth.smooth(mesh, method="paper", target="equilateral")
-    for target in (T, lambda X: T):
-        result = ufl_smooth.smooth(mesh, method="paper", target=target)
-        assert result.converged and result.target == "user"
-        assert _moved(result.mesh, reference.mesh) <= 1e-12
-    assert _moved(reference.mesh, mesh) > 1e-3
 
 
 def _boundary_kept(mesh, result) -> float:

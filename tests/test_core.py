@@ -127,16 +127,21 @@ def test_reason_is_reported():
     assert not result.converged and result.reason == PETSc.SNES.ConvergedReason.DIVERGED_MAX_IT
 
 
-def test_user_target_function_and_callable():
-    """A DG0 target given by the user acts like the built-in rule with the same values."""
+@pytest.mark.parametrize("cell", ["triangle", "tetrahedron"])
+def test_user_target_function_and_callable(cell):
+    """A DG0 target given by the user acts like the built-in rule with the same values (the
+    regular simplex, ``equilateral``), in 2D and 3D."""
     import dolfinx
-    from ufl_smooth.forms.harmonic_map import EQUILATERAL
+    from ufl_smooth.forms.harmonic_map import EQUILATERAL, REGULAR_TETRAHEDRON
 
     from ufl_smooth.target import tensor_space
 
-    mesh = gallery.perturbed_square(11, "triangle", amplitude=0.4)
+    if cell == "triangle":
+        mesh, ideal = gallery.perturbed_square(11, "triangle", amplitude=0.4), EQUILATERAL
+    else:
+        mesh, ideal = gallery.perturbed_cube(5, "tetrahedron", 0.15), REGULAR_TETRAHEDRON
     T = dolfinx.fem.Function(tensor_space(mesh))
-    T.x.array.reshape(-1, 4)[:] = np.array(EQUILATERAL).ravel()
+    T.x.array.reshape(-1, np.size(ideal))[:] = np.array(ideal).ravel()
     reference = ufl_smooth.smooth(mesh, method="paper", target="equilateral")
     for target in (T, lambda X: T):
         result = ufl_smooth.smooth(mesh, method="paper", target=target)
