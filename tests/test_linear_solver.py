@@ -164,3 +164,46 @@ def test_petsc_options_are_removed_after_a_run():
     """Options set for one run (Krylov included) do not leak into the next."""
     ufl_smooth.smooth(gallery.perturbed_square(11), method="paper", linear_solver="krylov")
     assert not [key for key in PETSc.Options().getAll() if key.startswith("ufl_smooth_")]
+
+
+def _newton_record(monkeypatch, floor: bool):
+    """(Newton steps, GMRES iterations per step, |F|/|F0| per step) of a Krylov paper run."""
+    from ufl_smooth import forcing, problem
+
+    if not floor:
+        monkeypatch.setattr(forcing, "attach", lambda snes, state: None)
+    iterations, residuals = [], []
+    original = problem.SmoothingProblem.solve
+
+    def solve(self):
+        self.solver.getKSP().setMonitor(
+            lambda ksp, its, rnorm: iterations.append(its) if its == 0 else
+            iterations.__setitem__(-1, its))
+        self.solver.setMonitor(lambda snes, its, fnorm: residuals.append(fnorm))
+        try:
+            return original(self)
+        finally:
+            self.solver.getKSP().cancelMonitor()
+            self.solver.cancelMonitor()
+
+    monkeypatch.setattr(problem.SmoothingProblem, "solve", solve)
+    result = ufl_smooth.smooth(gallery.perturbed_square(41), method="paper",
+                               linear_solver="krylov", rtol=1e-6)
+    monkeypatch.undo()
+    return result, iterations, np.array(residuals) / residuals[0]
+
+
+@pytest.mark.mpi
+def test_forcing_floor_stops_over_solving_the_last_newton_step(monkeypatch):
+    """Kelley's floor on EW's forcing: the same Newton steps, the stop still met, fewer GMRES
+    iterations (the last solve asks only the digits the stop needs)."""
+    floored, iterations, relative = _newton_record(monkeypatch, floor=True)
+    plain, plain_iterations, plain_relative = _newton_record(monkeypatch, floor=False)
+    assert floored.converged and plain.converged
+    assert floored.iterations == plain.iterations
+    assert relative[-1] <= 1e-6 and relative[-2] > 1e-6
+    assert sum(iterations) < sum(plain_iterations)
+    assert iterations[-1] < plain_iterations[-1]
+    # the steps before the last are EW's own (the floor is below EW's forcing there)
+    assert iterations[:-1] == plain_iterations[:-1]
+    assert np.allclose(relative[:-1], plain_relative[:-1], rtol=1e-8)

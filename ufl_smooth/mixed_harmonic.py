@@ -18,6 +18,7 @@ import numpy as np
 import ufl
 from petsc4py import PETSc
 
+from ufl_smooth import forcing
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
 from ufl_smooth.harmonic import HarmonicRun, option_sets
 from ufl_smooth.mixed import GlobalSystem, MixedField
@@ -168,6 +169,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
     step = {"mode": "picard" if policy == "picard" else "newton", "pc": None}
     initial_nsf = nsf()
     residuals, nsf_history = [], []
+    forcing_state = forcing.new_state()
     snes = PETSc.SNES().create(field.comm)
     b = field.vector.duplicate()
 
@@ -175,6 +177,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
         problem.residual(snes, x, f)
 
     def jacobian(snes, x, A, P):
+        forcing.update_floor(snes, forcing_state)
         if step["pc"] is not None:
             step["pc"].next_solve(snes.getKSP(), first=not problem.linear_solves)
         newton = step["mode"] == "newton"
@@ -211,6 +214,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
         snes.setMonitor(record)
         with scope:
             snes.setFromOptions()
+        forcing.attach(snes, forcing_state)
         pc = snes.getKSP().getPC()
         if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
             step["pc"] = pc.getPythonContext()

@@ -20,6 +20,7 @@ import dolfinx.fem.petsc
 import ufl
 from petsc4py import PETSc
 
+from ufl_smooth import forcing
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
 from ufl_smooth.options import OptionsScope
 from ufl_smooth.preconditioner import PicardSquared
@@ -85,7 +86,8 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         context = {"X": X, "T": T, "target": target, "bcs": bcs, "timings": self.timings}
         self.solver.setFunction(assemble_residual, self.b, kargs=context | {"F": self.F})
         jacobian = context | {"K_form": self.J, "dF_dT": dF_dT if chain else None, "B": self._B,
-                              "K": self.K, "step": step, "counts": self._counts}
+                              "K": self.K, "step": step, "counts": self._counts,
+                              "forcing_state": forcing.new_state()}
         self.solver.setJacobian(assemble_jacobian, self.A, kargs=jacobian)
         if callable(policy) and chain:
             self.solver.setUpdate(choose_step, kargs={"policy": policy, "step": step,
@@ -94,6 +96,7 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         self._options = OptionsScope(petsc_options_prefix, petsc_options or {})
         with self._options:
             self.solver.setFromOptions()
+        forcing.attach(self.solver, jacobian["forcing_state"])
         # A PicardSquared PC works on the Picard matrix K: hand it K as the PC's matrix.
         pc = self.solver.getKSP().getPC()
         if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
@@ -178,9 +181,10 @@ def assemble_residual(snes, x, b, X, T, target, bcs, timings, F) -> None:
 
 
 def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, B, K, step,
-                      counts) -> None:
+                      counts, forcing_state) -> None:
     """Exact Jacobian K + (dF/dT) M into A, or K alone in a Picard step."""
     _assign(x, X, T, target, timings)
+    forcing.update_floor(snes, forcing_state)
     if step["pc"] is not None:  # how the last solve went; a limit for the next one
         step["pc"].next_solve(snes.getKSP(), first=not counts["linear_solves"])
     counts["linear_solves"] += 1
