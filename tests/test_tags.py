@@ -1,5 +1,6 @@
 """Cell and facet tags from a .msh file's physical groups, carried to XDMF and VTX outputs."""
 
+import functools
 import pathlib
 import types
 
@@ -58,20 +59,26 @@ def _two_squares(path, order=1, tag_right=True, overlap=False, quads=False):
         return counts
 
 
-@pytest.fixture(scope="module")
-def files(tmp_path_factory):
-    """The folder of the test meshes (the same on every rank) and their groups' sizes."""
+def _mesh_files(tmp_path_factory, name: str, builders: dict):
+    """Write ``{key}.msh`` by ``builders[key](path)`` on rank 0 into a folder shared by all
+    ranks; the folder and the groups' sizes ``{key: {tag: elements}}``."""
     comm = MPI.COMM_WORLD
-    folder = pathlib.Path(comm.bcast(str(tmp_path_factory.mktemp("tags")) if comm.rank == 0
+    folder = pathlib.Path(comm.bcast(str(tmp_path_factory.mktemp(name)) if comm.rank == 0
                                      else None))
     counts = None
     if comm.rank == 0:
-        counts = {"squares": _two_squares(folder / "squares.msh"),
-                  "quadratic": _two_squares(folder / "quadratic.msh", order=2),
-                  "untagged": _two_squares(folder / "untagged.msh", tag_right=False),
-                  "overlap": _two_squares(folder / "overlap.msh", overlap=True),
-                  "quads": _two_squares(folder / "quads.msh", quads=True)}
+        counts = {key: build(folder / f"{key}.msh") for key, build in builders.items()}
     return types.SimpleNamespace(path=folder, counts=comm.bcast(counts))
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """The 2D test meshes and their groups' sizes."""
+    return _mesh_files(tmp_path_factory, "tags", {
+        "squares": _two_squares, "quadratic": functools.partial(_two_squares, order=2),
+        "untagged": functools.partial(_two_squares, tag_right=False),
+        "overlap": functools.partial(_two_squares, overlap=True),
+        "quads": functools.partial(_two_squares, quads=True)})
 
 
 def _counts(tags: dolfinx.mesh.MeshTags, mesh: dolfinx.mesh.Mesh) -> dict[int, int]:
@@ -277,16 +284,11 @@ def _two_cubes(path, order=1, hexahedra=False):
 
 @pytest.fixture(scope="module")
 def files3d(tmp_path_factory):
-    comm = MPI.COMM_WORLD
-    folder = pathlib.Path(comm.bcast(str(tmp_path_factory.mktemp("tags3d")) if comm.rank == 0
-                                     else None))
-    counts = None
-    if comm.rank == 0:
-        counts = {"tets": _two_cubes(folder / "tets.msh"),
-                  "tets-p2": _two_cubes(folder / "tets-p2.msh", order=2),
-                  "hexes": _two_cubes(folder / "hexes.msh", hexahedra=True),
-                  "hexes-q2": _two_cubes(folder / "hexes-q2.msh", order=2, hexahedra=True)}
-    return types.SimpleNamespace(path=folder, counts=comm.bcast(counts))
+    """The 3D test meshes and their groups' sizes."""
+    return _mesh_files(tmp_path_factory, "tags3d", {
+        "tets": _two_cubes, "tets-p2": functools.partial(_two_cubes, order=2),
+        "hexes": functools.partial(_two_cubes, hexahedra=True),
+        "hexes-q2": functools.partial(_two_cubes, order=2, hexahedra=True)})
 
 
 def _check_3d_tags(mesh, cell_tags, facet_tags, counts):
