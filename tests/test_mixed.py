@@ -361,15 +361,19 @@ def test_bad_mixed_files_are_refused_in_one_line(tmp_path, blocks, message):
 
 
 @pytest.mark.serial
-def test_cli_refuses_other_formats_and_plots_for_mixed(meshes, tmp_path):
+def test_cli_refuses_other_formats_for_mixed_and_plots_them(meshes, tmp_path):
     path = meshes["dfg-mixed"][0].path
-    command = [sys.executable, "-m", "ufl_smooth", str(path)]
-    for extra in (["-o", str(tmp_path / "out.xdmf")],
-                  ["-o", str(tmp_path / "out.msh"), "--plot", str(tmp_path / "p.png")]):
-        run = subprocess.run([*command, *extra], capture_output=True, text=True)
-        assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1, run.stderr
-        assert "mixed" in run.stderr
+    command = [sys.executable, "-m", "ufl_smooth", str(path), "--quiet"]
+    run = subprocess.run([*command, "-o", str(tmp_path / "out.xdmf")], capture_output=True,
+                         text=True)
+    assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1, run.stderr
+    assert "mixed" in run.stderr
     assert not list(tmp_path.iterdir())
+    run = subprocess.run([*command, "-o", str(tmp_path / "out.msh"), "--plot",
+                          str(tmp_path / "p.png")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.msh", "p.png"]
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.mpi

@@ -200,3 +200,48 @@ def test_cli_plot_of_a_3d_mesh(folder):
                  "--plot-size", "6x4.5", "--dpi", "50"]) == 0
     MPI.COMM_WORLD.barrier()
     assert png_size(plot) == (300, 225)
+
+
+def _mixed_strip(fold: bool):
+    """[0, 4] x [0, 2] in unit squares: quadrilaterals left of x = 2, triangles right of it;
+    with ``fold`` the interior node (2, 1) moved to (3.6, 1), past its neighbour (3, 1)."""
+    from ufl_smooth.mixed import create_mixed_mesh
+
+    x = np.array([[i, j] for j in range(3) for i in range(5)], dtype=float)
+    if fold:
+        x[7] = [3.6, 1.0]
+    corners = [(j * 5 + i, j * 5 + i + 1, (j + 1) * 5 + i + 1, (j + 1) * 5 + i)
+               for j in range(2) for i in range(4)]
+    quads = np.array([c for c in corners if c[0] % 5 < 2])
+    triangles = np.array([t for a, b, c, d in corners if a % 5 >= 2
+                          for t in ((a, b, c), (a, c, d))])
+    return create_mixed_mesh(MPI.COMM_WORLD, x, {"quadrilateral": quads,
+                                                 "triangle": triangles}, 1)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("fold", [False, True])
+def test_mixed_mesh_cells_and_picture(folder, fold):
+    """All parts' cells reach rank 0, the inverted ones marked as quality counts them."""
+    from ufl_smooth.mixed import MixedField
+    from ufl_smooth.plot import gather_mixed_cells
+    from ufl_smooth.quality import count_inverted
+
+    mesh = _mixed_strip(fold)
+    field = MixedField(mesh)
+    inverted = sum(count_inverted(X, o) for X, o in zip(field.parts, field.orientations,
+                                                         strict=True))
+    field.destroy()
+    cells = gather_mixed_cells(mesh)
+    path = folder / f"mixed-{fold}-{MPI.COMM_WORLD.size}.png"
+    before_after(mesh, mesh, path, colour=True)
+    if MPI.COMM_WORLD.rank == 0:
+        assert len(cells.quality) == 4 + 8
+        assert int(cells.inverted.sum()) == inverted and (inverted > 0) == fold
+        # outlines in cycle order, a triangle's padding adds nothing: the shoelace areas
+        x, y = cells.outlines[..., 0], cells.outlines[..., 1]
+        areas = 0.5 * (x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1)
+        if not fold:
+            assert np.allclose(np.sort(np.abs(areas)), [0.5] * 8 + [1.0] * 4)
+        assert np.isclose(abs(areas.sum()), 8.0)  # signed: folded or not, the domain's area
+        assert png_size(path)[0] > 100

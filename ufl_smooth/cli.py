@@ -186,11 +186,9 @@ def _check_plot_options(args) -> None:
 
 
 def _check_mixed_options(args, output: pathlib.Path) -> None:
-    """What mixed meshes do not have yet: other output formats than .msh, --plot."""
+    """What mixed meshes do not have yet: other output formats than .msh."""
     if output.suffix != ".msh":
         raise CliError(f"{output}: mixed triangle/quadrilateral meshes are written as .msh only")
-    if args.plot is not None:
-        raise CliError("--plot is not available for mixed triangle/quadrilateral meshes yet")
 
 
 def _write_json(path: pathlib.Path, data: dict) -> None:
@@ -231,7 +229,8 @@ def run_smooth(argv: list[str]) -> int:
         from ufl_smooth.plot import before_after
 
         before_after(source.mesh, result.mesh, args.plot, colour=True,
-                     titles=("input", f"smoothed, NSF {result.nsf_history[-1]:.4f}"),
+                     titles=("input", "smoothed, NSF "
+                             f"{result.quality_after['nsf'] / result.quality_before['nsf']:.4f}"),
                      size=args.plot_size, dpi=args.dpi or 120)
     if not result.converged:
         if args.keep_unconverged:

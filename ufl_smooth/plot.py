@@ -30,6 +30,7 @@ from ufl_smooth.reference import corner_cycle
 
 SAMPLES_PER_EDGE = 8  # segments of a curved (order >= 2) edge
 ZOOM_CELLS = 3  # the close-up shows up to this many of the worst cells (those near the worst)
+ZOOM_REACH = 6.0  # ... within this many worst-cell sizes of the worst cell
 ZOOM_COLOUR = "magenta"
 DEFAULT_BOX = (12.0, 8.0)  # inches: the default figure fits in this box
 TITLE_HEIGHT, COLORBAR_HEIGHT, MARGIN = 0.6, 0.8, 0.3  # inches
@@ -66,8 +67,8 @@ class Cells:
 
     @property
     def centres(self) -> np.ndarray:
-        """Mean outline point of each cell."""
-        return self.outlines.mean(axis=1)
+        """Centre of each cell's bounding box (repeated outline points do not move it)."""
+        return 0.5 * (self.outlines.min(axis=1) + self.outlines.max(axis=1))
 
     @property
     def sizes(self) -> np.ndarray:
@@ -103,12 +104,31 @@ def gather_cells(mesh: dolfinx.mesh.Mesh, orientation=None) -> Cells | None:
     return Cells(*(np.concatenate(p) for p in zip(*pieces, strict=True)))
 
 
+def gather_mixed_cells(mesh, sign: float | None = None) -> Cells | None:
+    """The cells of all parts of a mixed mesh (``ufl_smooth.mixed.MixedMesh``) on rank 0.
+
+    ``sign`` is the orientation of valid cells (default: the mesh's own). A triangle's outline
+    is padded to a quadrilateral's length by repeating its last point.
+    """
+    sign = mesh.sign if sign is None else sign
+    parts = [gather_cells(part, np.full(part.topology.index_map(2).size_local, sign))
+             for part in mesh.parts]
+    if mesh.comm.rank != 0:
+        return None
+    length = max(p.outlines.shape[1] for p in parts)
+    outlines = [np.concatenate([p.outlines, np.repeat(p.outlines[:, -1:], length
+                                                      - p.outlines.shape[1], axis=1)], axis=1)
+                for p in parts]
+    return Cells(np.concatenate(outlines), np.concatenate([p.quality for p in parts]),
+                 np.concatenate([p.inverted for p in parts]))
+
+
 def zoom_window(cells: Cells) -> np.ndarray:
     """(xmin, ymin, xmax, ymax), a square round the worst cells and some of their neighbours.
 
-    It holds the worst cell and, when that is inverted, the ``ZOOM_CELLS - 1`` inverted
-    cells nearest to it, with a margin of 1.5 cell sizes; it is moved inside the domain's
-    bounding box where it fits.
+    It holds the worst cell and, when that is inverted, up to ``ZOOM_CELLS - 1`` inverted
+    cells nearest to it (within ``ZOOM_REACH`` of its sizes), with a margin of 1.5 cell
+    sizes; it is moved inside the domain's bounding box where it fits.
     """
     bounds = cells.bounds()
     extent = bounds[2:] - bounds[:2]
@@ -117,7 +137,9 @@ def zoom_window(cells: Cells) -> np.ndarray:
     if cells.inverted[worst]:
         others = np.flatnonzero(cells.inverted)
         distance = np.linalg.norm(cells.centres[others] - cells.centres[worst], axis=1)
-        near = others[np.argsort(distance, kind="stable")[:ZOOM_CELLS]]
+        order = np.argsort(distance, kind="stable")[:ZOOM_CELLS]
+        # a cluster, not folds far apart (the window would show half the domain)
+        near = others[order[distance[order] <= ZOOM_REACH * cells.sizes[worst]]]
     points = cells.outlines[near].reshape(-1, 2)
     low, high = points.min(axis=0), points.max(axis=0)
     half = 0.5 * np.max(high - low) + 1.5 * np.median(cells.sizes[near])
@@ -212,7 +234,9 @@ def before_after(before: dolfinx.mesh.Mesh, after: dolfinx.mesh.Mesh, path, titl
     """Save the two meshes, each with a close-up of its worst cells, as a PNG (collective).
 
     3D meshes get their boundary and a view clipped through the worst cell instead
-    (:mod:`ufl_smooth.plot3d`).
+    (:mod:`ufl_smooth.plot3d`). Mixed triangle/quadrilateral meshes
+    (``ufl_smooth.mixed.MixedMesh``) are drawn with all their parts (``orientation``: the
+    input's sign, default its own).
 
     ``orientation`` is the input's, per cell (it decides which cells count as inverted in
     both). ``size`` is (width, height) in inches: by default the figure fits in
@@ -220,6 +244,12 @@ def before_after(before: dolfinx.mesh.Mesh, after: dolfinx.mesh.Mesh, path, titl
     ``size * dpi`` pixels.
     """
     titles = titles or ("input", "smoothed")
+    if hasattr(before, "parts"):  # a mixed mesh
+        sign = before.sign if orientation is None else orientation
+        meshes = [gather_mixed_cells(before, sign), gather_mixed_cells(after, sign)]
+        on_rank_zero(before.comm, lambda: _save(meshes, pathlib.Path(path), titles, colour,
+                                                size, dpi))
+        return
     if orientation is None:
         orientation = mesh_orientation(coordinate_function(before))
     if before.topology.dim == 3:  # the boundary and a clipped view (ufl_smooth.plot3d)
