@@ -207,3 +207,48 @@ def test_forcing_floor_stops_over_solving_the_last_newton_step(monkeypatch):
     # the steps before the last are EW's own (the floor is below EW's forcing there)
     assert iterations[:-1] == plain_iterations[:-1]
     assert np.allclose(relative[:-1], plain_relative[:-1], rtol=1e-8)
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("build", [lambda: gallery.perturbed_square(13),
+                                   lambda: gallery.annulus(4, **Q2_ANNULUS)], ids=["Q1", "Q2"])
+def test_chain_rule_operator_is_the_stored_jacobian(build):
+    """J v, J^T v and diag(J) of the unstored K + B M equal the stored J's."""
+    from ufl_smooth.chain_rule import chain_rule_operator
+
+    smoothing, F, J, K = newton_system(build())
+    M = smoothing.solver.getJacobian()[2][2]["target"].M  # the callback's data
+    operator = chain_rule_operator(K, smoothing._B, M)
+    v = F.duplicate()
+    v.setArray(np.sin(np.arange(*v.getOwnershipRange())))
+    try:
+        for method in ("mult", "multTranspose"):
+            stored, applied = J.createVecLeft(), J.createVecLeft()
+            getattr(J, method)(v, stored)
+            getattr(operator, method)(v, applied)
+            assert max_over_ranks(np.abs(applied.array - stored.array).max()) < 1e-12 * (
+                max_over_ranks(np.abs(stored.array).max()))
+        stored, applied = J.getDiagonal(), operator.getDiagonal()
+        assert max_over_ranks(np.abs(applied.array - stored.array).max()) < 1e-12 * (
+            max_over_ranks(np.abs(stored.array).max()))
+    finally:
+        operator.destroy()
+        smoothing.destroy()
+
+
+@pytest.mark.mpi
+def test_newton_krylov_without_the_stored_jacobian_reaches_the_same_mesh(monkeypatch):
+    """Above the PC's LU limit J is applied, not stored: the same steps and the same mesh."""
+    from ufl_smooth import problem
+
+    mesh = gallery.perturbed_square(41)
+    stored = ufl_smooth.smooth(mesh, method="paper", linear_solver="krylov", rtol=1e-10)
+    made = []
+    monkeypatch.setattr(preconditioner, "DIRECT_MAX_UNKNOWNS", 0)
+    real = problem.chain_rule_operator
+    monkeypatch.setattr(problem, "chain_rule_operator",
+                        lambda *args: made.append(1) or real(*args))
+    applied = ufl_smooth.smooth(mesh, method="paper", linear_solver="krylov", rtol=1e-10)
+    assert made and applied.converged and applied.iterations == stored.iterations
+    difference = nodes_by_input_index(applied.mesh) - nodes_by_input_index(stored.mesh)
+    assert max_over_ranks(np.abs(difference).max()) < 1e-10

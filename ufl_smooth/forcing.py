@@ -23,7 +23,7 @@ MAX_FORCING = 0.9
 
 def new_state() -> dict:
     """The floor's state: plain numbers, so the SNES and KSP callbacks hold no object."""
-    return {"fnorm0": math.inf, "floor": 0.0, "rnorm0": 0.0, "rtol": 0.0}
+    return {"fnorm0": math.inf, "floor": 0.0, "rnorm0": 0.0}
 
 
 def update_floor(snes: PETSc.SNES, state: dict) -> None:

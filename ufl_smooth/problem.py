@@ -20,7 +20,8 @@ import dolfinx.fem.petsc
 import ufl
 from petsc4py import PETSc
 
-from ufl_smooth import forcing
+from ufl_smooth import forcing, preconditioner
+from ufl_smooth.chain_rule import chain_rule_operator
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
 from ufl_smooth.options import OptionsScope
 from ufl_smooth.preconditioner import PicardSquared
@@ -81,7 +82,11 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
             self._B = dolfinx.fem.petsc.assemble_matrix(dF_dT, bcs=bcs)
             self._B.assemble()
             dolfinx.fem.petsc.assemble_matrix(self.K, self.J, bcs=bcs)  # its pattern, for the check
-            self._A = chain_rule_matrix(self._B, target.M, self.K)
+            self.K.assemble()
+            if multiplied_only(petsc_options or {}, self.K):
+                self._A = chain_rule_operator(self.K, self._B, target.M)
+            else:
+                self._A = chain_rule_matrix(self._B, target.M, self.K)
         step = {"mode": policy if policy in ("newton", "picard") else "newton", "pc": None}
         context = {"X": X, "T": T, "target": target, "bcs": bcs, "timings": self.timings}
         self.solver.setFunction(assemble_residual, self.b, kargs=context | {"F": self.F})
@@ -138,6 +143,17 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         self.destroy()
 
 
+def multiplied_only(petsc_options: dict, K: PETSc.Mat) -> bool:
+    """Whether J is only multiplied, so it need not be stored (:mod:`ufl_smooth.chain_rule`).
+
+    So it is with GMRES and PicardSquared on more unknowns than the PC would ever factor
+    (``preconditioner.DIRECT_MAX_UNKNOWNS``).
+    """
+    python_pc = str(petsc_options.get("pc_python_type", ""))
+    return (petsc_options.get("pc_type") == "python" and python_pc.endswith(".PicardSquared")
+            and K.getSize()[0] > preconditioner.DIRECT_MAX_UNKNOWNS)
+
+
 def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
     """C = B M, the storage of the Jacobian J = C + K.
 
@@ -147,7 +163,6 @@ def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
     """
     C = B.matMult(M)
     C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-    K.assemble()
     try:  # (with 0.0 PETSc skips the addition; C's values are overwritten at every Jacobian)
         C.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
     except PETSc.Error:
@@ -203,11 +218,15 @@ def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, 
         B.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(B, dF_dT, bcs=bcs)
         B.assemble()
-        B.matMult(target.M, result=A)  # A is C = (dF/dT) M
+    if A.getType() == PETSc.Mat.Type.PYTHON:  # J = K + B M applied, not stored
+        A.getPythonContext().newton = newton
     else:
-        A.zeroEntries()
-    A.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-    A.assemble()
+        if newton:
+            B.matMult(target.M, result=A)  # A is C = (dF/dT) M
+        else:
+            A.zeroEntries()
+        A.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        A.assemble()
     timings["chain_rule"] += time.perf_counter() - start
 
 

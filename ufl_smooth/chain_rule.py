@@ -1,0 +1,103 @@
+"""The Newton Jacobian J = K + B M (Section 6) without storing B M.
+
+B = dF/dT (rows: node dofs, columns: target entries) and M = dT/dX (the target map) are
+stored anyway; their product C = B M is the largest matrix of a run (41 nonzeros per row on
+Q1 against K's 18) and PETSc keeps the product's work structures beside it. Where J is only
+multiplied (GMRES with :class:`~ufl_smooth.preconditioner.PicardSquared`, which never
+factors it above ``DIRECT_MAX_UNKNOWNS``), :class:`ChainRuleOperator` applies
+J v = K v + B (M v) instead. The preconditioner's scaling needs diag(J) = diag(K) +
+diag(B M), with diag(B M)_i = sum_k B_ik M_ki: the M_ki at B's nonzero positions are taken
+from M's transpose once (M is constant) and kept as one array beside B's values.
+"""
+
+import numpy as np
+from petsc4py import PETSc
+
+CHUNK_ROWS = 65_536  # rows aligned at a time: bounds the work arrays (int64 keys)
+
+
+def _row_keys(indptr, columns, lo: int, hi: int, width: int) -> np.ndarray:
+    """Keys (row - lo) * width + column of the nonzeros of rows lo..hi-1 of a CSR."""
+    rows = np.repeat(np.arange(hi - lo, dtype=np.int64), np.diff(indptr[lo:hi + 1]))
+    return rows * width + columns[indptr[lo]:indptr[hi]]
+
+
+def aligned_transpose(B: PETSc.Mat, M: PETSc.Mat) -> np.ndarray:
+    """M_ki at each of B's owned nonzeros (i, k), in B's CSR order (0 where M has none)."""
+    # rows: the node dofs, laid out as B's rows (a new Mat: without one petsc4py transposes M
+    # in place)
+    MT = M.transpose(PETSc.Mat())
+    try:
+        indptr_b, columns_b, _ = B.getValuesCSR()
+        indptr_t, columns_t, values_t = MT.getValuesCSR()
+    finally:
+        MT.destroy()
+    width = B.getSize()[1]
+    aligned = np.zeros(len(columns_b))
+    for lo in range(0, len(indptr_b) - 1, CHUNK_ROWS):
+        hi = min(lo + CHUNK_ROWS, len(indptr_b) - 1)
+        keys_t = _row_keys(indptr_t, columns_t, lo, hi, width)
+        if not len(keys_t):
+            continue
+        order = np.argsort(keys_t, kind="stable")
+        keys_t = keys_t[order]
+        keys_b = _row_keys(indptr_b, columns_b, lo, hi, width)
+        at = np.minimum(np.searchsorted(keys_t, keys_b), len(keys_t) - 1)
+        found = keys_t[at] == keys_b
+        values = values_t[indptr_t[lo]:indptr_t[hi]][order]
+        aligned[indptr_b[lo]:indptr_b[hi]] = np.where(found, values[at], 0.0)
+    return aligned
+
+
+def row_sums(indptr: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The sum of each CSR row's values (0 for an empty row)."""
+    sums = np.add.reduceat(np.append(values, 0.0), indptr[:-1])
+    sums[indptr[:-1] == indptr[1:]] = 0.0
+    return sums
+
+
+class ChainRuleOperator:
+    """PETSc python Mat context: J v = K v + B (M v) in a Newton step, K v in a Picard step.
+
+    ``newton`` is set by the Jacobian callback before each solve; B and K are assembled in
+    place there. Create the Mat with :func:`chain_rule_operator`.
+    """
+
+    def __init__(self, K: PETSc.Mat, B: PETSc.Mat, M: PETSc.Mat):
+        self.K, self.B, self.M = K, B, M
+        self.newton = True
+        self._t = M.createVecLeft()
+        self._m_at_b = aligned_transpose(B, M)
+
+    def mult(self, mat: PETSc.Mat, x: PETSc.Vec, y: PETSc.Vec) -> None:  # noqa: D102
+        self.K.mult(x, y)
+        if self.newton:
+            self.M.mult(x, self._t)
+            self.B.multAdd(self._t, y, y)
+
+    def multTranspose(self, mat: PETSc.Mat, x: PETSc.Vec, y: PETSc.Vec) -> None:  # noqa: D102, N802
+        self.K.multTranspose(x, y)
+        if self.newton:
+            t = self.B.createVecRight()
+            try:
+                self.B.multTranspose(x, t)
+                self.M.multTransposeAdd(t, y, y)
+            finally:
+                t.destroy()
+
+    def getDiagonal(self, mat: PETSc.Mat, d: PETSc.Vec) -> None:  # noqa: D102, N802
+        self.K.getDiagonal(d)
+        if self.newton:
+            indptr, _, values = self.B.getValuesCSR()
+            d.array[:] += row_sums(indptr, values * self._m_at_b)
+
+    def destroy(self, mat: PETSc.Mat) -> None:  # noqa: D102
+        self._t.destroy()
+
+
+def chain_rule_operator(K: PETSc.Mat, B: PETSc.Mat, M: PETSc.Mat) -> PETSc.Mat:
+    """The Mat of a :class:`ChainRuleOperator` (K's sizes and block size)."""
+    J = PETSc.Mat().createPython(K.getSizes(), ChainRuleOperator(K, B, M), comm=K.comm)
+    J.setBlockSize(K.getBlockSize())
+    J.setUp()
+    return J
