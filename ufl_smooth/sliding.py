@@ -31,8 +31,13 @@ derivative of the edge the node is on (the chart is exact within an edge).
 
 The chains are built from all boundary edges gathered on every rank, so every rank has the
 same chains and a node's arithmetic is the same in serial and in parallel.
+
+The nodes are those of a layout: :class:`FunctionNodes` for the vector Function X of one mesh
+(SNES's vector is X's ghosted vector), or ``mixed_sliding.MixedNodes`` for the global vector
+of a mixed mesh's nodes; the chains, the chart and the constrained SNES are the same.
 """
 
+import contextlib
 import dataclasses
 
 import dolfinx
@@ -136,6 +141,67 @@ def _gather_boundary(X: dolfinx.fem.Function, facet_tags) -> tuple:
     comm = mesh.comm
     return (np.concatenate(comm.allgather(ids)), np.concatenate(comm.allgather(x)),
             np.concatenate(comm.allgather(tag[facets])))
+
+
+class FunctionNodes:
+    """The node layout of a vector Function X: the local nodes are X's (owned, then ghosts).
+
+    What :class:`SlidingBoundary` and :class:`ConstrainedSNES` need of the unknowns: the
+    boundary edges, each local node's input id, the vector SNES iterates on and its local
+    values, and Dirichlet conditions for the fixed nodes (``mixed_sliding.MixedNodes`` is the
+    mixed mesh's).
+    """
+
+    def __init__(self, X: dolfinx.fem.Function):
+        V = X.function_space
+        index_map = V.dofmap.index_map
+        self.X, self.comm = X, V.mesh.comm
+        self.degree = V.mesh.geometry.cmaps[0].degree
+        self.num_owned, self.num_global = index_map.size_local, index_map.size_global
+        self.offset = index_map.local_range[0]
+
+    @property
+    def vector(self) -> PETSc.Vec:
+        """The vector SNES iterates on (X's)."""
+        return self.X.x.petsc_vec
+
+    def boundary_edges(self, facet_tags) -> tuple:
+        """All boundary edges on every rank (:func:`_gather_boundary`)."""
+        return _gather_boundary(self.X, facet_tags)
+
+    def input_ids(self) -> np.ndarray:
+        """The input id of each local node (the geometry's input global index)."""
+        mesh = self.X.function_space.mesh
+        ids = np.empty(len(self.X.x.array) // 2, dtype=np.int64)
+        ids[geometry_to_dof(self.X)] = mesh.geometry.input_global_indices
+        return ids
+
+    def hold(self, nodes: np.ndarray) -> list:
+        """Dirichlet conditions holding these local nodes where X is now."""
+        g = dolfinx.fem.Function(self.X.function_space)
+        g.x.array[:] = self.X.x.array
+        return [dolfinx.fem.dirichletbc(g, nodes)]
+
+    def forward(self, x: PETSc.Vec) -> None:
+        """Give the ghost entries of x their owners' values."""
+        x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+
+    def read(self, x: PETSc.Vec) -> np.ndarray:
+        """A copy of x's local values (owned and ghosts, as they are)."""
+        with x.localForm() as local:
+            return local.array_r.copy()
+
+    @contextlib.contextmanager
+    def edit(self, x: PETSc.Vec):
+        """The local values of x, to change in place."""
+        with x.localForm() as local:
+            yield local.array
+
+    def accept(self, x: PETSc.Vec) -> None:
+        """Put x into X (ghosts too)."""
+        self.forward(x)
+        x.copy(self.X.x.petsc_vec)
+        self.X.x.scatter_forward()
 
 
 def geometry_to_dof(X: dolfinx.fem.Function) -> np.ndarray:
@@ -247,48 +313,44 @@ def worst_boundary_cell(mesh: dolfinx.mesh.Mesh) -> float:
 class SlidingBoundary:
     """Boundary nodes that slide along the input's boundary curve (module docstring).
 
-    Built from X (the node positions that define the curve; collective). With ``groups``
+    Built from X (the node positions that define the curve; collective): a vector Function,
+    or a node layout (:class:`FunctionNodes`, ``mixed_sliding.MixedNodes``). With ``groups``
     (facet tag values of ``facet_tags``) only those groups' nodes slide. ``bcs`` holds the
-    fixed boundary nodes (corners, junctions, other groups) for the solvers; :meth:`attach`
-    constrains a SNES on X; :meth:`distance_to_curve` measures how far the sliding nodes are
-    from it.
+    fixed boundary nodes (corners, junctions, other groups) for the solvers, ``fixed_nodes``
+    their local node indices; :meth:`attach` constrains a SNES on X; :meth:`distance_to_curve`
+    measures how far the sliding nodes are from it.
     """
 
-    def __init__(self, X: dolfinx.fem.Function, facet_tags=None,
-                 corner_angle: float = CORNER_ANGLE_DEG, groups=None):
-        V = X.function_space
-        mesh = V.mesh
-        self.X, self.comm = X, mesh.comm
-        degree = mesh.geometry.cmaps[0].degree
+    def __init__(self, X, facet_tags=None, corner_angle: float = CORNER_ANGLE_DEG,
+                 groups=None):
+        layout = X if hasattr(X, "boundary_edges") else FunctionNodes(X)
+        self.layout, self.X, self.comm = layout, layout.X, layout.comm
+        degree = layout.degree
         if degree > 2:
             raise ValueError(f"sliding supports geometry of order 1 and 2, got {degree}")
-        ids, x, tags = _gather_boundary(X, facet_tags)
+        ids, x, tags = layout.boundary_edges(facet_tags)
         self.chains, where, fixed = build_chains(ids, x, tags, degree, corner_angle, groups)
-        # local dof nodes (owned and ghost) that slide, with their chain and parameter
-        to_dof = geometry_to_dof(X)
-        input_ids = mesh.geometry.input_global_indices
+        # local nodes (owned and ghost) that slide, with their chain and parameter
         nodes, chain, s, held = [], [], [], []
-        for g, i in enumerate(input_ids):
+        for node, i in enumerate(layout.input_ids()):
             if int(i) in where:
-                nodes.append(to_dof[g])
+                nodes.append(node)
                 chain.append(where[int(i)][0])
                 s.append(where[int(i)][1])
             elif int(i) in fixed:
-                held.append(to_dof[g])
+                held.append(node)
         self.nodes = np.array(nodes, dtype=np.int64)
         order = np.argsort(self.nodes)
         self.nodes = self.nodes[order]
         self.chain = np.array(chain, dtype=np.int64)[order]
         self.s = np.array(s, dtype=float)[order]
-        owned_nodes = V.dofmap.index_map.size_local
+        owned_nodes = layout.num_owned
         self.owned = self.nodes < owned_nodes
         held = np.unique(np.array(held, dtype=np.int32))
         self.fixed_nodes = held
         self.num_sliding = self.comm.allreduce(int(np.sum(self.owned)), op=MPI.SUM)
         self.num_fixed = self.comm.allreduce(int(np.sum(held < owned_nodes)), op=MPI.SUM)
-        g = dolfinx.fem.Function(V)
-        g.x.array[:] = X.x.array
-        self.bcs = [dolfinx.fem.dirichletbc(g, held)]
+        self.bcs = layout.hold(held)
         self._rebase_at(self.s)
 
     # --- the chart ------------------------------------------------------------------------
@@ -308,7 +370,7 @@ class SlidingBoundary:
         self.alpha = 1.0 / speed
         self.bend = d2 * (self.alpha**2)[:, None]  # d^2 X / du^2 at the base
 
-    def rebase(self, X: dolfinx.fem.Function | None = None) -> None:
+    def rebase(self, X=None) -> None:
         """Re-locate the base at X's sliding nodes (projected onto their chains)."""
         X = self.X if X is None else X
         points = X.x.array.reshape(-1, 2)[self.nodes]
@@ -334,7 +396,7 @@ class SlidingBoundary:
         out.reshape(-1, 2)[self.nodes] = self.chains.evaluate(self.chain, s0 + t * (s1 - s0))[0]
         return out
 
-    def distance_to_curve(self, X: dolfinx.fem.Function | None = None) -> float:
+    def distance_to_curve(self, X=None) -> float:
         """Largest distance of a sliding node of X from the input's boundary curve (global)."""
         X = self.X if X is None else X
         points = X.x.array.reshape(-1, 2)[self.nodes]
@@ -357,8 +419,7 @@ class ConstrainedSNES:
 
     def __init__(self, boundary: SlidingBoundary, snes: PETSc.SNES):
         self.boundary, self.snes = boundary, snes
-        X = boundary.X
-        V = X.function_space
+        layout = self.layout = boundary.layout
         self.F, (self._function, fargs, fkargs) = snes.getFunction()
         self._fargs = (fargs, fkargs)
         self.J, self.P, (self._jacobian, jargs, jkargs) = snes.getJacobian()
@@ -367,13 +428,13 @@ class ConstrainedSNES:
         self._objective = objective if objective and objective[0] is not None else None
         test = snes.getConvergenceTest()
         self._test = test if test and test[0] is not None else None
-        self.work = X.x.petsc_vec.duplicate()
-        self.full = X.x.petsc_vec.duplicate()
+        self.work = layout.vector.duplicate()
+        self.full = layout.vector.duplicate()
         self._last = None  # (point, full residual at the sliding nodes) of the last evaluation
-        self.Q = self._projector(V)
-        self.D = self._block_diagonal(V)  # the normal and curvature blocks
+        self.Q = self._projector()
+        self.D = self._block_diagonal()  # the normal and curvature blocks
         # PtAP's pattern is fixed at its first product: J must hold its values' pattern then
-        X.x.petsc_vec.copy(self.work)
+        layout.vector.copy(self.work)
         self._jacobian(snes, self.work, self.J, self.P, *jargs, **jkargs)
         self.A = self.J.PtAP(self.Q)
         if (space := self.J.getNearNullSpace()) is not None and space.handle:
@@ -391,13 +452,13 @@ class ConstrainedSNES:
         if self._update is not None and self._update[0] is not None:
             snes.setUpdate(self.update)
 
-    def _block_diagonal(self, V) -> PETSc.Mat:
+    def _block_diagonal(self) -> PETSc.Mat:
         """A matrix of X's layout with a full 2 x 2 block per node (set by :meth:`_set`)."""
-        index_map = V.dofmap.index_map
-        n = index_map.size_local
-        M = PETSc.Mat().createAIJ(((2 * n, 2 * index_map.size_global),) * 2, bsize=2,
-                                  nnz=2, comm=V.mesh.comm)
-        offset = index_map.local_range[0]
+        layout = self.layout
+        n = layout.num_owned
+        M = PETSc.Mat().createAIJ(((2 * n, 2 * layout.num_global),) * 2, bsize=2,
+                                  nnz=2, comm=layout.comm)
+        offset = layout.offset
         columns = 2 * (offset + np.arange(n))[:, None, None] + np.zeros((1, 2, 1), int)
         self._csr = (np.arange(0, 4 * n + 1, 2, dtype=PETSc.IntType),
                      (columns + np.arange(2)).reshape(-1).astype(PETSc.IntType))
@@ -408,16 +469,16 @@ class ConstrainedSNES:
         M.setValuesCSR(*self._csr, blocks.reshape(-1))
         M.assemble()
 
-    def _projector(self, V) -> PETSc.Mat:
+    def _projector(self) -> PETSc.Mat:
         """Q: block-diagonal, t t^T at the sliding nodes and I elsewhere (owned rows)."""
-        Q = self._block_diagonal(V)
+        Q = self._block_diagonal()
         self._fill_projector(Q)
         return Q
 
     def _fill_projector(self, Q: PETSc.Mat) -> None:
         """The sliding nodes' blocks t t^T at the current base."""
         b = self.boundary
-        blocks = np.tile(np.eye(2), (b.X.function_space.dofmap.index_map.size_local, 1, 1))
+        blocks = np.tile(np.eye(2), (self.layout.num_owned, 1, 1))
         t = b.tangent[b.owned]
         blocks[b.nodes[b.owned]] = t[:, :, None] * t[:, None, :]
         self._set(Q, blocks)
@@ -429,11 +490,10 @@ class ConstrainedSNES:
 
     # point -> point on the curve
     def _onto_curve(self, x: PETSc.Vec) -> tuple[PETSc.Vec, np.ndarray]:
-        x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
-        with x.localForm() as local:
-            mapped, s = self.boundary.map_onto_curve(local.array_r)
-        with self.work.localForm() as local:
-            local.array[:] = mapped
+        self.layout.forward(x)
+        mapped, s = self.boundary.map_onto_curve(self.layout.read(x))
+        with self.layout.edit(self.work) as local:
+            local[:] = mapped
         return self.work, s
 
     def function(self, snes, x, b) -> None:
@@ -442,19 +502,20 @@ class ConstrainedSNES:
         args, kargs = self._fargs
         self._function(snes, mapped, b, *args, **kargs)
         # the ghosts too: ranks then take the same decisions on a node (see jacobian)
-        b.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+        self.layout.forward(b)
         bd = self.boundary
-        with b.localForm() as local, x.localForm() as xl:
-            nodal = local.array.reshape(-1, 2)
+        here = self.layout.read(x)
+        with self.layout.edit(b) as local:
+            nodal = local.reshape(-1, 2)
             full = nodal[bd.nodes].copy()
-            xn = xl.array_r.reshape(-1, 2)[bd.nodes]
+            xn = here.reshape(-1, 2)[bd.nodes]
             # g = dX/du . F = alpha c'(s) . F, with c'(s) at the mapped point
             s = bd.s + bd.alpha * np.sum(bd.tangent * (xn - bd.x_base), axis=1)
             d1 = bd.chains.evaluate(bd.chain, s, bd.backward)[1]
             g = bd.alpha * np.sum(d1 * full, axis=1)
             normal = np.sum(bd.normal * (xn - bd.x_base), axis=1)
             nodal[bd.nodes] = g[:, None] * bd.tangent + normal[:, None] * bd.normal
-            self._last = (xl.array_r.copy(), full)
+        self._last = (here, full)
 
     def objective(self, snes, x) -> float:
         """The objective at the mapped point."""
@@ -464,8 +525,7 @@ class ConstrainedSNES:
 
     def jacobian(self, snes, x, A, P) -> None:
         """A = Q J Q + n n^T + alpha^2 (c'' . F) t t^T at the sliding nodes (x is the base)."""
-        with x.localForm() as xl:
-            here = xl.array_r.copy()
+        here = self.layout.read(x)
         if self._last is None or not np.array_equal(self._last[0], here):
             self.function(snes, x, self.full)  # the curvature term needs F at x
         full = self._last[1]
@@ -486,7 +546,7 @@ class ConstrainedSNES:
         own = bd.owned
         t, n = bd.tangent[own], bd.normal[own]
         kappa = np.sum(bd.bend[own] * full[own], axis=1)
-        blocks = np.zeros((bd.X.function_space.dofmap.index_map.size_local, 2, 2))
+        blocks = np.zeros((self.layout.num_owned, 2, 2))
         blocks[bd.nodes[own]] = (n[:, :, None] * n[:, None, :]
                                  + kappa[:, None, None] * t[:, :, None] * t[:, None, :])
         self._set(self.D, blocks)
@@ -502,10 +562,7 @@ class ConstrainedSNES:
         func, args, kargs = self._update
         func(snes, it, *args, **kargs)
         if self.boundary.comm.allreduce(not np.array_equal(before, x.array_r), op=MPI.LOR):
-            X = self.boundary.X
-            x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
-            x.copy(X.x.petsc_vec)
-            X.x.scatter_forward()
+            self.layout.accept(x)
             self.rebase()
             self.function(snes, x, self.F)
 
@@ -516,7 +573,7 @@ class ConstrainedSNES:
         if it > 0:
             mapped, s = self._onto_curve(x)
             mapped.copy(x)
-            x.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+            self.layout.forward(x)
             self.boundary._rebase_at(s)
             self._fill_projector(self.Q)
             self.function(snes, x, self.F)
