@@ -85,8 +85,10 @@ def gmsh_rank0(path: pathlib.Path, method: str) -> tuple:
                            method, 10)
 
 
-def bench(record, paper: bool = False) -> list[dict]:
+def bench(record, paper: bool = False, gmsh: bool = True) -> list[dict]:
     """The input, ours and gmsh's optimisers on one mesh (``paper``: ours also with the stage).
+
+    ``gmsh=False`` leaves gmsh's optimisers out.
 
     With ``paper``, "ours + paper" is the robust method with the paper's stage
     (``smooth_mixed(paper_stage=True)``) and "paper" the paper's method alone (neighbour
@@ -105,6 +107,7 @@ def bench(record, paper: bool = False) -> list[dict]:
     moved = float(np.abs(x1 - x0)[source.mesh.fixed].max()) if comm.rank == 0 else None
     rows.append({**base, "method": "ours", "converged": result.converged,
                  "time_s": result.wall_time_s, "boundary_moved": comm.bcast(moved),
+                 "newton": sum(s["iterations"] for s in result.stages),
                  "stages": [{k: s[k] for k in ("stage", "time_s", "iterations")}
                             for s in result.stages], **measure(result.mesh, before["nsf"])})
     if paper:
@@ -120,7 +123,7 @@ def bench(record, paper: bool = False) -> list[dict]:
                          "stages": [{k: s.get(k) for k in ("stage", "time_s", "iterations",
                                                             "kept")} for s in result.stages],
                          **measure(result.mesh, before["nsf"])})
-    for method in METHODS:
+    for method in METHODS if gmsh else ():
         if record.order > 1:
             rows.append({**base, "method": method, "status": "n/a: degree 2"})
             continue
@@ -184,6 +187,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="coarser meshes (the tests' sizes)")
     parser.add_argument("--paper-stage", action="store_true",
                         help="also the robust method with the paper's stage, and paper mode")
+    parser.add_argument("--no-gmsh", action="store_true", help="ours only")
     parser.add_argument("--scaling", type=float, nargs="+", metavar="H",
                         help="instead: the folded channel at these sizes, LU against CG + GAMG")
     args = parser.parse_args()
@@ -204,7 +208,8 @@ def main() -> None:
             records += corpus.build_pair(name, folder, **(corpus.SMALL[name] if args.quick
                                                           else {}))
         records += corpus._on_rank0(comm, build_p2, folder, 0.08 if args.quick else 0.05)
-        rows = [row for record in records for row in bench(record, args.paper_stage)]
+        rows = [row for record in records for row in bench(record, args.paper_stage,
+                                                                  not args.no_gmsh)]
     if comm.rank == 0:
         for r in rows:
             print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()

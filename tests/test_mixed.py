@@ -285,7 +285,7 @@ def test_options_without_effect_are_refused(meshes):
     with pytest.raises(ValueError, match="callable"):
         ufl_smooth.smooth(source, boundary_displacement=np.zeros(2))
     with pytest.raises(ValueError, match="sliding"):
-        ufl_smooth.smooth(source, sliding=True)
+        ufl_smooth.smooth(source, method="paper", sliding=True)
 
 
 def test_in_place_moves_the_input_mesh(meshes):

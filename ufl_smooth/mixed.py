@@ -65,6 +65,20 @@ class MixedMesh:
         return MixedMesh(parts, self.num_nodes, self.fixed, self.sign)
 
 
+@dataclasses.dataclass
+class EdgeTags:
+    """The 1D physical groups of a mixed mesh's file: edges by their nodes, and their tags.
+
+    ``vertices``: (E, 2) node numbers (the common numbering) of each tagged edge's ends;
+    ``values``: its tag. The same on every rank (``facet_tags`` of a mixed mesh's file
+    record, which ``sliding`` uses as the ``facet_tags`` of one mesh).
+    """
+
+    vertices: np.ndarray
+    values: np.ndarray
+    dim: int = 1
+
+
 def boundary_nodes(cells: dict[str, np.ndarray], num_nodes: int) -> np.ndarray:
     """Whether each node lies on an edge of exactly one cell (mid-edge nodes included).
 
@@ -197,8 +211,13 @@ class MixedField:
         self.x = _Array(self.vector)
         self.from_parts()
         fixed = np.flatnonzero(mesh.fixed[lo:hi]) + lo
-        self.fixed_rows = (2 * fixed[:, None] + np.arange(2)).ravel().astype(PETSc.IntType)
-        self.fixed_local = self.fixed_rows - 2 * lo
+        self.fixed_rows, self.fixed_local = self.held_rows(fixed - lo)
+
+    def held_rows(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Global and owned-local scalar rows of these owned nodes (local numbers)."""
+        lo = self.owned[0]
+        rows = (2 * (np.asarray(nodes, dtype=np.int64)[:, None] + lo) + np.arange(2)).ravel()
+        return rows.astype(PETSc.IntType), (rows - 2 * lo).astype(PETSc.IntType)
 
     def _local(self, index: np.ndarray) -> np.ndarray:
         lo, hi = self.owned
@@ -259,11 +278,15 @@ class GlobalSystem:
 
     ``residuals[k]`` and ``hessians[k]`` are part k's compiled forms (derivatives of its
     energy with respect to its X). The held (boundary) nodes get zero residual and identity
-    rows and columns, as dolfinx's Dirichlet conditions give.
+    rows and columns, as dolfinx's Dirichlet conditions give. ``held``: the owned nodes (local
+    numbers) to hold instead of the boundary nodes (sliding holds only some of them).
     """
 
-    def __init__(self, field: MixedField, residuals: list, hessians: list):
+    def __init__(self, field: MixedField, residuals: list, hessians: list,
+                 held: np.ndarray | None = None):
         self.field, self.residuals, self.hessians = field, residuals, hessians
+        self.rows, self.local_rows = ((field.fixed_rows, field.fixed_local) if held is None
+                                      else field.held_rows(held))
         comm = field.comm
         pattern = dolfinx.cpp.la.SparsityPattern(comm, [field.index_map] * 2, [2, 2])
         for X, local in zip(field.parts, field.local, strict=True):
@@ -287,7 +310,7 @@ class GlobalSystem:
             b.setValues(self.field.global_rows(k), values, addv=PETSc.InsertMode.ADD)
         b.assemblyBegin()
         b.assemblyEnd()
-        b.array[self.field.fixed_local] = 0.0
+        b.array[self.local_rows] = 0.0
 
     def jacobian(self, x: PETSc.Vec, A: PETSc.Mat) -> None:
         """Set A to d2E/dX2 at x (identity rows and columns at the held nodes)."""
@@ -298,7 +321,7 @@ class GlobalSystem:
             dolfinx.fem.petsc.assemble_matrix(sub, form)
             A.restoreLocalSubMatrix(rows, rows, sub)
         A.assemble()
-        A.zeroRowsColumns(self.field.fixed_rows, diag=1.0)
+        A.zeroRowsColumns(self.rows, diag=1.0)
 
     def destroy(self) -> None:
         """Free the PETSc objects."""

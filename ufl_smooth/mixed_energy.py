@@ -7,7 +7,10 @@ system over the shared nodes (:class:`~ufl_smooth.mixed.GlobalSystem`), solved b
 SNES made here (dolfinx's ``NonlinearProblem`` takes one mesh).
 """
 
+import functools
+
 import dolfinx
+import numpy as np
 from petsc4py import PETSc
 
 from ufl_smooth.mixed import GlobalSystem, MixedField
@@ -25,11 +28,11 @@ class _MixedSystem:
     """The assembly backend of a mixed field (see ``untangle._MeshSystem``).
 
     SNES iterates on the global vector of all nodes; its held nodes are the mixed mesh's
-    boundary nodes.
+    boundary nodes, or ``held`` (owned nodes, local numbers: a sliding boundary's fixed ones).
     """
 
-    def __init__(self, field: MixedField):
-        self.field, self.comm = field, field.comm
+    def __init__(self, field: MixedField, held: np.ndarray | None = None):
+        self.field, self.comm, self._held = field, field.comm, held
         field.to_parts()
         self.setup = _MixedEnergy(field)
         self.system = self.snes = None
@@ -50,7 +53,7 @@ class _MixedSystem:
     def start(self, residuals: list, hessians: list, prefix: str) -> PETSc.SNES:
         """A SNES on the global system of the parts' residuals and Hessians."""
         self.system = GlobalSystem(self.field, [dolfinx.fem.form(f) for f in residuals],
-                                   [dolfinx.fem.form(h) for h in hessians])
+                                   [dolfinx.fem.form(h) for h in hessians], self._held)
         self.A, self.P, self.b = self.system.A, None, self.system.b
         self.snes = PETSc.SNES().create(self.comm)
         self.snes.setOptionsPrefix(prefix)
@@ -62,8 +65,9 @@ class _MixedSystem:
         return _rigid_motions(x, self.field.mesh.num_nodes, self.comm, self.A)
 
     def held(self):
-        """Indices into the owned entries of :attr:`vector` of the boundary nodes."""
-        return self.field.fixed_local
+        """Indices into the owned entries of :attr:`vector` of the held nodes."""
+        return (self.field.fixed_local if self._held is None
+                else self.field.held_rows(self._held)[1])
 
     def residual(self, snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec) -> None:
         """The summed residual (zero at the held nodes)."""
@@ -87,25 +91,41 @@ class _MixedSystem:
 
 def untangle_mixed(field: MixedField, bcs=None, orientation=None, *, max_solves: int = 100,
                    max_it: int = 10, theta: float = THETA, linear_solver: str = "auto",
-                   petsc_options_prefix: str = "ufl_smooth_untangle_") -> EnergyResult:
+                   petsc_options_prefix: str = "ufl_smooth_untangle_",
+                   until_valid: bool = False) -> EnergyResult:
     """:func:`ufl_smooth.untangle.untangle` on a mixed field (its vector updated in place).
 
     ``bcs`` and ``orientation`` are taken for the signature of ``untangle`` and ignored: the
-    field holds its boundary nodes and orientations.
+    field holds its boundary nodes and orientations. ``until_valid`` as in ``untangle``.
     """
     return _untangle(_MixedSystem(field), max_solves=max_solves, max_it=max_it, theta=theta,
-                     linear_solver=linear_solver, prefix=petsc_options_prefix)
+                     linear_solver=linear_solver, prefix=petsc_options_prefix,
+                     until_valid=until_valid)
 
 
 def improve_mixed(field: MixedField, bcs=None, orientation=None, *, p: float = 8.0,
                   max_it: int = 30, rtol: float = 1e-8, linear_solver: str = "auto",
-                  petsc_options_prefix: str = "ufl_smooth_improve_") -> EnergyResult:
+                  petsc_options_prefix: str = "ufl_smooth_improve_", sliding=None,
+                  watch_worst: bool = False) -> EnergyResult:
     """:func:`ufl_smooth.untangle.improve` on a mixed field (its vector updated in place).
 
-    ``bcs`` and ``orientation`` are ignored (see :func:`untangle_mixed`).
+    ``bcs`` and ``orientation`` are ignored (see :func:`untangle_mixed`); ``watch_worst`` as
+    in ``improve``. ``sliding``: a ``SlidingBoundary`` of the field
+    (:func:`ufl_smooth.mixed_sliding.mixed_sliding`); only its fixed nodes are held.
     """
-    return _improve(_MixedSystem(field), p=p, max_it=max_it, rtol=rtol,
-                    linear_solver=linear_solver, prefix=petsc_options_prefix)
+    held = None if sliding is None else sliding.fixed_nodes
+    return _improve(_MixedSystem(field, held), p=p, max_it=max_it, rtol=rtol,
+                    linear_solver=linear_solver, prefix=petsc_options_prefix, sliding=sliding,
+                    watch_worst=watch_worst)
 
 
-__all__ = ["improve_mixed", "untangle_mixed"]
+def like(preset: functools.partial, solver, **override) -> functools.partial:
+    """``solver`` with the arguments of a preset of the single-type solvers (and ``override``).
+
+    ``like(smooth.ROBUST_UNTANGLE, untangle_mixed)``: the robust default's settings are
+    defined once, in ``smooth``, for both kinds of mesh.
+    """
+    return functools.partial(solver, *preset.args, **(preset.keywords | override))
+
+
+__all__ = ["improve_mixed", "like", "untangle_mixed"]

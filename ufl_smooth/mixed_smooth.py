@@ -13,10 +13,11 @@ import time
 import basix
 import numpy as np
 
-from ufl_smooth.mixed import MixedField, MixedMesh
-from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
+from ufl_smooth.mixed import EdgeTags, MixedField, MixedMesh
+from ufl_smooth.mixed_energy import improve_mixed, like, untangle_mixed
 from ufl_smooth.mixed_harmonic import solve_harmonic_mixed
 from ufl_smooth.mixed_quality import MixedQualityMeter
+from ufl_smooth.mixed_sliding import mixed_sliding
 from ufl_smooth.mixed_target import part_target
 from ufl_smooth.parallel import raise_if_any
 from ufl_smooth.target import resolve_ghost
@@ -25,6 +26,12 @@ from ufl_smooth.untangle import _linear_solver
 # Whether the robust method runs the paper's stage on mixed meshes (DECISIONS.md: measured
 # with benchmarks/bench_mixed.py --paper-stage).
 ROBUST_PAPER_STAGE = False
+# Whether the robust method's polish on mixed meshes stops its continuation in p after two
+# dips of the worst cell (``smooth.ROBUST_POLISH``'s ``watch_worst``). Not here: mixed meshes
+# have no repair stage, and on the order-2 channel (h = 0.08) the stop at p = 4 left the min
+# angle below the input's, so the back-off halved the step (worst cell 0.458 -> 0.430), for 3
+# Newton steps saved on 20 meshes (benchmarks/bench_mixed.py, DECISIONS.md).
+ROBUST_WATCH_WORST = False
 # ``smooth``'s defaults of the paper's options
 PAPER_DEFAULTS = {"target": "auto", "ghost": "continuous", "delta": None, "solver": "auto",
                   "linear_solver": "auto", "rtol": 1e-6, "max_it": 50, "petsc_options": None,
@@ -75,9 +82,9 @@ class MixedSmoothResult:
 
 
 def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
-                 in_place: bool = False, petsc_options_prefix: str = "ufl_smooth_",
-                 strict: bool = False, paper_stage: bool | None = None,
-                 **harmonic) -> MixedSmoothResult:
+                 sliding=False, facet_tags: EdgeTags | None = None, in_place: bool = False,
+                 petsc_options_prefix: str = "ufl_smooth_", strict: bool = False,
+                 paper_stage: bool | None = None, **harmonic) -> MixedSmoothResult:
     """Smooth and untangle a mixed triangle/quadrilateral mesh (``smooth``'s methods).
 
     Collective. The contract is ``smooth``'s: a valid input comes out valid and no worse
@@ -91,6 +98,10 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         method: ``robust`` or ``paper``.
         boundary_displacement: move the boundary nodes by u(x) first (a callable of x with
             shape (3, N) returning (2, N)); they then stay there.
+        sliding: ``smooth``'s: in the polish and the back-off the boundary nodes slide along
+            the boundary curve (``True``), or those of these 1D physical groups (tag values);
+            corners and group junctions stay (:mod:`ufl_smooth.mixed_sliding`). Robust only.
+        facet_tags: the 1D groups' edges (default: those of the file ``mesh`` was read from).
         in_place: on success, write the result into the parts' ``geometry.x``.
         petsc_options_prefix: options prefix of the stages' SNES.
         strict: raise instead of warning when the run fails.
@@ -101,10 +112,27 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
             name, its rule per cell type (``auto``: quads ``neighbour``, triangles
             ``equilateral``).
     """
-    from ufl_smooth.smooth import _robust, check_arguments, check_coordinates, finish_run
+    from ufl_smooth.smooth import (
+        ROBUST_POLISH,
+        ROBUST_UNTANGLE,
+        _robust,
+        check_arguments,
+        check_coordinates,
+        check_sliding,
+        finish_run,
+    )
 
     start = time.perf_counter()
     user = getattr(mesh, "mesh", mesh)
+    facet_tags = facet_tags if facet_tags is not None else getattr(mesh, "facet_tags", None)
+    if facet_tags is not None and not isinstance(facet_tags, EdgeTags):
+        raise ValueError("facet_tags of a mixed mesh are its file's 1D groups "
+                         "(ufl_smooth.mixed.EdgeTags, read with the mesh), not MeshTags")
+    check_sliding(sliding, facet_tags, 2)
+    sliding = bool(sliding) if isinstance(sliding, bool | np.bool_) else tuple(sliding)
+    if sliding is not False and method == "paper":
+        raise ValueError("sliding boundary nodes on mixed meshes are for the robust method; "
+                         "method='paper' keeps the boundary fixed")
     use = method == "robust" and (ROBUST_PAPER_STAGE if paper_stage is None else paper_stage)
     given = [name for name, value in harmonic.items()
              if name != "monitor" and not _is_default(value, PAPER_DEFAULTS[name])]
@@ -132,6 +160,7 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         if boundary_displacement is not None:
             displace_boundary(field, boundary_displacement)
         contract = before.inverted_cells == 0 and boundary_displacement is None
+        slide = None if sliding is False else mixed_sliding(field, facet_tags, sliding)
         if method == "paper":
             run = solve_harmonic_mixed(field, petsc_options_prefix=petsc_options_prefix,
                                        **harmonic)
@@ -140,7 +169,9 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
             run, stages, after = _robust(
                 field, None, None, meter, before, x_input, contract, harmonic if use else None,
                 petsc_options_prefix,
-                energies=(untangle_mixed, improve_mixed, solve_harmonic_mixed))
+                energies=(like(ROBUST_UNTANGLE, untangle_mixed),
+                          like(ROBUST_POLISH, improve_mixed, watch_worst=ROBUST_WATCH_WORST),
+                          solve_harmonic_mixed), sliding=slide)
         after = meter()  # and the parts hold the result
 
         def describe(valid: bool) -> dict:

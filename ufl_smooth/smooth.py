@@ -462,10 +462,9 @@ def smooth(
     if _is_mixed(mesh):  # triangles and quadrilaterals: ufl_smooth.mixed_smooth
         from ufl_smooth.mixed_smooth import smooth_mixed
 
-        if sliding is not False:
-            raise ValueError("sliding boundary nodes are not supported on mixed meshes")
         return smooth_mixed(mesh, method=method, boundary_displacement=boundary_displacement,
-                            in_place=in_place, petsc_options_prefix=petsc_options_prefix,
+                            sliding=sliding, facet_tags=facet_tags, in_place=in_place,
+                            petsc_options_prefix=petsc_options_prefix,
                             strict=strict, target=target, ghost=boundary or ghost,
                             solver=solver, linear_solver=linear_solver, rtol=rtol,
                             max_it=max_it, delta=delta, petsc_options=petsc_options,

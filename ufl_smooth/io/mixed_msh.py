@@ -4,7 +4,8 @@ Read: every 2D cell, one dolfinx mesh per cell type (:class:`~ufl_smooth.mixed.M
 both made from the file's nodes (sorted by gmsh tag; nodes of no cell left out). Written: the
 input file itself with its nodes moved (:func:`~ufl_smooth.io.msh.write_positions`), so its
 nodes, elements, numbering, physical groups and .msh version are the input's. Cell and facet
-tags are not made into dolfinx MeshTags for mixed meshes (the .msh output keeps the groups).
+tags are not made into dolfinx MeshTags for mixed meshes (the .msh output keeps the groups);
+the 1D groups are kept as :class:`~ufl_smooth.mixed.EdgeTags` (``facet_tags``), for sliding.
 """
 
 import dataclasses
@@ -15,7 +16,7 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.io.msh import GMSH_CELLS, MeshFileError, model_groups, write_positions
-from ufl_smooth.mixed import MixedMesh, create_mixed_mesh
+from ufl_smooth.mixed import EdgeTags, MixedMesh, create_mixed_mesh
 
 
 @dataclasses.dataclass
@@ -27,6 +28,7 @@ class MixedMshMesh:
         node_tags: the gmsh tag of each node of the common numbering (rank 0; else None).
         path: the file read.
         physical_groups: the named physical groups ``{name: (dim, tag)}``.
+        facet_tags: the 1D physical groups' edges (every rank), or None without such groups.
     """
 
     mesh: MixedMesh
@@ -34,7 +36,7 @@ class MixedMshMesh:
     path: pathlib.Path
     physical_groups: dict = dataclasses.field(default_factory=dict)
     cell_tags: None = None
-    facet_tags: None = None
+    facet_tags: EdgeTags | None = None
 
 
 def mixed_model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
@@ -76,9 +78,10 @@ def mixed_model_arrays(gmsh, path: str | os.PathLike = "gmsh model"):
 
 
 def mixed_rank0(gmsh, path: pathlib.Path) -> tuple:
-    """The arrays (:func:`mixed_model_arrays`) and physical groups of the model open in gmsh."""
+    """The arrays (:func:`mixed_model_arrays`), groups and 1D groups' edges of gmsh's model."""
     data = mixed_model_arrays(gmsh, path)
-    return data, model_groups(gmsh, data[0])[2]
+    _, edges, groups = model_groups(gmsh, data[0])
+    return data, groups, edges
 
 
 def mixed_msh_mesh(path: pathlib.Path, comm: MPI.Comm, rank0: tuple | None) -> MixedMshMesh:
@@ -86,14 +89,15 @@ def mixed_msh_mesh(path: pathlib.Path, comm: MPI.Comm, rank0: tuple | None) -> M
 
     :func:`ufl_smooth.io.read_msh` reads every .msh file and calls this for a mixed one.
     """
-    data, groups = rank0 if comm.rank == 0 else (None, None)
+    data, groups, edges = rank0 if comm.rank == 0 else (None, None, None)
     tags, x, cells, degree = data if comm.rank == 0 else (None, None, None, None)
-    degree, groups = comm.bcast((degree, groups), root=0)
+    degree, groups, edges = comm.bcast((degree, groups, edges), root=0)
     try:
         mesh = create_mixed_mesh(comm, x, cells, degree)
     except ValueError as exc:
         raise MeshFileError(f"{path}: {exc}") from None
-    return MixedMshMesh(mesh, tags, path, groups)
+    return MixedMshMesh(mesh, tags, path, groups,
+                        facet_tags=None if edges is None else EdgeTags(*edges))
 
 
 def gather_mixed_coordinates(mesh: MixedMesh) -> np.ndarray | None:
