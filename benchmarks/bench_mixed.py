@@ -10,7 +10,8 @@ instead times the energy stages with LU and with CG + GAMG on the folded channel
 sizes. Reported: inverted cells, worst and mean shape (mean ratio of triangles, min corner
 scaled Jacobian of quadrilaterals), minimum angle, NSF relative to the input's, time, and how
 far boundary nodes moved. ``--paper-stage`` adds the robust method with the paper's stage
-and the paper's method alone (neighbour target across triangle-quad neighbours).
+and the paper's method alone (neighbour target across triangle-quad neighbours). ``--sliding``
+instead runs ours with the boundary fixed and sliding; ``--no-gmsh`` leaves gmsh out.
 """
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
@@ -135,6 +136,36 @@ def bench(record, paper: bool = False, gmsh: bool = True) -> list[dict]:
     return rows
 
 
+def bench_sliding(record) -> list[dict]:
+    """Ours with the boundary fixed and sliding: the worst cell with a node on the boundary,
+    the worst cell, min angle, Newton steps, time, the distance from the input's curve."""
+    from ufl_smooth.mixed_sliding import MixedNodes, worst_boundary_cell
+    from ufl_smooth.sliding import SlidingBoundary
+
+    source = read_mesh(record.path)
+    base = {"mesh": record.name, "cells": record.cells, "order": record.order,
+            "input_boundary_worst": worst_boundary_cell(source.mesh)}
+    rows = []
+    for label, sliding in (("fixed", False), ("sliding", True)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
+            result = ufl_smooth.smooth(source, sliding=sliding)
+        before, after = MixedField(source.mesh), MixedField(result.mesh)
+        try:
+            distance = SlidingBoundary(MixedNodes(before)).distance_to_curve(after)
+        finally:
+            before.destroy()
+            after.destroy()
+        rows.append({**base, "method": label, "converged": result.converged,
+                     "time_s": result.wall_time_s,
+                     "newton": sum(s["iterations"] for s in result.stages),
+                     "boundary_worst": worst_boundary_cell(result.mesh),
+                     "worst_shape": result.quality_after["worst_shape"],
+                     "min_angle_deg": result.quality_after["min_angle_deg"],
+                     "distance_to_curve": distance})
+    return rows
+
+
 def summary(rows: list[dict]) -> str:
     """One line per mesh: worst shape (inverted cells) and time of every method."""
     methods = [m for m in ("input", "ours", "ours + paper", "paper", *METHODS)
@@ -188,6 +219,8 @@ def main() -> None:
     parser.add_argument("--paper-stage", action="store_true",
                         help="also the robust method with the paper's stage, and paper mode")
     parser.add_argument("--no-gmsh", action="store_true", help="ours only")
+    parser.add_argument("--sliding", action="store_true",
+                        help="instead: ours with the boundary fixed and sliding")
     parser.add_argument("--scaling", type=float, nargs="+", metavar="H",
                         help="instead: the folded channel at these sizes, LU against CG + GAMG")
     args = parser.parse_args()
@@ -208,8 +241,24 @@ def main() -> None:
             records += corpus.build_pair(name, folder, **(corpus.SMALL[name] if args.quick
                                                           else {}))
         records += corpus._on_rank0(comm, build_p2, folder, 0.08 if args.quick else 0.05)
-        rows = [row for record in records for row in bench(record, args.paper_stage,
-                                                                  not args.no_gmsh)]
+        if args.sliding:
+            rows = [row for record in records for row in bench_sliding(record)]
+        else:
+            rows = [row for record in records for row in bench(record, args.paper_stage,
+                                                                      not args.no_gmsh)]
+    if comm.rank == 0 and args.sliding:
+        print("| mesh | cells | input boundary worst | fixed: boundary worst / worst / min "
+              "angle / Newton / s | sliding: the same | off the curve |")
+        print("|---|---|---|---|---|---|")
+        for fixed, slid in zip(rows[::2], rows[1::2], strict=True):
+            cells = [f"{r['boundary_worst']:.3f} / {r['worst_shape']:.3f} / "
+                     f"{r['min_angle_deg']:.1f} / {r['newton']} / {r['time_s']:.2f}"
+                     + ("" if r["converged"] else " (failed)") for r in (fixed, slid)]
+            print(f"| {fixed['mesh']} | {fixed['cells']} | {fixed['input_boundary_worst']:.3f}"
+                  f" | {cells[0]} | {cells[1]} | {slid['distance_to_curve']:.1e} |")
+        if args.json:
+            args.json.write_text(json.dumps(rows, indent=1))
+        return
     if comm.rank == 0:
         for r in rows:
             print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()

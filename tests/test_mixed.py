@@ -360,6 +360,20 @@ def test_bad_mixed_files_are_refused_in_one_line(tmp_path, blocks, message):
     assert run.returncode == 1 and len(run.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.mpi
+def test_other_formats_are_refused_in_one_line(meshes, tmp_path_factory):
+    """write_mesh of a mixed mesh to .xdmf or .bp: a one-line ValueError, nothing written."""
+    name = str(tmp_path_factory.mktemp("formats")) if MPI.COMM_WORLD.rank == 0 else None
+    folder = pathlib.Path(MPI.COMM_WORLD.bcast(name))
+    source = read_mesh(meshes["dfg-mixed"][0].path)
+    for suffix in (".xdmf", ".bp"):
+        with pytest.raises(ValueError, match="written as .msh only") as error:
+            write_mesh(source, source.mesh, folder / f"out{suffix}")
+        assert "\n" not in str(error.value)
+    MPI.COMM_WORLD.barrier()
+    assert not list(folder.iterdir())
+
+
 @pytest.mark.serial
 def test_cli_refuses_other_formats_and_plots_for_mixed(meshes, tmp_path):
     path = meshes["dfg-mixed"][0].path

@@ -12,9 +12,11 @@ import contextlib
 
 import dolfinx
 import numpy as np
+from mpi4py import MPI
 from petsc4py import PETSc
 
-from ufl_smooth.mixed import EdgeTags, MixedField
+from ufl_smooth.mixed import EdgeTags, MixedField, MixedMesh, node_indices
+from ufl_smooth.quality import worst_shapes
 from ufl_smooth.sliding import UNTAGGED, SlidingBoundary, geometry_to_dof
 
 
@@ -102,10 +104,28 @@ def _find_rows(keys: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     return np.where(flat_keys[row] == flat, row, -1)
 
 
+def worst_boundary_cell(mesh: MixedMesh) -> float:
+    """The worst cell shape over the cells with a node on the boundary (``sliding``'s figure).
+
+    The cells of every part with a node (mid-edge nodes too) on the whole mesh's boundary.
+    """
+    field = MixedField(mesh)
+    try:
+        worst = np.inf
+        for X, orientation in zip(field.parts, field.orientations, strict=True):
+            owned = len(orientation)
+            nodes = node_indices(X)[X.function_space.dofmap.list[:owned]]
+            touch = np.any(mesh.fixed[nodes], axis=1)
+            worst = min(worst, float(worst_shapes(X, orientation)[touch].min(initial=np.inf)))
+    finally:
+        field.destroy()
+    return mesh.comm.allreduce(worst, op=MPI.MIN)
+
+
 def mixed_sliding(field: MixedField, edge_tags: EdgeTags | None, sliding) -> SlidingBoundary:
     """The sliding boundary of a mixed field (``sliding``: True or facet tag values)."""
     return SlidingBoundary(MixedNodes(field), edge_tags,
                            groups=None if sliding is True else set(sliding))
 
 
-__all__ = ["MixedNodes", "mixed_sliding"]
+__all__ = ["MixedNodes", "mixed_sliding", "worst_boundary_cell"]
