@@ -200,6 +200,47 @@ def test_taylor_constrained_global_jacobian(meshes, case):
     assert np.all(orders >= 1.9), orders
 
 
+def test_chains_are_those_of_the_mesh_split_into_triangles(meshes):
+    """The mixed boundary (parts' exterior edges minus the interface) is the boundary the
+    single-type path finds on the same P2 channel with its quads cut into triangles: the
+    same edges (nodes and positions), fixed nodes and chains."""
+    import dolfinx.io.gmsh
+    from test_mixed import _split_into_triangles
+
+    from ufl_smooth.coordinates import coordinate_function
+    from ufl_smooth.meshes import create_mesh
+    from ufl_smooth.sliding import CORNER_ANGLE_DEG, FunctionNodes, build_chains
+
+    comm = MPI.COMM_WORLD
+    path = meshes["dfg-mixed-p2"][0].path
+    x, triangles = _split_into_triangles(path) if comm.rank == 0 else (None, None)
+    perm = dolfinx.io.gmsh.cell_perm_array(dolfinx.mesh.CellType.triangle, 6)
+    split = create_mesh(comm, None if triangles is None else triangles[:, perm], x,
+                        "triangle", 2)
+    field = MixedField(read_mesh(path).mesh)
+    try:
+        found = [MixedNodes(field).boundary_edges(None),
+                 FunctionNodes(coordinate_function(split)).boundary_edges(None)]
+    finally:
+        field.destroy()
+    edges, positions = [], []
+    for ids, xs, _ in found:
+        order = np.lexsort(np.sort(ids[:, :2], axis=1).T[::-1])
+        edges.append((np.sort(ids[order][:, :2], axis=1), ids[order][:, 2]))
+        at = np.full((field.mesh.num_nodes, 2), np.nan)
+        at[ids.ravel()] = xs.reshape(-1, 2)  # each boundary node's position
+        positions.append(at)
+    (pairs, mids), (pairs1, mids1) = edges
+    assert len(pairs) > 20 and np.array_equal(pairs, pairs1) and np.array_equal(mids, mids1)
+    assert np.array_equal(positions[0], positions[1], equal_nan=True)
+    assert np.all(found[0][2] == found[0][2][0])  # no tags given: all untagged
+    chains = [build_chains(*f, 2, CORNER_ANGLE_DEG) for f in found]
+    (c0, where0, fixed0), (c1, where1, fixed1) = chains
+    assert fixed0 == fixed1 and len(fixed0) == 4  # the channel's corners
+    assert set(where0) == set(where1)
+    assert sorted(c0.count) == sorted(c1.count) and sorted(c0.closed) == sorted(c1.closed)
+
+
 def test_bad_arguments(meshes):
     source = read_mesh(meshes["dfg-mixed"][0].path)
     with pytest.raises(ValueError, match="robust method"):
