@@ -136,10 +136,11 @@ def test_groups_of_the_file_are_the_edge_tags(meshes):
 def test_serial_equals_parallel(meshes, case):
     """With sliding, all ranks give the nodes of one rank alone (to 1e-10) at order 1.
 
-    Not reached at order 2 (only checked: both valid and no worse): the sliding polish takes
-    50-100 Newton steps there (nodes crossing the vertices of the edge curves, where the
-    chart changes sides), and the round-off of the two ranks' assembly leads to another path
-    (measured: nodes apart by up to 6e-4, worst cells 0.4398 and 0.4376).
+    Not reached at order 2 (only checked: both valid and no worse): the sliding polish's line
+    search fails there in the stage p = 2 (nodes crossing the vertices of the edge curves,
+    whose tangents jump), it takes 33-95 Newton steps, and the round-off of the two ranks'
+    assembly leads to another path (measured: nodes apart by up to 6e-4, worst cells 0.4398
+    and 0.4376).
     """
     path = meshes[case][0].path
     _, world = _smooth(path, sliding=True)
