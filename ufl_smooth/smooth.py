@@ -446,7 +446,7 @@ def smooth(
             (:mod:`ufl_smooth.sliding`). ``True``: all boundary nodes; a collection of facet
             tag values: only those groups' nodes.
         facet_tags: the facet MeshTags whose junctions ``sliding`` keeps fixed (default: a
-            ``MeshData``'s ``facet_tags``).
+            ``MeshData``'s ``facet_tags``; a mixed mesh: its file's ``mixed.EdgeTags``).
         in_place: on success, write the result into ``mesh.geometry.x``.
         petsc_options: PETSc options of the paper's method's SNES, its KSP and PC; they
             override ours key by key, and replace the automatic linear solver if they name a
