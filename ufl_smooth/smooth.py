@@ -446,7 +446,7 @@ def smooth(
             (:mod:`ufl_smooth.sliding`). ``True``: all boundary nodes; a collection of facet
             tag values: only those groups' nodes.
         facet_tags: the facet MeshTags whose junctions ``sliding`` keeps fixed (default: a
-            ``MeshData``'s ``facet_tags``).
+            ``MeshData``'s ``facet_tags``; a mixed mesh: its file's ``mixed.EdgeTags``).
         in_place: on success, write the result into ``mesh.geometry.x``.
         petsc_options: PETSc options of the paper's method's SNES, its KSP and PC; they
             override ours key by key, and replace the automatic linear solver if they name a
@@ -462,10 +462,9 @@ def smooth(
     if _is_mixed(mesh):  # triangles and quadrilaterals: ufl_smooth.mixed_smooth
         from ufl_smooth.mixed_smooth import smooth_mixed
 
-        if sliding is not False:
-            raise ValueError("sliding boundary nodes are not supported on mixed meshes")
         return smooth_mixed(mesh, method=method, boundary_displacement=boundary_displacement,
-                            in_place=in_place, petsc_options_prefix=petsc_options_prefix,
+                            sliding=sliding, facet_tags=facet_tags, in_place=in_place,
+                            petsc_options_prefix=petsc_options_prefix,
                             strict=strict, target=target, ghost=boundary or ghost,
                             solver=solver, linear_solver=linear_solver, rtol=rtol,
                             max_it=max_it, delta=delta, petsc_options=petsc_options,
