@@ -51,8 +51,10 @@ def aligned_transpose(B: PETSc.Mat, M: PETSc.Mat) -> np.ndarray:
 
 def row_sums(indptr: np.ndarray, values: np.ndarray) -> np.ndarray:
     """The sum of each CSR row's values (0 for an empty row)."""
-    sums = np.add.reduceat(np.append(values, 0.0), indptr[:-1])
-    sums[indptr[:-1] == indptr[1:]] = 0.0
+    sums = np.zeros(len(indptr) - 1)
+    starts = indptr[:-1][indptr[:-1] < indptr[1:]]  # an empty row would take the next's
+    if len(starts):
+        sums[indptr[:-1] < indptr[1:]] = np.add.reduceat(values, starts)
     return sums
 
 
@@ -88,8 +90,9 @@ class ChainRuleOperator:
     def getDiagonal(self, mat: PETSc.Mat, d: PETSc.Vec) -> None:  # noqa: D102, N802
         self.K.getDiagonal(d)
         if self.newton:
-            indptr, _, values = self.B.getValuesCSR()
-            d.array[:] += row_sums(indptr, values * self._m_at_b)
+            indptr, _, values = self.B.getValuesCSR()  # a copy: multiplied in place
+            values *= self._m_at_b
+            d.array[:] += row_sums(indptr, values)
 
     def destroy(self, mat: PETSc.Mat) -> None:  # noqa: D102
         self._t.destroy()
