@@ -252,3 +252,11 @@ def test_newton_krylov_without_the_stored_jacobian_reaches_the_same_mesh(monkeyp
     assert made and applied.converged and applied.iterations == stored.iterations
     difference = nodes_by_input_index(applied.mesh) - nodes_by_input_index(stored.mesh)
     assert max_over_ranks(np.abs(difference).max()) < 1e-10
+
+
+def test_row_sums_of_a_csr_with_empty_rows():
+    from ufl_smooth.chain_rule import row_sums
+
+    indptr = np.array([0, 0, 2, 2, 3, 3])
+    assert np.array_equal(row_sums(indptr, np.array([1.0, 2.0, 4.0])), [0, 3, 0, 4, 0])
+    assert np.array_equal(row_sums(np.array([0, 0]), np.zeros(0)), [0])
