@@ -146,6 +146,34 @@ def untangling_energy(X, orientation, lam, eps, theta, cellname: str, degree: in
     return untangling_density(F, D, lam, eps, theta) * weight * dx
 
 
+def untangling_density_hessian(X, orientation, lam, eps, theta, cellname: str):
+    """d^2 f / dF^2 of :func:`untangling_density` at X: a tensor of shape (d, d, d, d).
+
+    F = grad_xi X W^-1 is linear in X, so the energy's Hessian is this tensor contracted with
+    the shape Jacobians of the trial and test functions (:func:`hessian_in_shape_jacobian`).
+    """
+    F, _ = shape_jacobian(X, orientation, cellname)
+    F = ufl.variable(F)
+    f = untangling_density(F, ufl.det(F) * orientation, lam, eps, theta)
+    return ufl.diff(ufl.diff(f, F), F)
+
+
+def hessian_in_shape_jacobian(H, X, cellname: str, degree: int, interior: bool = False):
+    """The energy's Newton matrix from a per-point Hessian H in F: sum of H : dF(u) : dF(v).
+
+    With H = :func:`untangling_density_hessian` this is the exact Hessian of
+    :func:`untangling_energy`; with H projected onto the positive semi-definite tensors point
+    by point it is the projected Newton matrix.
+    """
+    V = X.function_space
+    u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
+    dF_u, _ = shape_jacobian(u, 1.0, cellname)
+    dF_v, _ = shape_jacobian(v, 1.0, cellname)
+    i, j, k, m = ufl.indices(4)
+    weight, dx = reference_measure(X, quadrature_rule(cellname, degree, interior), cellname)
+    return H[i, j, k, m] * dF_u[k, m] * dF_v[i, j] * weight * dx
+
+
 def polish_energy(X, orientation, p, cellname: str, degree: int, interior: bool = False):
     """Sum over cells of the reference integral of :func:`polish_density`."""
     F, D = shape_jacobian(X, orientation, cellname)

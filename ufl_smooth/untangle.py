@@ -9,7 +9,9 @@ of 200,000 from 133 steps, 255 s, to 38, 25 s: ``benchmarks/bench_robust.py``). 
 nodes are held by the Dirichlet conditions.
 
 * :func:`untangle`: Garanzha et al.'s regularised barrier (Foldover-free maps in 50 lines of
-  code, 2021) minimised for a decreasing sequence of eps until no cell is inverted.
+  code, 2021) minimised for a decreasing sequence of eps until no cell is inverted, by
+  Newton steps whose matrix is the Hessian in F made positive semi-definite point by point
+  (:mod:`ufl_smooth.projected_newton`).
 * :func:`improve`: from a valid mesh, the sum of w^p (w the Winslow shape measure) minimised
   with every trial step that would fold a cell rejected (a SNES domain error). The energy is
   infinite on folding, so the iterates stay valid; the best one is returned.
@@ -36,10 +38,12 @@ from ufl_smooth.forms.shape_energy import (
     quadrature_rule,
     reference_measure,
     reference_volume,
+    untangling_density_hessian,
     untangling_energy,
 )
 from ufl_smooth.options import options_scope
 from ufl_smooth.orientation import facet_neighbours
+from ufl_smooth.projected_newton import ProjectedHessian
 from ufl_smooth.quality import (
     _jacobian_tables,
     count_inverted,
@@ -88,8 +92,14 @@ SHIFT_START = 0.1
 STAGE_RETRIES = 3
 # The last eps of Garanzha's schedule (in units of the target determinant).
 EPS_FLOOR = 1e-9
-# The least share sigma of the barrier parameter's decrease per solve (Garanzha et al.: 1/10).
-SIGMA_FLOOR = 0.1
+# The least share sigma of the barrier parameter's decrease per solve. Garanzha et al. take
+# 1/10 for L-BFGS; with projected Newton steps each solve gets further and eps can fall
+# faster (``bench_folded.py --corpus``, 44 meshes: 1,669 Newton steps with 0.5, 1,614 with 0.7,
+# the worst cells equal to 1e-4; 0.1 took the 31^2 swan 16 values of eps, 0.7 takes 3).
+SIGMA_FLOOR = 0.7
+# Newton matrices of the untangling: the Hessian in F projected point by point onto the positive
+# semi-definite tensors (``ufl_smooth.projected_newton``), or UFL's exact Hessian.
+HESSIANS = ("projected", "exact")
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
 WORST_DIP = 5e-3
@@ -624,16 +634,18 @@ def untangle(
     linear_solver: str = "auto",
     petsc_options_prefix: str = "ufl_smooth_untangle_",
     until_valid: bool = False,
+    hessian: str = "projected",
 ) -> EnergyResult:
     """Remove inverted cells by minimising Garanzha's regularised barrier (X updated in place).
 
     The energy is ``forms.shape_energy.untangling_energy`` with a target determinant lam per
     cell (:meth:`_Energy.target_sizes`: the input's local size) and eps in units of lam.
     Each solve is at most ``max_it`` Newton steps (MUMPS LU or CG + GAMG, see
-    ``linear_solver``; backtracking on the energy;
+    ``linear_solver``; by default with the projected Newton matrix, see ``hessian``;
+    backtracking on the energy;
     after a failed line search the next solve's Hessian is shifted, see
     :func:`_configure`); between solves eps
-    follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, 1/10) and
+    follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, ``SIGMA_FLOOR``) and
     mu = (1 - sigma) chi(min D, eps), eps = 2 sqrt(mu (mu - min D)) if min D < mu, else
     ``EPS_FLOOR``. The loop ends when ``quality.count_inverted`` finds no inverted cell (at
     the nodes and quadrature points), or after ``max_solves`` solves.
@@ -651,18 +663,24 @@ def untangle(
         until_valid: end at the first Newton iterate with no inverted cell, not at the end of
             its solve (what the robust default needs: a valid start for its next stages, not
             the barrier's minimiser).
+        hessian: Newton's matrix: ``projected`` (the Hessian in F made positive
+            semi-definite at every quadrature point, ``ufl_smooth.projected_newton``) or
+            ``exact`` (UFL's second derivative, indefinite where cells are folded).
 
     Returns:
         The record of the run; ``converged`` is True iff no cell is left inverted.
     """
     return _untangle(_MeshSystem(X, bcs, orientation), max_solves=max_solves, max_it=max_it,
                      theta=theta, linear_solver=linear_solver, prefix=petsc_options_prefix,
-                     until_valid=until_valid)
+                     until_valid=until_valid, hessian=hessian)
 
 
 def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solver: str,
-              prefix: str, until_valid: bool = False) -> EnergyResult:
+              prefix: str, until_valid: bool = False,
+              hessian: str = "projected") -> EnergyResult:
     """:func:`untangle` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's)."""
+    if hessian not in HESSIANS:
+        raise ValueError(f"unknown hessian {hessian!r}; choose from {', '.join(HESSIANS)}")
     start = time.perf_counter()
     solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
     setup = system.setup
@@ -691,9 +709,18 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
                         "snes_rtol": 1e-6, "snes_atol": 0.0, "snes_stol": 0.0,
                         "snes_max_funcs": 100 * max_it}
     point, shift = _Point(system), [0.0]
+    residuals, hessians = setup.derivatives(energies)
+    projections = []
+    if hessian == "projected":
+        projections = [ProjectedHessian(x, untangling_density_hessian(
+            x, s.o, lam, e, t, s.cellname), s.cellname, s.degree, s.interior)
+            for x, s, lam, e, t in zip(X, o, lams, eps, th, strict=True)]
+        hessians = [p.form for p in projections]
     try:
-        snes = system.start(*setup.derivatives(energies), prefix)
+        snes = system.start(residuals, hessians, prefix)
         _configure(system, snes, point, energy, prefix, options, shift, check=False)
+        if projections:
+            _project_before_assembly(snes, system, projections)
         if until_valid:
             snes.setConvergenceTest(_StopWhenValid(point, 1e-6, max_it))
         record.min_det_history.append(d)
@@ -724,6 +751,19 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
     record.converged = inverted == 0
     record.wall_time_s = time.perf_counter() - start
     return record
+
+
+def _project_before_assembly(snes: PETSc.SNES, system, projections: list) -> None:
+    """Make the SNES's Jacobian callback evaluate and project the Hessians in F first."""
+    A, P, (assemble, args, kargs) = snes.getJacobian()
+
+    def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
+        system.load(x)
+        for projection in projections:
+            projection.update()
+        assemble(snes, x, A, P, *(args or ()), **(kargs or {}))
+
+    snes.setJacobian(jacobian, A, P)
 
 
 def improve(
