@@ -11,7 +11,7 @@ from test_untangle import orientation_function, setup
 from ufl_smooth.forms import shape_energy
 
 from ufl_smooth import gallery
-from ufl_smooth.projected_newton import ProjectedHessian
+from ufl_smooth.projected_newton import ProjectedHessian, _project_isotropic
 from ufl_smooth.quality import count_inverted
 from ufl_smooth.untangle import untangle
 
@@ -21,6 +21,8 @@ MESHES = {
     "Q2": lambda: gallery.perturbed_square(4, "quadrilateral", amplitude=0.3, seed=3, order=2),
     "P2": lambda: gallery.annulus(3, order=2, cell="triangle"),
     "swan-11": lambda: gallery.swan(11),
+    "P1-3D-folded": lambda: gallery.perturbed_cube(4, "tetrahedron", folds=2),
+    "Q1-3D": lambda: gallery.perturbed_cube(3, "hexahedron", amplitude=0.3),
 }
 
 
@@ -32,8 +34,9 @@ def parts(mesh):
     cellname = mesh.basix_cell().name
     degree = mesh.geometry.cmaps[0].degree
     H = shape_energy.untangling_density_hessian(X, o, lam, eps, theta, cellname)
+    F = shape_energy.shape_jacobian(X, o, cellname)[0]
     energy = shape_energy.untangling_energy(X, o, lam, eps, theta, cellname, degree)
-    return X, H, energy, cellname, degree
+    return X, (H, F), energy, cellname, degree
 
 
 def dense(form) -> np.ndarray:
@@ -58,7 +61,7 @@ def test_the_hessian_through_the_shape_jacobian_is_ufls(case):
     V = X.function_space
     exact = ufl.derivative(ufl.derivative(energy, X, ufl.TestFunction(V)), X,
                            ufl.TrialFunction(V))
-    through_F = shape_energy.hessian_in_shape_jacobian(H, X, cellname, degree)
+    through_F = shape_energy.hessian_in_shape_jacobian(H[0], X, cellname, degree)
     A, B = dense(exact), dense(through_F)
     assert np.abs(A - B).max() <= 1e-11 * np.abs(A).max()
 
@@ -69,7 +72,7 @@ def test_the_projection_keeps_the_positive_part(case):
     """At every point: the projected tensor is positive semi-definite, equals the exact one where
     that is positive semi-definite, and differs from it by its negative eigenvalues only."""
     X, H, _, cellname, degree = parts(MESHES[case]())
-    projection = ProjectedHessian(X, H, cellname, degree, False)
+    projection = ProjectedHessian(X, *H, cellname, degree, False)
     projection.update()
     m = projection.size
     exact = projection.expression.eval(projection.mesh, projection.cells).reshape(
@@ -84,6 +87,19 @@ def test_the_projection_keeps_the_positive_part(case):
     removed = np.linalg.norm(projected - exact, axis=(2, 3))  # Frobenius: the negative part
     negative = np.linalg.norm(np.minimum(eigenvalues, 0.0), axis=2)
     assert np.abs(removed - negative).max() <= 1e-10 * scale
+    # the closed form of 2D (and LAPACK's in 3D) against LAPACK's eigenvectors
+    values, vectors = np.linalg.eigh(0.5 * (exact + exact.transpose(0, 1, 3, 2)))
+    lapack = np.einsum("cpik,cpk,cpjk->cpij", vectors, np.maximum(values, 0.0), vectors)
+    assert np.abs(projected - lapack).max() <= 1e-12 * scale
+
+
+def test_the_closed_form_needs_the_isotropic_structure():
+    """A tensor that is not a Hessian of f(|F|^2, det F) is left to LAPACK, not projected."""
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((5, 4, 4))
+    H = A + A.transpose(0, 2, 1)
+    projected, structured = _project_isotropic(H.copy(), rng.standard_normal((5, 4)))
+    assert not structured.any() and np.array_equal(projected, H)
 
 
 @pytest.mark.mpi
@@ -93,7 +109,7 @@ def test_the_projected_matrix_is_positive_semi_definite_on_a_folded_mesh():
     V = X.function_space
     exact = dense(ufl.derivative(ufl.derivative(energy, X, ufl.TestFunction(V)), X,
                                  ufl.TrialFunction(V)))
-    projection = ProjectedHessian(X, H, cellname, degree, False)
+    projection = ProjectedHessian(X, *H, cellname, degree, False)
     projection.update()
     projected = dense(projection.form)
     scale = np.abs(exact).max()

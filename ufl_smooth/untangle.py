@@ -38,6 +38,7 @@ from ufl_smooth.forms.shape_energy import (
     quadrature_rule,
     reference_measure,
     reference_volume,
+    shape_jacobian,
     untangling_density_hessian,
     untangling_energy,
 )
@@ -713,7 +714,8 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
     projections = []
     if hessian == "projected":
         projections = [ProjectedHessian(x, untangling_density_hessian(
-            x, s.o, lam, e, t, s.cellname), s.cellname, s.degree, s.interior)
+            x, s.o, lam, e, t, s.cellname), shape_jacobian(x, s.o, s.cellname)[0], s.cellname,
+            s.degree, s.interior)
             for x, s, lam, e, t in zip(X, o, lams, eps, th, strict=True)]
         hessians = [p.form for p in projections]
     try:
