@@ -9,21 +9,34 @@ repair's polishes, and their sum, which the speed issue asks to be at most 15; a
 quality reached (worst shape, smallest angle, NSF against the input's). ``--corpus`` adds
 every single-type corpus mesh, clean, folded and with a moved hole (``--quick``: the
 corpus's small sizes), so that a change in the stages is seen on the quality too.
+
+``--paper`` measures the paper's method instead, on the four cases: ``method="paper"`` as it
+is (Picard steps untangle, Section 6), against the robust default's untangling (the same
+``untangle`` settings) followed by the paper's method from the untangled mesh, with every
+linear solve of both counted and the largest node distance between the two results (the
+paper's solution is unique where it converges).
 """
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
 import json
 import pathlib
+import sys
 import tempfile
 import warnings
 
+import numpy as np
 import ufl_smooth
 from mpi4py import MPI
 
 from ufl_smooth import corpus, gallery
+from ufl_smooth.coordinates import boundary_condition, coordinate_function
+from ufl_smooth.harmonic import solve_harmonic
 from ufl_smooth.io import read_mesh
+from ufl_smooth.orientation import mesh_orientation
+from ufl_smooth.quality import SmoothnessFunctional
 
 LIMIT = 15
+ROBUST_UNTANGLE = sys.modules["ufl_smooth.smooth"].ROBUST_UNTANGLE  # the robust default's
 SINGLE_TYPE = [name for name in corpus.CASES if "mixed" not in name]
 
 
@@ -73,12 +86,58 @@ def measure(name: str, mesh) -> dict:
             "time_s": result.wall_time_s}
 
 
+def measure_paper(name: str, mesh) -> dict:
+    """The paper's method alone against untangle-then-paper, from the same input."""
+    runs = {}
+    for route in ("paper", "untangle, paper"):
+        X = coordinate_function(mesh)
+        orientation, bcs = mesh_orientation(X), [boundary_condition(X)]
+        nsf = SmoothnessFunctional(X).value()
+        untangled = ROBUST_UNTANGLE(X, bcs, orientation) if route != "paper" else None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            run = solve_harmonic(X, bcs, orientation)
+        runs[route] = {
+            "untangle": untangled.iterations if untangled else 0,
+            "paper": run.linear_solves, "steps": "".join(s[0] for s in run.steps),
+            "converged": bool(run.converged), "inverted_after": run.inverted_cells,
+            "nsf_ratio": SmoothnessFunctional(X).value() / nsf,
+            "x": X.x.array.copy()}  # the same mesh, so the same numbering
+        runs[route]["total_solves"] = runs[route]["untangle"] + runs[route]["paper"]
+    local = float(np.abs(runs["paper"].pop("x") - runs["untangle, paper"].pop("x")).max())
+    distance = MPI.COMM_WORLD.allreduce(local, op=MPI.MAX)
+    return {"mesh": name, "routes": runs, "max_node_distance": distance}
+
+
+def main_paper(json_path) -> None:
+    """``--paper``: the four cases, both routes."""
+    rows = []
+    for name, mesh in meshes():
+        row = measure_paper(name, mesh)
+        rows.append(row)
+        if MPI.COMM_WORLD.rank == 0:
+            parts = "; ".join(
+                f"{route}: {r['untangle']} + {r['paper']} = {r['total_solves']} solves "
+                f"({r['steps']}), converged {r['converged']}, NSF x {r['nsf_ratio']:.6f}"
+                for route, r in row["routes"].items())
+            print(f"{name:20s} {parts}; nodes differ by {row['max_node_distance']:.1e}",
+                  flush=True)
+    if json_path and MPI.COMM_WORLD.rank == 0:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(rows, indent=1))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--corpus", action="store_true", help="the single-type corpus too")
     parser.add_argument("--quick", action="store_true", help="the corpus's small sizes")
+    parser.add_argument("--paper", action="store_true",
+                        help="the paper's method alone against untangle-then-paper")
     args = parser.parse_args()
+    if args.paper:
+        main_paper(args.json)
+        return
     rows = []
     cases = list(meshes())
     for name, mesh in cases + (list(corpus_meshes(args.quick)) if args.corpus else []):
