@@ -93,11 +93,13 @@ SHIFT_START = 0.1
 STAGE_RETRIES = 3
 # The last eps of Garanzha's schedule (in units of the target determinant).
 EPS_FLOOR = 1e-9
-# The least share sigma of the barrier parameter's decrease per solve. Garanzha et al. take
-# 1/10 for L-BFGS; with projected Newton steps each solve gets further and eps can fall
-# faster (``bench_folded.py --corpus``, 44 meshes: 1,669 Newton steps with 0.5, 1,614 with 0.7,
-# the worst cells equal to 1e-4; 0.1 took the 31^2 swan 16 values of eps, 0.7 takes 3).
-SIGMA_FLOOR = 0.7
+# The least share sigma of the barrier parameter's decrease per solve, by Newton matrix.
+# Garanzha et al. take 1/10 for L-BFGS; with projected Newton steps each solve gets further
+# and eps can fall faster (``bench_folded.py --corpus``, 44 meshes: 1,669 Newton steps with
+# 0.5, 1,614 with 0.7, the worst cells equal to 1e-4; 0.1 took the 31^2 swan 16 values of eps,
+# 0.7 takes 3). With the exact Hessian 0.7 fails (the folded duct of 1,000 hexahedra: 13
+# cells still inverted after 100 values of eps), so it keeps 1/10.
+SIGMA_FLOOR = {"projected": 0.7, "exact": 0.1}
 # Newton matrices of the untangling: the Hessian in F projected point by point onto the positive
 # semi-definite tensors (``ufl_smooth.projected_newton``), or UFL's exact Hessian.
 HESSIANS = ("projected", "exact")
@@ -643,10 +645,9 @@ def untangle(
     cell (:meth:`_Energy.target_sizes`: the input's local size) and eps in units of lam.
     Each solve is at most ``max_it`` Newton steps (MUMPS LU or CG + GAMG, see
     ``linear_solver``; by default with the projected Newton matrix, see ``hessian``;
-    backtracking on the energy;
-    after a failed line search the next solve's Hessian is shifted, see
-    :func:`_configure`); between solves eps
-    follows Garanzha et al.'s rule: with sigma = max(1 - E/E_prev, ``SIGMA_FLOOR``) and
+    backtracking on the energy; after a failed line search the next solve's Hessian is
+    shifted, see :func:`_configure`); between solves eps follows Garanzha et al.'s rule:
+    with sigma = max(1 - E/E_prev, ``SIGMA_FLOOR[hessian]``) and
     mu = (1 - sigma) chi(min D, eps), eps = 2 sqrt(mu (mu - min D)) if min D < mu, else
     ``EPS_FLOOR``. The loop ends when ``quality.count_inverted`` finds no inverted cell (at
     the nodes and quadrature points), or after ``max_solves`` solves.
@@ -744,7 +745,8 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
             if inverted == 0:
                 break
             shift[0] = _next_shift(shift[0], reason)
-            sigma = max(1.0 - E_now / E_prev, SIGMA_FLOOR) if E_prev > 0 else SIGMA_FLOOR
+            floor = SIGMA_FLOOR[hessian]
+            sigma = max(1.0 - E_now / E_prev, floor) if E_prev > 0 else floor
             eps_value = _next_eps(eps_value, d, sigma)
     finally:
         system.destroy()
