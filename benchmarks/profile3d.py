@@ -9,7 +9,9 @@ beside the 3D vector Poisson floor measured there:
 - ``robust``: the robust default, stage by stage.
 
 Printed: time, ratio to the floor, per-phase seconds (target update, residual and Jacobian
-assembly, chain rule, linear solves, quality), GMRES iterations per Newton step, peak memory.
+assembly, chain rule, linear solves, quality), GMRES iterations per Newton step, peak memory;
+for the robust default also the energy stages' (untangle, polish) residual and Hessian
+assemblies: calls and seconds (``untangle._MeshSystem``, timed from outside).
 """
 
 import argparse
@@ -24,6 +26,41 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from mpi4py import MPI  # noqa: E402, F401  (before petsc4py)
 
 VARIANTS = ("default", "lu", "robust")
+
+
+class EnergyAssemblyTimer:
+    """Calls and seconds of the energy stages' residual and Hessian assemblies (a context)."""
+
+    NAMES = ("residual", "jacobian")
+
+    def __init__(self):
+        self.system = sys.modules["ufl_smooth.untangle"]._MeshSystem
+        self.calls = {name: [0, 0.0] for name in self.NAMES}
+
+    def __enter__(self):
+        self._saved = {name: getattr(self.system, name) for name in self.NAMES}
+        for name, method in self._saved.items():
+            setattr(self.system, name, self._timed(name, method))
+        return self
+
+    def __exit__(self, *exc):
+        for name, method in self._saved.items():
+            setattr(self.system, name, method)
+
+    def _timed(self, name, method):
+        calls = self.calls[name]
+
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            method(*args, **kwargs)
+            calls[0] += 1
+            calls[1] += time.perf_counter() - start
+        return timed
+
+    def as_dict(self) -> dict:
+        """{name: {"calls", "time_s", "per_call_s"}}."""
+        return {name: {"calls": n, "time_s": t, "per_call_s": t / n if n else 0.0}
+                for name, (n, t) in self.calls.items()}
 
 
 def one(family: str, cells: float, variant: str) -> dict:
@@ -43,7 +80,7 @@ def one(family: str, cells: float, variant: str) -> dict:
     if variant == "lu":
         kwargs["linear_solver"] = "lu"
     start_load = load()
-    with KrylovLog() as log, warnings.catch_warnings():
+    with KrylovLog() as log, EnergyAssemblyTimer() as energy, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         start = time.perf_counter()
         result = ufl_smooth.smooth(mesh, **kwargs)
@@ -58,6 +95,8 @@ def one(family: str, cells: float, variant: str) -> dict:
         "ratio_to_floor": elapsed / floor, "phases_s": phases, "krylov": log.solves,
         "stages": [{"stage": s["stage"], "time_s": s["time_s"], "iterations": s["iterations"]}
                    for s in result.stages],
+        "energy_assembly": energy.as_dict(),
+        "nsf_after": result.quality_after["nsf"],
         "peak_memory_mb": maxrss_mb(), "peak_memory_after_floor_mb": floor_memory,
         "worst_after": result.quality_after["worst_shape"],
         "load_start": start_load, "load_end": load(),
@@ -97,6 +136,10 @@ def main() -> None:
               f"{row['peak_memory_mb']:.0f} ({row['peak_memory_after_floor_mb']:.0f}) load "
               f"{row['load_start']:.1f}\n    phases {phases}\n    GMRES {gmres}\n"
               f"    stages {stages}", flush=True)
+        for name, item in row.get("energy_assembly", {}).items():
+            if item["calls"]:
+                print(f"    energy {name}: {item['calls']} calls, {item['time_s']:.2f} s, "
+                      f"{item['per_call_s']:.3f} s per call", flush=True)
         if args.json:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(rows, indent=1))

@@ -363,6 +363,7 @@ class _MeshSystem:
                                "jacobian": self.problem.J, "bcs": self.bcs}
         self._jacobian_args = {"u": self.X, "jacobian": self.problem.J,
                                "preconditioner": self.problem.preconditioner, "bcs": self.bcs}
+        self._held = self.held()
         return self.problem.solver
 
     def near_null_space(self) -> PETSc.NullSpace:
@@ -378,8 +379,26 @@ class _MeshSystem:
         return held[held < owned]
 
     def residual(self, snes: PETSc.SNES, x: PETSc.Vec, b: PETSc.Vec) -> None:
-        """The dolfinx residual assembly (zero at the held dofs)."""
-        dolfinx.fem.petsc.assemble_residual(snes, x, b, **self._residual_args)
+        """The energy's gradient at x, zero at the held dofs (collective).
+
+        dolfinx's ``assemble_residual`` with its lifting left out: it lifts the Dirichlet
+        conditions by the Hessian form, b += H (g - x), a cell-matrix assembly on every cell
+        with a held node (1.2 s of 1.4 s per residual on 2,744 hexahedra), which is zero when
+        the held dofs of x hold their values g, as every iterate here does (the steps are
+        zero there). Then set_bc(x0=x, alpha=-1) writes x - g = 0 into the held rows, so
+        that they are checked as a by-product: if any is not zero, the lifted residual is
+        assembled instead.
+        """
+        _assign(x, self.X)
+        with b.localForm() as local:
+            local.set(0.0)
+        dolfinx.fem.petsc.assemble_vector(b, self._residual_args["residual"])
+        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
+        dolfinx.fem.petsc.set_bc(b, self.bcs, x0=x, alpha=-1.0)
+        if self.comm.allreduce(bool(np.any(b.array_r[self._held] != 0.0)), op=MPI.LOR):
+            dolfinx.fem.petsc.assemble_residual(snes, x, b, **self._residual_args)
+            return
+        b.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
 
     def jacobian(self, snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
         """The dolfinx Jacobian assembly (identity rows and columns at the held dofs)."""
