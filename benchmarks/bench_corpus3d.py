@@ -24,6 +24,16 @@ from ufl_smooth.coordinates import boundary_dofs, coordinate_function
 from ufl_smooth.io import read_msh
 
 
+STAGE_KEYS = ("stage", "time_s", "iterations", "nsf", "worst_shape", "min_angle_deg",
+              "nodes_put_back", "step", "undone", "kept")
+
+
+def _stage(stage: dict) -> dict:
+    """A stage's time, Newton steps and figures after it (JSON-ready)."""
+    return {key: (value if isinstance(value, str) else float(value))
+            for key, value in stage.items() if key in STAGE_KEYS}
+
+
 def run(record) -> dict:
     """Smooth one corpus mesh with the default settings; its figures (collective)."""
     mesh = read_msh(record.path).mesh
@@ -44,7 +54,7 @@ def run(record) -> dict:
         "nsf_ratio": after["nsf"] / before["nsf"], "converged": bool(result.converged),
         "shortfalls": list(result.shortfalls), "time_s": seconds,
         "boundary_moved": MPI.COMM_WORLD.allreduce(float(moved), op=MPI.MAX),
-        "stages": [{"stage": s["stage"], "time_s": float(s["time_s"])} for s in result.stages],
+        "stages": [_stage(s) for s in result.stages],
     }
 
 
@@ -53,6 +63,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--small", action="store_true", help="the tests' sizes")
     parser.add_argument("--json", type=pathlib.Path, default=None, help="write the rows here")
+    parser.add_argument("--only", nargs="+", default=None, help="these cases only")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
     folder = comm.bcast(tempfile.mkdtemp() if comm.rank == 0 else None)
@@ -60,6 +71,8 @@ def main() -> None:
     rows = []
     for record in records:
         if record.name == "shell-p2":  # not mendable with the boundary fixed (tests)
+            continue
+        if args.only is not None and record.name not in args.only:
             continue
         row = run(record)
         rows.append(row)
@@ -70,6 +83,9 @@ def main() -> None:
                   f"{row['angle_after']:6.2f}  NSF x{row['nsf_ratio']:.4f}  "
                   f"{row['time_s']:6.1f} s  {'ok' if row['converged'] else row['shortfalls']}",
                   flush=True)
+            for stage in row["stages"]:
+                print("    " + "  ".join(f"{k} {v:.6g}" if isinstance(v, float) else f"{k} {v}"
+                                         for k, v in stage.items()), flush=True)
     if comm.rank == 0 and args.json is not None:
         args.json.write_text(json.dumps({"ranks": comm.size, "small": args.small,
                                          "rows": rows}, indent=1))
