@@ -19,6 +19,7 @@ from ufl_smooth.coordinates import boundary_dofs, coordinate_function
 from ufl_smooth.io import gmsh_session, read_msh
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import count_inverted, inverted_cells, jacobian_determinants
+from ufl_smooth.smooth import NSF_STAGE
 
 SMOOTHED = ["extruded-holes", "boolean-solid", "sphere-hole-p2"]
 PARALLEL = {"boolean-solid", "sphere-hole-p2"}  # also under mpiexec -n 2
@@ -173,3 +174,19 @@ def test_gallery_writes_the_3d_corpus_with_its_groups(tmp_path_factory):
                                   < again.mesh.topology.index_map(2).size_local))
     assert total == comm.allreduce(np.sum(source.facet_tags.indices
                                           < source.mesh.topology.index_map(2).size_local))
+
+
+@pytest.mark.serial
+def test_extruded_plate_default_size_holds_the_contract(tmp_path):
+    """The extruded plate at the builder's size (1,664 hexahedra): every exponent of the polish
+    raises its NSF (221.34 -> 222.91; the worst cell is a boundary cell and cannot move), and
+    the stage that minimises Eq. 45 itself (``ufl_smooth.winslow``) lowers it: a success, not
+    the input returned."""
+    record = corpus3d.build("extruded-holes", tmp_path, comm=MPI.COMM_SELF)
+    assert record.cells == 1664
+    result, before = _smooth(record)
+    assert result.converged, result.shortfalls
+    after = type(before)(**result.quality_after)
+    assert not shortfalls(after, before)
+    assert after.nsf < before.nsf * (1 - 1e-3)
+    assert [s["stage"] for s in result.stages][-1] == NSF_STAGE

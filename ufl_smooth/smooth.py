@@ -11,7 +11,8 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
    cannot fold a cell and lifts the worst ones; a polish that lowers the worst cell after
    all is undone;
 4. check the contract (:mod:`ufl_smooth.contract`) against a valid input: if the result is
-   worse anywhere, the polish is tried from the input itself, then the cells made worse get
+   worse anywhere, the polish is tried from the input itself, in 3D then the NSF itself is
+   minimised from the input (:mod:`ufl_smooth.winslow`), then the cells made worse get
    the input's nodes back and the rest is polished with them held (:func:`repair`), and
    then X steps back along the line to the input until it is no worse (:func:`back_off`).
 """
@@ -54,6 +55,7 @@ from ufl_smooth.target import (
     resolve_target,
 )
 from ufl_smooth.untangle import improve, untangle
+from ufl_smooth.winslow import minimise_nsf
 
 METHODS = ("robust", "paper")
 # The polish serves the worst cells, not an exact minimiser: a loose stop (fewer Newton steps
@@ -74,6 +76,7 @@ ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 
 
 REPAIR_STAGE, BACK_OFF_STAGE = "put back the cells made worse", "back off towards the input"
+NSF_STAGE = "minimise the NSF from the input"
 NOT_IMPROVED = ("no placement better than the input by more than the contract's tolerance "
                 "was found; the input is returned")
 
@@ -277,6 +280,18 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                              **slid))
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
+    if isinstance(X, dolfinx.fem.Function) and X.function_space.mesh.topology.dim == 3:
+        # In 3D the polish's w is not Eq. 45's density (in 2D its p = 1 stage is): minimise
+        # the contract's NSF itself from the input (ufl_smooth.winslow: the extruded plate)
+        start, polished = time.perf_counter(), X.x.array.copy()
+        X.x.array[:] = x_input
+        record = minimise_nsf(X, bcs, orientation, petsc_options_prefix=f"{prefix}nsf_")
+        figures = meter()
+        kept = not shortfalls(figures, before) and improved(figures, before)
+        stages.append(_stage(NSF_STAGE, start, record, figures, kept=kept))
+        if kept:
+            return run, stages, figures
+        X.x.array[:], figures = polished, meter()
     if isinstance(X, dolfinx.fem.Function) and sliding is None:  # one cell type
         start, polished = time.perf_counter(), X.x.array.copy()
         figures, nodes, iterations = repair(X, x_input, orientation, before, meter, bcs,
