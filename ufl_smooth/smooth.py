@@ -11,9 +11,9 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
    cannot fold a cell and lifts the worst ones; a polish that lowers the worst cell after
    all is undone;
 4. check the contract (:mod:`ufl_smooth.contract`) against a valid input: if the result is
-   worse anywhere, the polish is tried from the input itself, in 3D then the NSF itself is
-   minimised from the input (:mod:`ufl_smooth.winslow`), then the cells made worse get
-   the input's nodes back and the rest is polished with them held (:func:`repair`), and
+   worse anywhere, the polish is tried from the input itself, then the cells made worse get
+   the input's nodes back and the rest is polished with them held (:func:`repair`), in 3D
+   then the NSF itself is minimised from the input (:mod:`ufl_smooth.winslow`), and
    then X steps back along the line to the input until it is no worse (:func:`back_off`).
 """
 
@@ -280,6 +280,17 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                              **slid))
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
+    if isinstance(X, dolfinx.fem.Function) and sliding is None:  # one cell type
+        start, polished = time.perf_counter(), X.x.array.copy()
+        figures, nodes, iterations = repair(X, x_input, orientation, before, meter, bcs,
+                                            improve_stage, f"{prefix}repair_")
+        kept = not shortfalls(figures, before) and improved(figures, before)
+        stages.append({"stage": REPAIR_STAGE, "converged": kept,
+                       "time_s": time.perf_counter() - start, "iterations": iterations,
+                       "nodes_put_back": nodes, **figures.as_dict()})
+        if kept:
+            return run, stages, figures
+        X.x.array[:] = polished
     if isinstance(X, dolfinx.fem.Function) and X.function_space.mesh.topology.dim == 3:
         # In 3D the polish's w is not Eq. 45's density (in 2D its p = 1 stage is): minimise
         # the contract's NSF itself from the input (ufl_smooth.winslow: the extruded plate)
@@ -289,17 +300,6 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         figures = meter()
         kept = not shortfalls(figures, before) and improved(figures, before)
         stages.append(_stage(NSF_STAGE, start, record, figures, kept=kept))
-        if kept:
-            return run, stages, figures
-        X.x.array[:], figures = polished, meter()
-    if isinstance(X, dolfinx.fem.Function) and sliding is None:  # one cell type
-        start, polished = time.perf_counter(), X.x.array.copy()
-        figures, nodes, iterations = repair(X, x_input, orientation, before, meter, bcs,
-                                            improve_stage, f"{prefix}repair_")
-        kept = not shortfalls(figures, before) and improved(figures, before)
-        stages.append({"stage": REPAIR_STAGE, "converged": kept,
-                       "time_s": time.perf_counter() - start, "iterations": iterations,
-                       "nodes_put_back": nodes, **figures.as_dict()})
         if kept:
             return run, stages, figures
         X.x.array[:] = polished
