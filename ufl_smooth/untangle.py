@@ -888,17 +888,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
         for q in _exponents(p):
             for c in stage_p:
                 c.value = q
-            for _ in range(1 + STAGE_RETRIES):
-                track.start_stage()
-                if constrained is not None:
-                    constrained.rebase()  # the chart at the stage's start
-                with options_scope(prefix, level_options):
-                    system.solve()
-                track.finish_stage()  # the parts <- the stage's best iterate
-                reason = _record(record, snes)
-                shift[0] = _next_shift(shift[0], reason)
-                if reason != PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
-                    break
+            _solve_stage(system, snes, track, record, shift, prefix, level_options,
+                         constrained)
             if watch_worst:  # the stage's best iterate is in the parts now
                 worst = setup.worst_shape()
                 dips = dips + 1 if previous_worst is not None and (
@@ -916,6 +907,26 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     record.inverted_cells = setup.count_inverted()
     record.wall_time_s = time.perf_counter() - start
     return record
+
+
+def _solve_stage(system, snes, track, record: EnergyResult, shift: list, prefix: str,
+                 level_options: dict, constrained=None) -> None:
+    """One stage of a minimisation; the parts hold its best iterate after it.
+
+    SNES runs from the stage's start, and again up to ``STAGE_RETRIES`` times with a tenfold
+    larger Hessian shift after a failed line search.
+    """
+    for _ in range(1 + STAGE_RETRIES):
+        track.start_stage()
+        if constrained is not None:
+            constrained.rebase()  # the chart at the stage's start
+        with options_scope(prefix, level_options):
+            system.solve()
+        track.finish_stage()
+        reason = _record(record, snes)
+        shift[0] = _next_shift(shift[0], reason)
+        if reason != PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
+            return
 
 
 class _Tracker:

@@ -19,20 +19,16 @@ import time
 
 import dolfinx
 import numpy as np
-from petsc4py import PETSc
 
 from ufl_smooth.forms.harmonic_map import SIMPLICES, quadrature_degree, smoothness_functional
-from ufl_smooth.options import options_scope
 from ufl_smooth.untangle import (
     POLISH_KRYLOV_OPTIONS,
-    STAGE_RETRIES,
     EnergyResult,
     _configure,
     _linear_solver,
     _MeshSystem,
-    _next_shift,
     _Point,
-    _record,
+    _solve_stage,
     _Tracker,
 )
 
@@ -92,15 +88,7 @@ def minimise_nsf(X: dolfinx.fem.Function, bcs: list, orientation: np.ndarray, *,
         _configure(system, snes, point, energy, petsc_options_prefix, options, shift,
                    check=True)
         snes.setConvergenceTest(track.converged)
-        for _ in range(1 + STAGE_RETRIES):
-            track.start_stage()
-            with options_scope(petsc_options_prefix, level_options):
-                system.solve()
-            track.finish_stage()
-            reason = _record(record, snes)
-            shift[0] = _next_shift(shift[0], reason)
-            if reason != PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
-                break
+        _solve_stage(system, snes, track, record, shift, petsc_options_prefix, level_options)
         record.converged = record.reasons[-1] > 0
     finally:
         system.destroy()
