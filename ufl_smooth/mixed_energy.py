@@ -106,15 +106,21 @@ def untangle_mixed(field: MixedField, bcs=None, orientation=None, *, max_solves:
 def improve_mixed(field: MixedField, bcs=None, orientation=None, *, p: float = 8.0,
                   max_it: int = 30, rtol: float = 1e-8, linear_solver: str = "auto",
                   petsc_options_prefix: str = "ufl_smooth_improve_", sliding=None,
-                  watch_worst: bool = False) -> EnergyResult:
+                  watch_worst: bool = False, held: np.ndarray | None = None) -> EnergyResult:
     """:func:`ufl_smooth.untangle.improve` on a mixed field (its vector updated in place).
 
     ``bcs`` and ``orientation`` are ignored (see :func:`untangle_mixed`); ``watch_worst`` as
     in ``improve``. ``sliding``: a ``SlidingBoundary`` of the field
     (:func:`ufl_smooth.mixed_sliding.mixed_sliding`); only its fixed nodes are held.
+    ``held``: per owned node, whether it is held too (the repair's nodes put back).
     """
-    held = None if sliding is None else sliding.fixed_nodes
-    return _improve(_MixedSystem(field, held), p=p, max_it=max_it, rtol=rtol,
+    nodes = None if sliding is None else sliding.fixed_nodes
+    if held is not None:
+        lo, hi = field.owned
+        fixed = field.mesh.fixed[lo:hi].copy() if nodes is None else np.isin(
+            np.arange(hi - lo), nodes)
+        nodes = np.flatnonzero(fixed | held)
+    return _improve(_MixedSystem(field, nodes), p=p, max_it=max_it, rtol=rtol,
                     linear_solver=linear_solver, prefix=petsc_options_prefix, sliding=sliding,
                     watch_worst=watch_worst)
 

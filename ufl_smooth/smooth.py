@@ -280,7 +280,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                              **slid))
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
-    if isinstance(X, dolfinx.fem.Function) and sliding is None:  # one cell type
+    if sliding is None:  # one cell type or a mixed field
         start, polished = time.perf_counter(), X.x.array.copy()
         figures, nodes, iterations = repair(X, x_input, orientation, before, meter, bcs,
                                             improve_stage, f"{prefix}repair_")
@@ -360,14 +360,21 @@ def repair(X, x_input, orientation, before: MeshQuality, meter: QualityMeter, bc
 
     Where a polish lowered a few cells below the input's worst (a 45-degree corner cell at
     44.99 degrees), putting their nodes back keeps the gain elsewhere, and a polish with them
-    held smooths the seam that leaves. Returns X's figures, the nodes put back and the
-    polishes' Newton steps.
+    held smooths the seam that leaves. X is a Function, or a mixed mesh's ``MixedField``
+    (``bcs`` then ``None``: the field holds its boundary). Returns X's figures, the nodes put
+    back and the polishes' Newton steps.
     """
-    comm = X.function_space.mesh.comm
-    back = np.zeros(len(X.x.array) // X.function_space.dofmap.bs, dtype=bool)
+    mixed = not isinstance(X, dolfinx.fem.Function)
+    comm = X.comm if mixed else X.function_space.mesh.comm
+    back = np.zeros(len(X.x.array) // (2 if mixed else X.function_space.dofmap.bs), dtype=bool)
     iterations = 0
     for k in range(rounds):
-        back |= put_back_worse_cells(X, x_input, orientation, before)
+        if mixed:
+            from ufl_smooth.mixed_repair import put_back_worse_cells_mixed
+
+            back |= put_back_worse_cells_mixed(X, x_input, before)
+        else:
+            back |= put_back_worse_cells(X, x_input, orientation, before)
         figures = meter()
         # No cell worse than the input's worst: the shortfall is the whole mesh's NSF, which
         # a polish with nothing held would only repeat (the back-off is next).
@@ -375,12 +382,15 @@ def repair(X, x_input, orientation, before: MeshQuality, meter: QualityMeter, bc
         if (nothing_back or k == rounds - 1 or figures.inverted_cells
                 or not shortfalls(figures, before)):
             break
+        options = {"p": POLISH_P, "rtol": POLISH_RTOL, "petsc_options_prefix": prefix}
+        if mixed:  # the nodes put back held with the boundary
+            iterations += polish(X, None, None, held=back, **options).iterations
+            continue
         fixed = dolfinx.fem.Function(X.function_space)
         fixed.x.array[:] = X.x.array
         held = dolfinx.fem.dirichletbc(fixed, np.flatnonzero(back).astype(np.int32))
-        iterations += polish(X, [*bcs, held], orientation, p=POLISH_P, rtol=POLISH_RTOL,
-                             petsc_options_prefix=prefix).iterations
-    owned = X.function_space.dofmap.index_map.size_local
+        iterations += polish(X, [*bcs, held], orientation, **options).iterations
+    owned = len(back) if mixed else X.function_space.dofmap.index_map.size_local
     return figures, comm.allreduce(int(np.count_nonzero(back[:owned])), op=MPI.SUM), iterations
 
 
