@@ -92,13 +92,15 @@ class _MixedSystem:
 def untangle_mixed(field: MixedField, bcs=None, orientation=None, *, max_solves: int = 100,
                    max_it: int = 10, theta: float = THETA, linear_solver: str = "auto",
                    petsc_options_prefix: str = "ufl_smooth_untangle_",
-                   until_valid: bool = False) -> EnergyResult:
+                   until_valid: bool = False, held: np.ndarray | None = None) -> EnergyResult:
     """:func:`ufl_smooth.untangle.untangle` on a mixed field (its vector updated in place).
 
     ``bcs`` and ``orientation`` are taken for the signature of ``untangle`` and ignored: the
     field holds its boundary nodes and orientations. ``until_valid`` as in ``untangle``.
+    ``held``: per owned node, whether it is held too (besides the boundary).
     """
-    return _untangle(_MixedSystem(field), max_solves=max_solves, max_it=max_it, theta=theta,
+    return _untangle(_MixedSystem(field, _held(field, None, held)), max_solves=max_solves,
+                     max_it=max_it, theta=theta,
                      linear_solver=linear_solver, prefix=petsc_options_prefix,
                      until_valid=until_valid)
 
@@ -114,15 +116,22 @@ def improve_mixed(field: MixedField, bcs=None, orientation=None, *, p: float = 8
     (:func:`ufl_smooth.mixed_sliding.mixed_sliding`); only its fixed nodes are held.
     ``held``: per owned node, whether it is held too (the repair's nodes put back).
     """
-    nodes = None if sliding is None else sliding.fixed_nodes
-    if held is not None:
-        lo, hi = field.owned
-        fixed = field.mesh.fixed[lo:hi].copy() if nodes is None else np.isin(
-            np.arange(hi - lo), nodes)
-        nodes = np.flatnonzero(fixed | held)
-    return _improve(_MixedSystem(field, nodes), p=p, max_it=max_it, rtol=rtol,
+    return _improve(_MixedSystem(field, _held(field, sliding, held)), p=p, max_it=max_it, rtol=rtol,
                     linear_solver=linear_solver, prefix=petsc_options_prefix, sliding=sliding,
                     watch_worst=watch_worst)
+
+
+def _held(field: MixedField, sliding, held: np.ndarray | None) -> np.ndarray | None:
+    """The owned nodes (local numbers) to hold, ``None`` for the boundary alone.
+
+    The boundary's (or sliding's fixed) nodes, and those marked in ``held``.
+    """
+    nodes = None if sliding is None else sliding.fixed_nodes
+    if held is None:
+        return nodes
+    lo, hi = field.owned
+    fixed = field.mesh.fixed[lo:hi] if nodes is None else np.isin(np.arange(hi - lo), nodes)
+    return np.flatnonzero(fixed | held)
 
 
 def like(preset: functools.partial, solver, **override) -> functools.partial:

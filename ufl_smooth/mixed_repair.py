@@ -15,6 +15,41 @@ from ufl_smooth.parallel import any_rank
 from ufl_smooth.quality import corner_angles, worst_shapes
 
 
+def nodes_of(field: MixedField, cells: list[np.ndarray]) -> np.ndarray:
+    """Per owned node: whether it is a node of a marked cell (on any rank).
+
+    ``cells[k]`` marks part k's owned cells.
+    """
+    marks = dolfinx.la.vector(field.index_map, 1)
+    for X, local, marked in zip(field.parts, field.local, cells, strict=True):
+        V = X.function_space
+        owned = V.mesh.topology.index_map(2).size_local
+        marks.array[local[V.dofmap.list[:owned][marked]].ravel()] = 1.0
+    marks.scatter_reverse(dolfinx.la.InsertMode.add)  # a ghost's mark goes to its owner
+    return marks.array[:field.index_map.size_local] > 0
+
+
+def cells_touching(field: MixedField, nodes: np.ndarray) -> list[np.ndarray]:
+    """Per part, per owned cell: whether one of its nodes is marked.
+
+    ``nodes`` marks owned nodes; a ghost's mark is its owner's.
+    """
+    marks = dolfinx.la.vector(field.index_map, 1)
+    marks.array[:field.index_map.size_local] = nodes
+    marks.scatter_forward()  # the owners' marks to the ghosts
+    cells = []
+    for X, local in zip(field.parts, field.local, strict=True):
+        V = X.function_space
+        owned = V.mesh.topology.index_map(2).size_local
+        cells.append(np.any(marks.array[local[V.dofmap.list[:owned]]] > 0, axis=1))
+    return cells
+
+
+def grow(field: MixedField, nodes: np.ndarray) -> np.ndarray:
+    """``nodes`` (per owned node) and the nodes of every cell that has one of them."""
+    return nodes | nodes_of(field, cells_touching(field, nodes))
+
+
 def worse_nodes(field: MixedField, before: MeshQuality) -> np.ndarray:
     """Per owned node: whether it is a node of a cell (any part, any rank) worse than before.
 
@@ -24,16 +59,9 @@ def worse_nodes(field: MixedField, before: MeshQuality) -> np.ndarray:
     field.to_parts()
     shape = before.worst_shape - RTOL * abs(before.worst_shape)
     angle = before.min_angle_deg * (1 - RTOL)
-    marks = dolfinx.la.vector(field.index_map, 1)
-    for X, orientation, local in zip(field.parts, field.orientations, field.local,
-                                     strict=True):
-        V = X.function_space
-        owned = V.mesh.topology.index_map(2).size_local
-        worse = (worst_shapes(X, orientation) < shape) | np.any(corner_angles(X) < angle,
-                                                                axis=1)
-        marks.array[local[V.dofmap.list[:owned][worse]].ravel()] = 1.0
-    marks.scatter_reverse(dolfinx.la.InsertMode.add)  # a ghost's mark goes to its owner
-    return marks.array[:field.index_map.size_local] > 0
+    return nodes_of(field, [(worst_shapes(X, o) < shape) | np.any(corner_angles(X) < angle,
+                                                                  axis=1)
+                            for X, o in zip(field.parts, field.orientations, strict=True)])
 
 
 def put_back_worse_cells_mixed(field: MixedField, x_input: np.ndarray, before: MeshQuality,

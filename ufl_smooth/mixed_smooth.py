@@ -15,6 +15,14 @@ import numpy as np
 
 from ufl_smooth.mixed import EdgeTags, MixedField, MixedMesh
 from ufl_smooth.mixed_energy import improve_mixed, like, untangle_mixed
+from ufl_smooth.mixed_folds import (
+    AVERAGE_STAGE,
+    fold_neighbourhood,
+    folded_nodes,
+    unfold_by_averaging,
+    untangle_near_folds,
+    worst_away,
+)
 from ufl_smooth.mixed_harmonic import solve_harmonic_mixed
 from ufl_smooth.mixed_quality import MixedQualityMeter
 from ufl_smooth.mixed_sliding import mixed_sliding
@@ -166,12 +174,15 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
                                        **harmonic)
             stages, after = [], meter()
         else:
+            energies = (like(ROBUST_UNTANGLE, untangle_mixed),
+                        like(ROBUST_POLISH, improve_mixed, watch_worst=ROBUST_WATCH_WORST),
+                        solve_harmonic_mixed)
             run, stages, after = _robust(
                 field, None, None, meter, before, x_input, contract, harmonic if use else None,
-                petsc_options_prefix,
-                energies=(like(ROBUST_UNTANGLE, untangle_mixed),
-                          like(ROBUST_POLISH, improve_mixed, watch_worst=ROBUST_WATCH_WORST),
-                          solve_harmonic_mixed), sliding=slide)
+                petsc_options_prefix, energies=energies, sliding=slide)
+            if before.inverted_cells and boundary_displacement is None and slide is None:
+                stages, after = _from_the_folds(field, meter, x_input, stages, after,
+                                                energies[:2], petsc_options_prefix)
         after = meter()  # and the parts hold the result
 
         def describe(valid: bool) -> dict:
@@ -191,6 +202,50 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
         for part, new in zip(user.parts, result.mesh.parts, strict=True):
             part.geometry.x[:, :2] = new.geometry.x[:, :2]
     return result
+
+
+def _from_the_folds(field: MixedField, meter, x_input, stages: list, after, energies,
+                    prefix: str) -> tuple[list, object]:
+    """A folded input's second start (:mod:`ufl_smooth.mixed_folds`), kept if it is better.
+
+    Tried when the robust result is worse than the input's cells away from the folds (or
+    invalid): unfold by averaging (or untangle near the folds), then ``smooth._robust`` from
+    there with the contract against that mesh; kept if valid and of a higher worst shape.
+    Returns the stages and X's figures.
+    """
+    from ufl_smooth.contract import RTOL
+    from ufl_smooth.smooth import POLISH_P, POLISH_RTOL, _robust
+
+    result = field.x.array.copy()
+    field.x.array[:] = x_input
+    free = fold_neighbourhood(field)
+    if not after.inverted_cells and after.worst_shape >= worst_away(field, free):
+        field.x.array[:] = result
+        return stages, after
+    more, start = [], meter()
+    if field.mesh.degree == 1:
+        clock = time.perf_counter()
+        start = unfold_by_averaging(field, meter, folded_nodes(field))
+        more.append({"stage": AVERAGE_STAGE, "time_s": time.perf_counter() - clock,
+                     "converged": not start.inverted_cells, "iterations": 0,
+                     **start.as_dict()})
+    if start.inverted_cells:
+        field.x.array[:] = x_input
+        local, start = untangle_near_folds(field, meter, *energies, free, prefix, POLISH_P,
+                                           POLISH_RTOL)
+        more.append(local)
+    figures = start
+    if not start.inverted_cells:
+        _, tail, figures = _robust(field, None, None, meter, start, field.x.array.copy(),
+                                   True, None, prefix, energies=energies)
+        more += tail
+    better = not figures.inverted_cells and (
+        after.inverted_cells or figures.worst_shape > after.worst_shape + RTOL * abs(
+            after.worst_shape))
+    if not better:
+        field.x.array[:] = result
+    return [*stages, *({**s, "stage": f"second start: {s['stage']}", "kept": better}
+                       for s in more)], figures if better else meter()
 
 
 def displace_boundary(field: MixedField, displacement) -> None:
