@@ -1,10 +1,13 @@
 """``smooth`` on mixed triangle/quadrilateral meshes.
 
 The stages are those of ``smooth._robust`` (untangle if folded, the paper's method, the w^p
-polish, the no-worse check with the polish from the input and the back-off), run on a
+polish, the no-worse check with the polish from the input, the repair and the back-off), run
+on a
 :class:`~ufl_smooth.mixed.MixedField` with :mod:`ufl_smooth.mixed_energy`'s solvers and
 :mod:`ufl_smooth.mixed_harmonic`'s paper stage (target rules across triangle-quadrilateral
-neighbours, :mod:`ufl_smooth.mixed_target`). ``method="paper"`` runs that stage alone.
+neighbours, :mod:`ufl_smooth.mixed_target`). A folded input whose result is worse than its
+cells away from the folds gets a second start (:mod:`ufl_smooth.mixed_folds`).
+``method="paper"`` runs the paper's stage alone.
 """
 
 import dataclasses
@@ -34,12 +37,6 @@ from ufl_smooth.untangle import _linear_solver
 # Whether the robust method runs the paper's stage on mixed meshes (DECISIONS.md: measured
 # with benchmarks/bench_mixed.py --paper-stage).
 ROBUST_PAPER_STAGE = False
-# Whether the robust method's polish on mixed meshes stops its continuation in p after two
-# dips of the worst cell (``smooth.ROBUST_POLISH``'s ``watch_worst``). Not here: mixed meshes
-# have no repair stage, and on the order-2 channel (h = 0.08) the stop at p = 4 left the min
-# angle below the input's, so the back-off halved the step (worst cell 0.458 -> 0.430), for 3
-# Newton steps saved on 20 meshes (benchmarks/bench_mixed.py, DECISIONS.md).
-ROBUST_WATCH_WORST = False
 # ``smooth``'s defaults of the paper's options
 PAPER_DEFAULTS = {"target": "auto", "ghost": "continuous", "delta": None, "solver": "auto",
                   "linear_solver": "auto", "rtol": 1e-6, "max_it": 50, "petsc_options": None,
@@ -175,7 +172,7 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
             stages, after = [], meter()
         else:
             energies = (like(ROBUST_UNTANGLE, untangle_mixed),
-                        like(ROBUST_POLISH, improve_mixed, watch_worst=ROBUST_WATCH_WORST),
+                        like(ROBUST_POLISH, improve_mixed),
                         solve_harmonic_mixed)
             run, stages, after = _robust(
                 field, None, None, meter, before, x_input, contract, harmonic if use else None,
