@@ -2,8 +2,7 @@
 
 The stages are those of ``smooth._robust`` (untangle if folded, the paper's method, the w^p
 polish, the no-worse check with the polish from the input, the repair and the back-off), run
-on a
-:class:`~ufl_smooth.mixed.MixedField` with :mod:`ufl_smooth.mixed_energy`'s solvers and
+on a :class:`~ufl_smooth.mixed.MixedField` with :mod:`ufl_smooth.mixed_energy`'s solvers and
 :mod:`ufl_smooth.mixed_harmonic`'s paper stage (target rules across triangle-quadrilateral
 neighbours, :mod:`ufl_smooth.mixed_target`). A folded input whose result is worse than its
 cells away from the folds gets a second start (:mod:`ufl_smooth.mixed_folds`).
