@@ -134,13 +134,11 @@ def test_groups_of_the_file_are_the_edge_tags(meshes):
 
 @pytest.mark.parametrize("case", ["dfg-mixed", "dfg-mixed-p2"])
 def test_serial_equals_parallel(meshes, case):
-    """With sliding, all ranks give the nodes of one rank alone (to 1e-10) at order 1.
+    """With sliding, all ranks give the nodes of one rank alone (to 1e-10), order 1 and 2.
 
-    Not reached at order 2 (only checked: both valid and no worse): the sliding polish's line
-    search fails there in the stage p = 2 (nodes crossing the vertices of the edge curves,
-    whose tangents jump), it takes 33-95 Newton steps, and the round-off of the two ranks'
-    assembly leads to another path (measured: nodes apart by up to 6e-4, worst cells 0.4398
-    and 0.4376).
+    At order 2 this needs the Newton matrix's curvature term clipped at zero (``convex``):
+    with the exact term the polish's steps were ascent directions, its line searches failed
+    and the shifted retries took the two runs down different paths (nodes 1.5e-3 apart).
     """
     path = meshes[case][0].path
     _, world = _smooth(path, sliding=True)
@@ -148,14 +146,51 @@ def test_serial_equals_parallel(meshes, case):
                        petsc_options_prefix=f"self{MPI.COMM_WORLD.rank}_")
     assert world.converged and alone.converged
     assert not world.shortfalls and not alone.shortfalls
-    if case == "dfg-mixed":
-        assert np.abs(all_nodes(world.mesh) - all_nodes(alone.mesh)).max() <= 1e-10
+    assert np.abs(all_nodes(world.mesh) - all_nodes(alone.mesh)).max() <= 1e-10
+
+
+def test_sliding_polish_steps_are_descent_directions(meshes):
+    """The order-2 channel's sliding polish: every stage ends on a convergence test (no
+    failed line search, SNES reason > 0), and the nodes stay on the input's curve."""
+    import ufl_smooth.untangle as untangle
+
+    reasons, record = [], untangle._record
+
+    def spy(result, snes):
+        reasons.append(int(record(result, snes)))
+        return reasons[-1]
+
+    untangle._record = spy
+    try:
+        source, result = _smooth(meshes["dfg-mixed-p2"][0].path, sliding=True)
+    finally:
+        untangle._record = record
+    assert result.converged and reasons and all(r > 0 for r in reasons), reasons
+    before, after = MixedField(source.mesh), MixedField(result.mesh)
+    try:
+        assert SlidingBoundary(MixedNodes(before)).distance_to_curve(after) <= 1e-12
+    finally:
+        before.destroy()
+        after.destroy()
 
 
 def _constrained_orders(field: MixedField, h0: float = 1e-4) -> np.ndarray:
     """Observed orders of |G(x + h dx) - G(x) - h A dx|, G and A the polish's residual and
-    Jacobian on the global system constrained by the sliding boundary (``test_sliding``'s
-    test on one mesh)."""
+    exact Jacobian on the global system constrained by the sliding boundary
+    (``test_sliding``'s test on one mesh)."""
+    from helpers import remainder_orders
+
+    def orders(snes, wrapper, boundary, x0, dx):
+        boundary.convex = False  # the exact curvature term
+        return remainder_orders(snes, wrapper.A, x0, dx, h0)
+
+    return _constrained(field, orders)
+
+
+def _constrained(field: MixedField, check):
+    """``check(snes, wrapper, boundary, x0, dx)`` on the p = 4 polish constrained by the
+    sliding boundary, at a perturbed point with the sliding nodes off the curve's vertices,
+    dx random (zero at the fixed nodes)."""
     boundary = mixed_sliding(field, None, True)
     lo, hi = field.owned
     x = field.x.array.reshape(-1, 2).copy()
@@ -181,9 +216,7 @@ def _constrained_orders(field: MixedField, h0: float = 1e-4) -> np.ndarray:
         rows = np.random.default_rng(3).uniform(-1.0, 1.0, (field.mesh.num_nodes, 2))[lo:hi]
         rows[boundary.fixed_nodes] = 0.0
         dx.array[:] = rows.ravel()
-        from helpers import remainder_orders
-
-        return remainder_orders(snes, wrapper.A, x0, dx, h0)
+        return check(snes, wrapper, boundary, x0, dx)
     finally:
         for item in (wrapper, x0, dx, system, snes):
             item.destroy()
@@ -199,6 +232,47 @@ def test_taylor_constrained_global_jacobian(meshes, case):
     finally:
         field.destroy()
     assert np.all(orders >= 1.9), orders
+
+
+def test_convex_newton_matrix_adds_the_negative_curvature_back(meshes):
+    """``convex`` (the mixed default) changes only the sliding nodes' tangential blocks of
+    the order-2 Newton matrix, each by max(-kappa, 0) t t^T with kappa the exact curvature
+    coefficient: the exact matrix plus a positive semi-definite term (here not zero)."""
+    def difference(snes, wrapper, boundary, x0, dx):
+        boundary.convex = True
+        snes.computeJacobian(x0, wrapper.A)
+        convex = wrapper.A.copy()
+        boundary.convex = False
+        snes.computeJacobian(x0, wrapper.A)
+        convex.axpy(-1.0, wrapper.A)
+        lo = 2 * boundary.layout.offset
+        indptr, indices, values = convex.getValuesCSR()
+        convex.destroy()
+        dense = np.zeros((len(indptr) - 1, 2))  # each owned row's entries in its own block
+        for row in range(len(indptr) - 1):
+            for k in range(indptr[row], indptr[row + 1]):
+                column = indices[k] - lo
+                if values[k] != 0.0:
+                    assert column // 2 == row // 2, "an entry outside the node's block"
+                    dense[row, column % 2] = values[k]
+        owned = boundary.nodes[boundary.owned]
+        t = boundary.tangent[boundary.owned]
+        blocks = dense.reshape(-1, 2, 2)
+        other = np.ones(len(blocks), dtype=bool)
+        other[owned] = False
+        assert np.all(blocks[other] == 0.0)
+        # each sliding block is m t t^T with m >= 0
+        m = np.einsum("ni,nij,nj->n", t, blocks[owned], t)
+        assert np.abs(blocks[owned] - m[:, None, None] * t[:, :, None] * t[:, None, :]).max(
+            initial=0.0) <= 1e-12 * max(1.0, np.abs(m).max(initial=0.0))
+        assert np.all(m >= 0.0)
+        return MPI.COMM_WORLD.allreduce(float(m.max(initial=0.0)), op=MPI.MAX)
+
+    field = MixedField(read_mesh(meshes["dfg-mixed-p2"][0].path).mesh)
+    try:
+        assert _constrained(field, difference) > 0.0
+    finally:
+        field.destroy()
 
 
 def test_chains_are_those_of_the_mesh_split_into_triangles(meshes):

@@ -123,9 +123,16 @@ def worst_boundary_cell(mesh: MixedMesh) -> float:
 
 
 def mixed_sliding(field: MixedField, edge_tags: EdgeTags | None, sliding) -> SlidingBoundary:
-    """The sliding boundary of a mixed field (``sliding``: True or facet tag values)."""
-    return SlidingBoundary(MixedNodes(field), edge_tags,
-                           groups=None if sliding is True else set(sliding))
+    """The sliding boundary of a mixed field (``sliding``: True or facet tag values).
+
+    Its Newton matrix drops the negative part of the curvature term (``convex``): with it,
+    the order-2 channel's polish failed line searches (the step was no descent direction)
+    and its shifted retries took 1 and 2 ranks down different paths (DECISIONS.md).
+    """
+    boundary = SlidingBoundary(MixedNodes(field), edge_tags,
+                               groups=None if sliding is True else set(sliding))
+    boundary.convex = True
+    return boundary
 
 
 __all__ = ["MixedNodes", "mixed_sliding", "worst_boundary_cell"]

@@ -318,8 +318,11 @@ class SlidingBoundary:
     (facet tag values of ``facet_tags``) only those groups' nodes slide. ``bcs`` holds the
     fixed boundary nodes (corners, junctions, other groups) for the solvers, ``fixed_nodes``
     their local node indices; :meth:`attach` constrains a SNES on X; :meth:`distance_to_curve`
-    measures how far the sliding nodes are from it.
+    measures how far the sliding nodes are from it. ``convex``: the Newton matrix keeps only
+    the curvature term's positive part (see :meth:`ConstrainedSNES.jacobian`).
     """
+
+    convex = False
 
     def __init__(self, X, facet_tags=None, corner_angle: float = CORNER_ANGLE_DEG,
                  groups=None):
@@ -524,7 +527,10 @@ class ConstrainedSNES:
         return func(snes, mapped, *args, **kargs)
 
     def jacobian(self, snes, x, A, P) -> None:
-        """A = Q J Q + n n^T + alpha^2 (c'' . F) t t^T at the sliding nodes (x is the base)."""
+        """A = Q J Q + n n^T + alpha^2 (c'' . F) t t^T at the sliding nodes (x is the base).
+
+        With ``convex`` the curvature coefficient is max(alpha^2 c'' . F, 0).
+        """
         here = self.layout.read(x)
         if self._last is None or not np.array_equal(self._last[0], here):
             self.function(snes, x, self.full)  # the curvature term needs F at x
@@ -546,6 +552,8 @@ class ConstrainedSNES:
         own = bd.owned
         t, n = bd.tangent[own], bd.normal[own]
         kappa = np.sum(bd.bend[own] * full[own], axis=1)
+        if bd.convex:  # a positive semi-definite term: the step stays a descent direction
+            kappa = np.maximum(kappa, 0.0)
         blocks = np.zeros((self.layout.num_owned, 2, 2))
         blocks[bd.nodes[own]] = (n[:, :, None] * n[:, None, :]
                                  + kappa[:, None, None] * t[:, :, None] * t[:, None, :])
