@@ -179,3 +179,26 @@ def test_repair_serial_equals_parallel(layer, folded):
     assert world.converged and alone.converged
     assert [s["stage"] for s in world.stages] == [s["stage"] for s in alone.stages]
     assert np.abs(all_nodes(world.mesh) - all_nodes(alone.mesh)).max() <= 1e-10
+
+
+def test_untangle_near_folds_moves_only_the_free_nodes(layer):
+    """The fallback of the second start: the folded layer untangled and polished with the
+    nodes beyond 2 rings of the inverted cells held: valid, and those nodes unmoved."""
+    from ufl_smooth.mixed_energy import untangle_mixed
+    from ufl_smooth.mixed_folds import fold_neighbourhood, untangle_near_folds
+
+    field = MixedField(read_mesh(layer[1].path).mesh)
+    try:
+        meter = MixedQualityMeter(field)
+        x0 = field.x.array.copy().reshape(-1, 2)
+        free = fold_neighbourhood(field)
+        assert MPI.COMM_WORLD.allreduce(int(free.sum())) < field.mesh.num_nodes // 2
+        record, figures = untangle_near_folds(
+            field, meter, lambda f, **k: untangle_mixed(f, max_it=3, until_valid=True, **k),
+            improve_mixed, free, "near_", 16.0, 1e-3)
+        assert record["converged"] and figures.inverted_cells == 0
+        x1 = field.x.array.reshape(-1, 2)
+        assert np.array_equal(x1[~free], x0[~free])
+        assert MPI.COMM_WORLD.allreduce(bool(np.any(x1[free] != x0[free])), op=MPI.LOR)
+    finally:
+        field.destroy()
