@@ -45,24 +45,35 @@ SIZES = {"quadrilateral": [33, 101, 201, 317, 448, 708, 1001], "triangle": [23, 
          "engine": [40]}  # the engine: n nodes per block side, 22,560 nodes at n = 40
 
 
-def poisson_floor(mesh) -> float:
-    """Seconds for one vector Poisson problem on ``mesh`` (assembly + CG/GAMG solve)."""
+def poisson_floor(mesh, degree: int = 1) -> float:
+    """Seconds for one vector Poisson problem on ``mesh`` (assembly + CG/GAMG solve).
+
+    ``degree`` is the Lagrange degree of the unknowns (1 by default, whatever the mesh's
+    degree; ``same_space_floor`` takes the mesh's). Above degree 1 the quadrature is exact on
+    affine cells (degree 2 k on quadrilaterals and hexahedra, 2 (k - 1) on simplices), as in
+    the smoother's own forms: UFL's estimate for curved cells would make the floor slower than
+    it need be (Q2 hexahedra: 5.3 s against 2.6 s to assemble at 2,744 cells). Degree 1
+    keeps UFL's estimate, as in the earlier results.
+    """
     import dolfinx
     import dolfinx.fem.petsc
     import numpy as np
     import ufl
 
     start = time.perf_counter()
-    d = mesh.topology.dim  # 3D: P1/Q1 with 3 components
-    V = dolfinx.fem.functionspace(mesh, ("Lagrange", 1, (d,)))
+    d = mesh.topology.dim  # 3D: 3 components
+    V = dolfinx.fem.functionspace(mesh, ("Lagrange", degree, (d,)))
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     mesh.topology.create_connectivity(d - 1, d)
     facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
     zero = dolfinx.fem.Function(V)
     bc = dolfinx.fem.dirichletbc(zero, dolfinx.fem.locate_dofs_topological(V, d - 1, facets))
     f = dolfinx.fem.Constant(mesh, np.ones(d))
+    tensor_product = mesh.basix_cell().name in ("quadrilateral", "hexahedron")
+    exact = 2 * degree if tensor_product else 2 * (degree - 1)
+    dx = ufl.dx if degree == 1 else ufl.dx(metadata={"quadrature_degree": exact})
     problem = dolfinx.fem.petsc.LinearProblem(
-        ufl.inner(ufl.grad(u), ufl.grad(v)) * ufl.dx, ufl.inner(f, v) * ufl.dx, bcs=[bc],
+        ufl.inner(ufl.grad(u), ufl.grad(v)) * dx, ufl.inner(f, v) * dx, bcs=[bc],
         petsc_options_prefix="floor_",
         petsc_options={"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-8},
     )
@@ -70,6 +81,19 @@ def poisson_floor(mesh) -> float:
     from mpi4py import MPI
 
     return mesh.comm.allreduce(time.perf_counter() - start, op=MPI.MAX)
+
+
+def same_space_floor(mesh) -> dict:
+    """For an order-2 mesh, the floor in the space of the smoother's unknowns (Lagrange 2).
+
+    The P1/Q1 floor on an order-2 mesh solves for a quarter (2D) or an eighth (3D) of the
+    unknowns; this one has as many as the smoother. Empty for order 1.
+    """
+    degree = mesh.geometry.cmaps[0].degree
+    if degree == 1:
+        return {}
+    poisson_floor(mesh, degree)  # compile
+    return {"poisson_floor_same_space_s": poisson_floor(mesh, degree)}
 
 
 def one(cell: str, n: int, linear_solver: str = "auto") -> dict:
@@ -176,6 +200,11 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
     with KrylovLog() as log, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = ufl_smooth.smooth(mesh, method=method, linear_solver=linear_solver)
+    peak_memory = maxrss_mb()
+    same_space = same_space_floor(mesh)  # after: its memory must not mask ours
+    if same_space:
+        same_space["ratio_to_same_space_floor"] = (
+            result.wall_time_s / same_space["poisson_floor_same_space_s"])
     phases = {key: comm.allreduce(value, op=MPI.MAX) for key, value in result.timings.items()}
     return {
         "family": family, "cells": mesh.topology.index_map(mesh.topology.dim).size_global,
@@ -186,8 +215,8 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
         "linear_solves": result.linear_solves, "linear_solver": result.linear_solver,
         "krylov": log.solves, "time_s": result.wall_time_s, "build_s": build_s,
         "phases_s": phases, "poisson_floor_s": floor, "ratio_to_floor":
-        result.wall_time_s / floor, "peak_memory_mb": maxrss_mb(),
-        "peak_memory_after_floor_mb": floor_memory,
+        result.wall_time_s / floor, "peak_memory_mb": peak_memory,
+        "peak_memory_after_floor_mb": floor_memory, **same_space,
         "stages": [{"stage": s["stage"], "time_s": s["time_s"], "iterations": s["iterations"]}
                    for s in result.stages],
         "worst_before": result.quality_before["worst_shape"],
@@ -443,7 +472,15 @@ def family_line(row: dict) -> str:
             f"{row['time_s']:8.2f} {row['poisson_floor_s']:8.3f} {row['ratio_to_floor']:6.1f} "
             f"{row['peak_memory_mb']:8.0f} {memory_ratio:6.2f} "
             f"{row['worst_before']:6.3f}->{row['worst_after']:.3f} {row['load_start']:4.1f}  "
-            f"{krylov_text(row)}")
+            f"{krylov_text(row)}{same_space_text(row)}")
+
+
+def same_space_text(row: dict) -> str:
+    """The ratio to the order-2 floor (``same_space_floor``), for order-2 rows."""
+    if "ratio_to_same_space_floor" not in row:
+        return ""
+    return (f"; same-space floor {row['poisson_floor_same_space_s']:.2f} s, ratio "
+            f"{row['ratio_to_same_space_floor']:.1f}")
 
 
 def family_main(args) -> None:
