@@ -194,23 +194,26 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
     start = time.perf_counter()
     mesh = build_family(family, cells)
     build_s = time.perf_counter() - start
-    poisson_floor(mesh)  # the first call may compile the forms
-    floor = poisson_floor(mesh)
+    # a mixed mesh's floor: its nodes with every quadrilateral split in two (families.mixed)
+    floor_mesh = getattr(mesh, "floor_mesh", mesh)
+    poisson_floor(floor_mesh)  # the first call may compile the forms
+    floor = poisson_floor(floor_mesh)
     floor_memory = maxrss_mb()
     with KrylovLog() as log, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = ufl_smooth.smooth(mesh, method=method, linear_solver=linear_solver)
     peak_memory = maxrss_mb()
-    same_space = same_space_floor(mesh)  # after: its memory must not mask ours
+    same_space = same_space_floor(floor_mesh)  # after: its memory must not mask ours
     if same_space:
         same_space["ratio_to_same_space_floor"] = (
             result.wall_time_s / same_space["poisson_floor_same_space_s"])
     phases = {key: comm.allreduce(value, op=MPI.MAX) for key, value in result.timings.items()}
+    mixed = floor_mesh is not mesh
     return {
-        "family": family, "cells": mesh.topology.index_map(mesh.topology.dim).size_global,
-        "ranks": comm.size,
-        "degree": mesh.geometry.cmaps[0].degree, "method": method,
-        "nodes": mesh.geometry.index_map().size_global,
+        "family": family, "cells": mesh.num_cells() if mixed else
+        mesh.topology.index_map(mesh.topology.dim).size_global, "ranks": comm.size,
+        "degree": floor_mesh.geometry.cmaps[0].degree, "method": method,
+        "nodes": floor_mesh.geometry.index_map().size_global,
         "converged": bool(result.converged), "newton_steps": result.iterations,
         "linear_solves": result.linear_solves, "linear_solver": result.linear_solver,
         "krylov": log.solves, "time_s": result.wall_time_s, "build_s": build_s,
@@ -503,7 +506,8 @@ def family_main(args) -> None:
             rows.append(row)
             print(family_line(row), flush=True)
         flag = "--one-gmsh3d" if family in FAMILIES_3D else "--one-gmsh"
-        if cells <= args.gmsh_max_cells and family != "dome-q2" and args.gmsh:  # 2D: order 1
+        # 2D: order 1; the mixed family's gmsh rows are bench_mixed.py's
+        if cells <= args.gmsh_max_cells and family not in ("dome-q2", "mixed") and args.gmsh:
             try:
                 row = run(family, cells, 1, "auto", flag)
             except subprocess.CalledProcessError as error:  # gmsh may abort (NaN in HighOrder)

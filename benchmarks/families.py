@@ -10,6 +10,9 @@ Every builder takes the wanted number of cells and returns a dolfinx mesh on COM
 - ``holes``: a 2 x 1 plate with two circular holes, unstructured quadrilaterals recombined
   by gmsh (Frontal-Delaunay for quads, blossom full-quad recombination);
 - ``perturbed``: the perturbed unit square of ``gallery.perturbed_square`` (amplitude 0.2, valid);
+- ``mixed``: the same plate with the holes, recombined quadrilaterals on its left half and
+  triangles on its right (gmsh), a mixed mesh (``ufl_smooth.mixed.MixedMesh``; its
+  ``floor_mesh`` is the same nodes with every quadrilateral split in two, for the floor);
 - ``dome-q2``: the dome with degree-2 (curved) cells.
 """
 
@@ -21,7 +24,7 @@ from mpi4py import MPI
 from ufl_smooth import gallery
 from ufl_smooth.meshes import create_mesh, structured_quads
 
-FAMILIES = ("dome", "boundary-layer", "engine", "holes", "perturbed", "dome-q2")
+FAMILIES = ("dome", "boundary-layer", "engine", "holes", "perturbed", "mixed", "dome-q2")
 WALL_RATIO = 100.0  # mean radial spacing / first radial spacing of the boundary layer
 
 
@@ -99,10 +102,51 @@ def perturbed(cells: float):
     return gallery.perturbed_square(_side(cells), "quadrilateral", amplitude=0.2)
 
 
+def _mixed_geometry(gmsh, h: float) -> None:
+    occ = gmsh.model.occ
+    halves = [occ.cut([(2, occ.addRectangle(x0, 0.0, 0.0, 1.0, 1.0))],
+                      [(2, occ.addDisk(x, y, 0.0, r, r))])[0]
+              for x0, (x, y, r) in zip((0.0, 1.0), HOLES, strict=True)]
+    occ.fragment(*halves)
+    occ.synchronize()
+    left, right = sorted(gmsh.model.getEntities(2), key=lambda e: occ.getCenterOfMass(*e)[0])
+    gmsh.model.mesh.setAlgorithm(2, left[1], 8)
+    gmsh.model.mesh.setRecombine(2, left[1])
+    gmsh.model.mesh.setAlgorithm(2, right[1], 6)
+    for name, value in {"MeshSizeMax": h, "MeshSizeMin": h, "MeshSizeFromCurvature": 0}.items():
+        gmsh.option.setNumber(f"Mesh.{name}", value)
+
+
+def mixed(cells: float):
+    """The plate with two holes, quadrilaterals left and triangles right, about ``cells``."""
+    import pathlib
+
+    from ufl_smooth.io import gmsh_session
+    from ufl_smooth.io.mixed_msh import mixed_model_arrays
+    from ufl_smooth.mixed import create_mixed_mesh
+
+    comm = MPI.COMM_WORLD
+    # gmsh gives about 1.09 quads and 2.3 triangles per h^2 of area
+    areas = [1.0 - math.pi * r * r for _, _, r in HOLES]
+    h = math.sqrt((1.09 * areas[0] + 2.3 * areas[1]) / cells)
+    x = parts = triangles = None
+    if comm.rank == 0:
+        with gmsh_session() as gmsh:
+            gmsh.model.add("mixed")
+            _mixed_geometry(gmsh, h)
+            gmsh.model.mesh.generate(2)
+            _, x, parts, _ = mixed_model_arrays(gmsh, pathlib.Path("mixed family"))
+        quads = parts["quadrilateral"]  # gmsh's order: round the cell
+        triangles = np.concatenate([parts["triangle"], quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    mesh = create_mixed_mesh(comm, x, parts, 1)
+    mesh.floor_mesh = create_mesh(comm, triangles, x, "triangle", 1)
+    return mesh
+
+
 def build(family: str, cells: float):
     """The mesh of ``family`` with about ``cells`` cells."""
     builders = {"dome": dome, "boundary-layer": boundary_layer, "engine": engine,
-                "holes": holes, "perturbed": perturbed,
+                "holes": holes, "perturbed": perturbed, "mixed": mixed,
                 "dome-q2": lambda c: dome(c, order=2)}
     if family not in builders:
         raise ValueError(f"unknown family {family!r}; choose from {', '.join(FAMILIES)}")
