@@ -383,7 +383,8 @@ def main() -> None:
     parser.add_argument("--gmsh-max-cells", type=float, default=1.2e5)
     parser.add_argument("--quick", action="store_true", help="2,500 cells, one rank")
     parser.add_argument("--markdown", nargs="+", type=pathlib.Path,
-                        help="print the family rows of these JSON files as a Markdown table")
+                        help="print the family rows of these JSON files as a Markdown table "
+                        "(with --plot: their time over the floor against cells)")
     parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     parser.add_argument("--one-family", nargs=4, help=argparse.SUPPRESS)
     parser.add_argument("--one-gmsh", nargs=3, help=argparse.SUPPRESS)
@@ -410,6 +411,8 @@ def main() -> None:
         rows = [row for path in args.markdown for row in json.loads(path.read_text())]
         print(markdown(rows))
         print(growth_text(rows))
+        if args.plot:  # the family plot of the files' rows
+            plot_families(rows, args.plot)
         return
     if args.family is not None:
         family_main(args)
