@@ -9,14 +9,12 @@ fixed, is the bar (``benchmarks/bench_mixed.py``'s set-up).
 
 import pathlib
 import sys
-import warnings
 
 import numpy as np
 import pytest
 from mpi4py import MPI
-from test_mixed import all_nodes
+from test_mixed import _smooth, all_nodes
 
-import ufl_smooth
 from ufl_smooth import corpus
 from ufl_smooth.contract import MeshQuality, shortfalls
 from ufl_smooth.io import read_mesh
@@ -40,14 +38,6 @@ def layer(tmp_path_factory):
     return corpus.build_pair("boundary-layer", folder, **corpus.SMALL["boundary-layer"])
 
 
-def _smooth(path, comm=MPI.COMM_WORLD, **kwargs):
-    source = read_mesh(path, comm)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
-        result = ufl_smooth.smooth(source, **kwargs)
-    x0, x1 = all_nodes(source.mesh), all_nodes(result.mesh)
-    assert np.abs(x1[source.mesh.fixed] - x0[source.mesh.fixed]).max() <= 1e-12
-    return source, result
 
 
 def _laplace2d_worst(path) -> float:

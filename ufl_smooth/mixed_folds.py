@@ -33,16 +33,21 @@ SWEEPS = 10
 LOCAL_STAGE, AVERAGE_STAGE = "untangle near the folds", "unfold by averaging"
 
 
-def folded_nodes(field: MixedField) -> np.ndarray:
-    """Per owned node: whether it is an interior node of an inverted cell."""
+def inverted_nodes(field: MixedField) -> np.ndarray:
+    """Per owned node: whether it is a node of an inverted cell (of any part, on any rank)."""
     field.to_parts()
     cells = []
     for X, orientation in zip(field.parts, field.orientations, strict=True):
         marked = np.zeros(X.function_space.mesh.topology.index_map(2).size_local, dtype=bool)
         marked[inverted_cells(X, orientation)] = True
         cells.append(marked)
+    return nodes_of(field, cells)
+
+
+def folded_nodes(field: MixedField) -> np.ndarray:
+    """Per owned node: whether it is an interior node of an inverted cell."""
     lo, hi = field.owned
-    return nodes_of(field, cells) & ~field.mesh.fixed[lo:hi]
+    return inverted_nodes(field) & ~field.mesh.fixed[lo:hi]
 
 
 def edge_graph(field: MixedField) -> PETSc.Mat:
@@ -100,13 +105,7 @@ def unfold_by_averaging(field: MixedField, meter, nodes: np.ndarray,
 
 def fold_neighbourhood(field: MixedField, rings: int = RINGS) -> np.ndarray:
     """Per owned node: whether it is within ``rings`` rings of cells of an inverted cell."""
-    field.to_parts()
-    cells = []
-    for X, orientation in zip(field.parts, field.orientations, strict=True):
-        marked = np.zeros(X.function_space.mesh.topology.index_map(2).size_local, dtype=bool)
-        marked[inverted_cells(X, orientation)] = True
-        cells.append(marked)
-    free = nodes_of(field, cells)
+    free = inverted_nodes(field)
     for _ in range(rings):
         free = grow(field, free)
     return free
