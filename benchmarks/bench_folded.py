@@ -83,6 +83,9 @@ def measure(name: str, mesh) -> dict:
             "min_angle_after": after["min_angle_deg"],
             "nsf_ratio": after["nsf"] / before["nsf"] if before["nsf"] else None,
             "solves": stages, "total_solves": sum(stages.values()),
+            "stage_worst": {s["stage"]: s["worst_shape"] for s in result.stages},
+            "polish_exponents": {s["stage"]: s["exponents"] for s in result.stages
+                                 if "exponents" in s},
             "time_s": result.wall_time_s}
 
 
@@ -152,6 +155,11 @@ def main() -> None:
                   f"{row['worst_after']:.4f}, angle {row['min_angle_after']:.2f}, NSF x "
                   f"{row['nsf_ratio']:.4f}; solves: {parts}; total {row['total_solves']} "
                   f"({mark} {LIMIT})  {row['time_s']:.2f} s", flush=True)
+            for stage, exponents in row["polish_exponents"].items():
+                print(f"    {stage}: " + ", ".join(
+                    f"p {e['p']:g} {e['iterations']} steps"
+                    + (f" worst {e['worst']:.4f}" if "worst" in e else "")
+                    for e in exponents), flush=True)
     if args.json and MPI.COMM_WORLD.rank == 0:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1))

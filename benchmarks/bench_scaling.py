@@ -188,7 +188,8 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
         "phases_s": phases, "poisson_floor_s": floor, "ratio_to_floor":
         result.wall_time_s / floor, "peak_memory_mb": maxrss_mb(),
         "peak_memory_after_floor_mb": floor_memory,
-        "stages": [{"stage": s["stage"], "time_s": s["time_s"], "iterations": s["iterations"]}
+        "stages": [{"stage": s["stage"], "time_s": s["time_s"], "iterations": s["iterations"],
+                    **({"exponents": s["exponents"]} if "exponents" in s else {})}
                    for s in result.stages],
         "worst_before": result.quality_before["worst_shape"],
         "worst_after": result.quality_after["worst_shape"],

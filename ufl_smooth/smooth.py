@@ -277,7 +277,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         if undone:
             X.x.array[:], figures = start_x, start_figures
         stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone,
-                             **slid))
+                             exponents=record.exponents, **slid))
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
     if isinstance(X, dolfinx.fem.Function) and sliding is None:  # one cell type

@@ -131,6 +131,9 @@ class EnergyResult:
             ``forms.shape_energy.quadrature_rule``).
         linear_solver: ``"lu-mumps"`` or ``"cg-gamg"`` (see ``linear_solver`` of the calls).
         linear_iterations: Krylov iterations over all Newton steps (1 per step with LU).
+        exponents: improve: per stage of the continuation in p, its exponent, Newton
+            iterations (repeats included) and, with ``watch_worst``, the worst shape of its
+            best iterate.
     """
 
     converged: bool
@@ -146,6 +149,7 @@ class EnergyResult:
     quadrature: str = "checked points"
     linear_solver: str = ""
     linear_iterations: int = 0
+    exponents: list[dict] = dataclasses.field(default_factory=list)
 
 
 class _Energy:
@@ -636,6 +640,14 @@ class _StopWhenValid:
         return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
 
 
+_X_RESET_SHIFT = False
+
+
+def _stage_limits(q: float, p: float, rtol: float, max_it: int) -> tuple[float, int]:
+    """(rtol, max_it) of the stage at exponent q of a continuation to p."""
+    return rtol, max_it
+
+
 def _exponents(p: float) -> list[float]:
     """The continuation in p of :func:`improve`: 1, 2, 4, ... up to p (or p alone if p <= 1)."""
     stages = [1.0]
@@ -888,10 +900,16 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
         for q in _exponents(p):
             for c in stage_p:
                 c.value = q
+            track.rtol, track.max_it = _stage_limits(q, p, rtol, max_it)
+            if _X_RESET_SHIFT:
+                shift[0] = 0.0
+            snes.setTolerances(max_it=track.max_it)
+            iterations = record.iterations
             _solve_stage(system, snes, track, record, shift, prefix, level_options,
                          constrained)
+            record.exponents.append({"p": q, "iterations": record.iterations - iterations})
             if watch_worst:  # the stage's best iterate is in the parts now
-                worst = setup.worst_shape()
+                worst = record.exponents[-1]["worst"] = setup.worst_shape()
                 dips = dips + 1 if previous_worst is not None and (
                     worst < previous_worst - WORST_DIP * abs(previous_worst)) else 0
                 if dips == 2:
@@ -914,10 +932,14 @@ def _solve_stage(system, snes, track, record: EnergyResult, shift: list, prefix:
     """One stage of a minimisation; the parts hold its best iterate after it.
 
     SNES runs from the stage's start, and again up to ``STAGE_RETRIES`` times with a tenfold
-    larger Hessian shift after a failed line search.
+    larger Hessian shift after a failed line search. The repeats continue the stage: their
+    ``rtol`` is relative to the residual at the stage's start, not at the repeat's (a line
+    search that fails near the minimiser, at round-off, would otherwise restart the count:
+    the unstructured TFI quads' p = 1 stage took 7 steps, then 30 more, shifted, from a
+    residual 150 times smaller to 1e-3 of that).
     """
-    for _ in range(1 + STAGE_RETRIES):
-        track.start_stage()
+    for attempt in range(1 + STAGE_RETRIES):
+        track.start_stage(first=attempt == 0)
         if constrained is not None:
             constrained.rebase()  # the chart at the stage's start
         with options_scope(prefix, level_options):
@@ -946,20 +968,25 @@ class _Tracker:
         self.best_value = point.energy(target_energy)
         self.history: list[float] = []
 
-    def start_stage(self) -> None:
-        """Reset the stage's records to the current point (the previous stage's best)."""
+    def start_stage(self, first: bool = True) -> None:
+        """Reset the stage's records to the current point (the previous stage's best).
+
+        ``first``: the first solve of a stage (its repeats keep the residual it started at).
+        """
         self.system.vector.copy(self.stage_x)
         self.point.at(self.system.vector)
         self.point.new_parameters()  # p has changed
         self.stage_value = self.previous = self.point.energy(self.stage_energy)
-        self.fnorm0 = None
+        if first:
+            self.fnorm0 = None
 
     def converged(self, snes: PETSc.SNES, it: int, norms) -> int:
         """Relative residual test, round-off stagnation test; records the iterate."""
         _, _, fnorm = norms
         reason = PETSc.SNES.ConvergedReason
         if it == 0:
-            self.fnorm0 = fnorm
+            if self.fnorm0 is None:
+                self.fnorm0 = fnorm
             return reason.ITERATING
         x = snes.getSolution()
         self.point.at(x)
