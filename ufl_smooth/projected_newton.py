@@ -61,18 +61,21 @@ class ProjectedHessian:
         shape = hessian.ufl_shape
         self.size = shape[0] * shape[1]  # the tensor as a (size x size) matrix
         self.form = hessian_in_shape_jacobian(self.values, X, cellname, degree, interior)
+        self.project = True  # False: the tensor as it is (the form is then the exact Hessian)
 
     def update(self) -> None:
         """Evaluate d^2 f / dF^2 at the current X and project it (X's ghosts up to date)."""
         m = self.size
         H = self.expression.eval(self.mesh, self.cells).reshape(-1, m, m)
         H = 0.5 * (H + H.transpose(0, 2, 1))
-        done = np.zeros(len(H), dtype=bool)
-        if m == 4:
-            F = self.shape_jacobian.eval(self.mesh, self.cells).reshape(-1, m)
-            H, done = _project_isotropic(H, F)
-        eigenvalues, vectors = np.linalg.eigh(H[~done])
-        H[~done] = np.einsum("nik,nk,njk->nij", vectors, np.maximum(eigenvalues, 0.0), vectors)
+        if self.project:
+            done = np.zeros(len(H), dtype=bool)
+            if m == 4:
+                F = self.shape_jacobian.eval(self.mesh, self.cells).reshape(-1, m)
+                H, done = _project_isotropic(H, F)
+            eigenvalues, vectors = np.linalg.eigh(H[~done])
+            H[~done] = np.einsum("nik,nk,njk->nij", vectors, np.maximum(eigenvalues, 0.0),
+                                 vectors)
         dofs = self.values.function_space.dofmap.list
         self.values.x.array.reshape(-1, m * m)[dofs] = H.reshape(*dofs.shape, m * m)
 

@@ -34,6 +34,7 @@ from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.forms.shape_energy import (
     IDEAL_SIMPLICES,
     oriented_area,
+    polish_density,
     polish_energy,
     quadrature_rule,
     reference_measure,
@@ -103,6 +104,14 @@ SIGMA_FLOOR = {"projected": 0.7, "exact": 0.1}
 # Newton matrices of the untangling: the Hessian in F projected point by point onto the positive
 # semi-definite tensors (``ufl_smooth.projected_newton``), or UFL's exact Hessian.
 HESSIANS = ("projected", "exact")
+# The polish's Newton matrix under CG + GAMG from the stage at this exponent on: the Hessian of
+# w^p in F projected point by point onto the positive semi-definite tensors
+# (``ufl_smooth.projected_newton``). The exact one is indefinite at the high exponents and CG
+# stops at negative curvature (on the dome of 1e4 cells, 22 of the p = 16 stage's 23 Newton
+# steps, each then a short step): the polish 45 -> 33 Newton steps there, the Q2 dome 95 -> 78.
+# Not below p = 4 (the p = 1 stage then creeps: 7 -> 30 steps on the dome) nor with LU, whose
+# exact Newton converges faster (``bench_folded.py --corpus``: 1,418 -> 1,504 steps).
+PROJECTED_FROM = 4.0
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
 WORST_DIP = 5e-3
@@ -640,12 +649,12 @@ class _StopWhenValid:
         return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
 
 
-_X_RESET_SHIFT = False
-
-
-def _stage_limits(q: float, p: float, rtol: float, max_it: int) -> tuple[float, int]:
-    """(rtol, max_it) of the stage at exponent q of a continuation to p."""
-    return rtol, max_it
+def _polish_density_hessian(X, orientation, p, cellname: str):
+    """d^2 (w^p) / dF^2 at X (``forms.shape_energy.polish_density``), shape (d, d, d, d)."""
+    F, _ = shape_jacobian(X, orientation, cellname)
+    F = ufl.variable(F)
+    f = polish_density(F, ufl.det(F) * orientation, p)
+    return ufl.diff(ufl.diff(f, F), F)
 
 
 def _exponents(p: float) -> list[float]:
@@ -891,19 +900,27 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
                         "snes_max_funcs": 100 * max_it}
     shift, constrained = [0.0], None
+    residuals, hessians = setup.derivatives(stage_energies)
+    projections = []
+    if solver_name == "cg-gamg":  # CG needs a positive definite matrix (PROJECTED_FROM)
+        projections = [ProjectedHessian(x, _polish_density_hessian(x, s.o, q, s.cellname),
+                                        shape_jacobian(x, s.o, s.cellname)[0], s.cellname,
+                                        s.degree, s.interior)
+                       for x, s, q in zip(setup.positions, setup.parts, stage_p, strict=True)]
+        hessians = [projection.form for projection in projections]
     try:
-        snes = system.start(*setup.derivatives(stage_energies), prefix)
+        snes = system.start(residuals, hessians, prefix)
         _configure(system, snes, point, stage_energy, prefix, options, shift, check=True)
+        if projections:
+            _project_before_assembly(snes, system, projections)
         snes.setConvergenceTest(track.converged)
         constrained = sliding.attach(snes) if sliding is not None else None
         previous_worst, dips = None, 0
         for q in _exponents(p):
             for c in stage_p:
                 c.value = q
-            track.rtol, track.max_it = _stage_limits(q, p, rtol, max_it)
-            if _X_RESET_SHIFT:
-                shift[0] = 0.0
-            snes.setTolerances(max_it=track.max_it)
+            for projection in projections:
+                projection.project = q >= PROJECTED_FROM
             iterations = record.iterations
             _solve_stage(system, snes, track, record, shift, prefix, level_options,
                          constrained)

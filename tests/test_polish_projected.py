@@ -1,0 +1,54 @@
+"""The polish's Newton matrix under CG: the Hessian of w^p in F, exact or projected."""
+
+import dolfinx
+import numpy as np
+import pytest
+import ufl
+from test_untangle import orientation_function, setup
+from test_untangle_projected import MESHES, dense
+from ufl_smooth.forms import shape_energy
+
+from ufl_smooth import gallery
+from ufl_smooth.projected_newton import ProjectedHessian
+from ufl_smooth.untangle import _polish_density_hessian
+
+
+def polish_parts(mesh, p: float):
+    """X, the ProjectedHessian of the polish at exponent p and UFL's Hessian of its energy."""
+    X, _, orientation = setup(mesh)
+    o = orientation_function(mesh, orientation)
+    q = dolfinx.fem.Constant(mesh, p)
+    cellname, degree = mesh.basix_cell().name, mesh.geometry.cmaps[0].degree
+    projection = ProjectedHessian(X, _polish_density_hessian(X, o, q, cellname),
+                                  shape_energy.shape_jacobian(X, o, cellname)[0], cellname,
+                                  degree, False)
+    energy = shape_energy.polish_energy(X, o, q, cellname, degree)
+    V = X.function_space
+    exact = ufl.derivative(ufl.derivative(energy, X, ufl.TestFunction(V)), X,
+                           ufl.TrialFunction(V))
+    return projection, exact
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("case", [c for c in MESHES if c != "P1-3D-folded"])
+@pytest.mark.parametrize("p", [1.0, 16.0])
+def test_unprojected_it_is_ufls_hessian_of_the_polish(case, p):
+    """With ``project`` off the matrix is the exact Hessian of sum w^p (F is linear in X)."""
+    projection, exact = polish_parts(MESHES[case](), p)
+    projection.project = False
+    projection.update()
+    A, B = dense(exact), dense(projection.form)
+    assert np.abs(A - B).max() <= 1e-10 * np.abs(A).max()
+
+
+@pytest.mark.mpi
+def test_projected_it_is_positive_semi_definite_where_the_exact_one_is_not():
+    """At p = 16 on a distorted valid mesh the exact Hessian is indefinite (CG stops there);
+    the projected one is positive semi-definite and equals it where it was."""
+    mesh = gallery.perturbed_square(6, "quadrilateral", amplitude=0.3, seed=3)
+    projection, exact = polish_parts(mesh, 16.0)
+    projection.update()
+    A, B = dense(exact), dense(projection.form)
+    scale = np.abs(A).max()
+    assert np.linalg.eigvalsh(A).min() < -1e-6 * scale
+    assert np.linalg.eigvalsh(B).min() >= -1e-10 * scale
