@@ -22,6 +22,7 @@ The loops (:func:`_untangle`, :func:`_improve`) are written once over an assembl
 
 import dataclasses
 import time
+from collections.abc import Callable
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -871,24 +872,51 @@ def improve(
                     watch_worst=watch_worst)
 
 
+@dataclasses.dataclass(frozen=True)
+class StageEnergy:
+    """The energy :func:`_improve` minimises, per part and stage exponent q (a Constant).
+
+    Attributes:
+        energy: ``(X, part, q) -> form``: the part's energy (``part`` an :class:`_Energy`).
+        density_hessian: ``(X, part, q) -> tensor``: its density's d^2 f / dF^2 (for the
+            projected Newton matrix under CG, see ``PROJECTED_FROM``), or None (exact Hessian).
+        name: the caller's name, for errors.
+        quadrature: the record's ``quadrature`` (None: the polish's rule).
+    """
+
+    energy: Callable
+    density_hessian: Callable | None = None
+    name: str = "improve"
+    quadrature: str | None = None
+
+
+POLISH = StageEnergy(
+    energy=lambda x, s, q: polish_energy(x, s.o, q, s.cellname, s.degree, s.interior),
+    density_hessian=lambda x, s, q: _polish_density_hessian(x, s.o, q, s.cellname))
+
+
 def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, prefix: str,
-             sliding=None, watch_worst: bool = False) -> EnergyResult:
-    """:func:`improve` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's)."""
+             sliding=None, watch_worst: bool = False,
+             energy: StageEnergy = POLISH) -> EnergyResult:
+    """:func:`improve` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's).
+
+    ``energy``: what is minimised (the polish's sum of w^p, or another, e.g. the NSF of
+    ``ufl_smooth.winslow``: one stage if ``p`` is 1), by the same continuation in p.
+    """
     start = time.perf_counter()
     solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
     setup = system.setup
     if inverted := setup.count_inverted():
-        raise ValueError(f"improve needs a valid mesh; {inverted} cells are inverted "
+        raise ValueError(f"{energy.name} needs a valid mesh; {inverted} cells are inverted "
                          "(untangle first)")
-    record = EnergyResult(False, 0, 0, 0, 0, [], 0.0,
-                          quadrature="interior" if setup.interior else "checked points",
+    quadrature = energy.quadrature or ("interior" if setup.interior else "checked points")
+    record = EnergyResult(False, 0, 0, 0, 0, [], 0.0, quadrature=quadrature,
                           linear_solver=solver_name)
     stage_p, target_p = setup.constants(1.0), setup.constants(p)
-    stage_energies = [polish_energy(x, s.o, q, s.cellname, s.degree, s.interior)
+    stage_energies = [energy.energy(x, s, q)
                       for x, s, q in zip(setup.positions, setup.parts, stage_p, strict=True)]
     stage_energy = [dolfinx.fem.form(E) for E in stage_energies]
-    target_energy = [dolfinx.fem.form(polish_energy(x, s.o, q, s.cellname, s.degree,
-                                                    s.interior))
+    target_energy = [dolfinx.fem.form(energy.energy(x, s, q))
                      for x, s, q in zip(setup.positions, setup.parts, target_p, strict=True)]
     # collective: every rank reaches it in the same callback; the input is valid (see above)
     point = _Point(system, valid=True)
@@ -902,8 +930,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     shift, constrained = [0.0], None
     residuals, hessians = setup.derivatives(stage_energies)
     projections = []
-    if solver_name == "cg-gamg":  # CG needs a positive definite matrix (PROJECTED_FROM)
-        projections = [ProjectedHessian(x, _polish_density_hessian(x, s.o, q, s.cellname),
+    if solver_name == "cg-gamg" and energy.density_hessian is not None:  # (PROJECTED_FROM)
+        projections = [ProjectedHessian(x, energy.density_hessian(x, s, q),
                                         shape_jacobian(x, s.o, s.cellname)[0], s.cellname,
                                         s.degree, s.interior)
                        for x, s, q in zip(setup.positions, setup.parts, stage_p, strict=True)]
@@ -1039,4 +1067,4 @@ class _Tracker:
         self.stage_x.destroy()
 
 
-__all__ = ["EnergyResult", "improve", "untangle"]
+__all__ = ["EnergyResult", "StageEnergy", "improve", "untangle"]

@@ -9,28 +9,17 @@ the input's 221.338 to 221.346 (p = 1) and 222.906 (p = 16), while the worst cel
 cell, cannot move: the input came back as a failure. Eq. 45 minimised from the input ends at
 220.901 in 4 Newton steps with the worst cell and angle unchanged.
 
-:func:`minimise_nsf` is :func:`ufl_smooth.untangle.improve`'s machinery (exact UFL Hessian,
-MUMPS LU or CG + GAMG, a line search on the energy that rejects any trial point with an
-inverted cell, the best valid iterate kept) on the compiled form of the contract's NSF
-(``quality.SmoothnessFunctional``'s form).
+:func:`minimise_nsf` is :func:`ufl_smooth.untangle.improve`'s loop (``untangle._improve``, one
+stage: exact UFL Hessian, MUMPS LU or CG + GAMG, a line search on the energy that rejects any
+trial point with an inverted cell, the best valid iterate kept) on the compiled form of the
+contract's NSF (``quality.SmoothnessFunctional``'s form).
 """
-
-import time
 
 import dolfinx
 import numpy as np
 
 from ufl_smooth.forms.harmonic_map import SIMPLICES, quadrature_degree, smoothness_functional
-from ufl_smooth.untangle import (
-    POLISH_KRYLOV_OPTIONS,
-    EnergyResult,
-    _configure,
-    _linear_solver,
-    _MeshSystem,
-    _Point,
-    _solve_stage,
-    _Tracker,
-)
+from ufl_smooth.untangle import EnergyResult, StageEnergy, _improve, _MeshSystem
 
 
 def nsf_energy(X: dolfinx.fem.Function):
@@ -67,36 +56,10 @@ def minimise_nsf(X: dolfinx.fem.Function, bcs: list, orientation: np.ndarray, *,
         The record of the run (``energy_history``: the NSF of the input and of every
         accepted Newton iterate).
     """
-    start = time.perf_counter()
-    system = _MeshSystem(X, bcs, orientation)
-    setup = system.setup
-    if inverted := setup.count_inverted():
-        raise ValueError(f"minimise_nsf needs a valid mesh; {inverted} cells are inverted")
-    solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
-    E = nsf_energy(X)
-    energy = [dolfinx.fem.form(E)]
-    point = _Point(system, valid=True)
-    track = _Tracker(system, point, energy, energy, lambda: True, rtol, max_it)
-    record = EnergyResult(False, 0, 0, 0, 0, [track.best_value], 0.0,
-                          quadrature="Eq. 45's", linear_solver=solver_name)
-    level_options = POLISH_KRYLOV_OPTIONS if linear.get("pc_type") == "gamg" else {}
-    options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
-                        "snes_max_funcs": 100 * max_it}
-    shift = [0.0]
-    try:
-        snes = system.start(*setup.derivatives([E]), petsc_options_prefix)
-        _configure(system, snes, point, energy, petsc_options_prefix, options, shift,
-                   check=True)
-        snes.setConvergenceTest(track.converged)
-        _solve_stage(system, snes, track, record, shift, petsc_options_prefix, level_options)
-        record.converged = record.reasons[-1] > 0
-    finally:
-        system.destroy()
-        record.energy_history.extend(track.history)
-        track.restore_best()
-    record.inverted_cells = setup.count_inverted()
-    record.wall_time_s = time.perf_counter() - start
-    return record
+    energy = StageEnergy(energy=lambda x, part, q: nsf_energy(x), name="minimise_nsf",
+                         quadrature="Eq. 45's")
+    return _improve(_MeshSystem(X, bcs, orientation), p=1.0, max_it=max_it, rtol=rtol,
+                    linear_solver=linear_solver, prefix=petsc_options_prefix, energy=energy)
 
 
 __all__ = ["minimise_nsf", "nsf_energy"]
