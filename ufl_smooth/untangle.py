@@ -107,12 +107,13 @@ SIGMA_FLOOR = {"projected": 0.7, "exact": 0.1}
 HESSIANS = ("projected", "exact")
 # The polish's Newton matrix under CG + GAMG from the stage at this exponent on: the Hessian of
 # w^p in F projected point by point onto the positive semi-definite tensors
-# (``ufl_smooth.projected_newton``). The exact one is indefinite at the high exponents and CG
-# stops at negative curvature (on the dome of 1e4 cells, 22 of the p = 16 stage's 23 Newton
-# steps, each then a short step): the polish 45 -> 33 Newton steps there, the Q2 dome 95 -> 78.
-# Not below p = 4 (the p = 1 stage then creeps: 7 -> 30 steps on the dome) nor with LU, whose
-# exact Newton converges faster (``bench_folded.py --corpus``: 1,418 -> 1,504 steps).
-PROJECTED_FROM = 4.0
+# (``ufl_smooth.projected_newton``). The exact one is indefinite and CG stops at negative
+# curvature (on the dome of 1e4 cells, 22 of the p = 16 stage's 23 Newton steps, each then a
+# short step): the dome's polish 45 -> 33 Newton steps, the Q2 dome's of 2,500 cells 81 -> 54
+# (from p = 4 on: 33 and 63). Not at p = 1 (its exact Newton steps converge where the
+# projected ones creep: 7 -> 30 on the dome), nor with LU, whose exact Newton converges faster
+# (``bench_folded.py --corpus``, projected from p = 4 on: 1,418 -> 1,504 Newton steps).
+PROJECTED_FROM = 2.0
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
 WORST_DIP = 5e-3
