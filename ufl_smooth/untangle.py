@@ -105,14 +105,16 @@ SIGMA_FLOOR = {"projected": 0.7, "exact": 0.1}
 # Newton matrices of the untangling: the Hessian in F projected point by point onto the positive
 # semi-definite tensors (``ufl_smooth.projected_newton``), or UFL's exact Hessian.
 HESSIANS = ("projected", "exact")
-# The polish's Newton matrix under CG + GAMG from the stage at this exponent on: the Hessian of
-# w^p in F projected point by point onto the positive semi-definite tensors
-# (``ufl_smooth.projected_newton``). The exact one is indefinite and CG stops at negative
-# curvature (on the dome of 1e4 cells, 22 of the p = 16 stage's 23 Newton steps, each then a
-# short step): the dome's polish 45 -> 33 Newton steps, the Q2 dome's of 2,500 cells 81 -> 54
-# (from p = 4 on: 33 and 63). Not at p = 1 (its exact Newton steps converge where the
-# projected ones creep: 7 -> 30 on the dome), nor with LU, whose exact Newton converges faster
-# (``bench_folded.py --corpus``, projected from p = 4 on: 1,418 -> 1,504 Newton steps).
+# The polish's Newton matrix under CG + GAMG on 2D meshes of order 2, from the stage at this
+# exponent on: the Hessian of w^p in F projected point by point onto the positive semi-definite
+# tensors (``ufl_smooth.projected_newton``). The exact one is indefinite and CG stops at
+# negative curvature (on the dome of 1e4 cells, 22 of the p = 16 stage's 23 Newton steps, each
+# then a short step). Fewer Newton steps everywhere (the Q2 dome of 1e4 cells 99 -> 60, the dome
+# 44 -> 33, the boundary layer 197 -> 161), but a step costs more (the tensors' evaluation and
+# projection): in one process the Q2 dome of 2,500 cells 38.5 -> 36.3 s, the dome of 1e4
+# 6.1-9.0 -> 9.1-9.3 s, the boundary layer 16.9-18.8 -> 20.8-23.1 s; in 3D (LAPACK's eigh of
+# 9 x 9 tensors) the robust cube of 10,648 hexahedra 19.3 -> 66.6 s and 400 -> 1,169 MB. Not at
+# p = 1 (7 -> 30 steps on the dome), nor with LU (``bench_folded.py --corpus``: 1,418 -> 1,504).
 PROJECTED_FROM = 2.0
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
@@ -931,7 +933,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     shift, constrained = [0.0], None
     residuals, hessians = setup.derivatives(stage_energies)
     projections = []
-    if solver_name == "cg-gamg" and energy.density_hessian is not None:  # (PROJECTED_FROM)
+    projected = all(s.degree >= 2 and s.mesh.topology.dim == 2 for s in setup.parts)
+    if solver_name == "cg-gamg" and energy.density_hessian is not None and projected:
         projections = [ProjectedHessian(x, energy.density_hessian(x, s, q),
                                         shape_jacobian(x, s.o, s.cellname)[0], s.cellname,
                                         s.degree, s.interior)
