@@ -52,3 +52,18 @@ def test_projected_it_is_positive_semi_definite_where_the_exact_one_is_not():
     scale = np.abs(A).max()
     assert np.linalg.eigvalsh(A).min() < -1e-6 * scale
     assert np.linalg.eigvalsh(B).min() >= -1e-10 * scale
+
+
+def test_negative_curvature_raises_the_shift_and_convergence_lowers_it():
+    """The Hessian shift after a CG solve (``untangle._curvature_shift``)."""
+    from petsc4py import PETSc
+
+    from ufl_smooth.untangle import INDEFINITE_SHIFT, _curvature_shift
+
+    reason = PETSc.KSP.ConvergedReason
+    assert _curvature_shift(0.0, reason.DIVERGED_INDEFINITE_MAT) == INDEFINITE_SHIFT
+    assert _curvature_shift(INDEFINITE_SHIFT, reason.DIVERGED_INDEFINITE_MAT) == pytest.approx(
+        10 * INDEFINITE_SHIFT)
+    assert _curvature_shift(10 * INDEFINITE_SHIFT, reason.CONVERGED_RTOL) == pytest.approx(
+        INDEFINITE_SHIFT)
+    assert _curvature_shift(INDEFINITE_SHIFT, reason.CONVERGED_RTOL) == 0.0

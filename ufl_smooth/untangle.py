@@ -91,6 +91,13 @@ LINEAR_SOLVERS = ("auto", "lu", "krylov")
 THETA = 1.0 / 128.0
 # First Levenberg-Marquardt shift of the Hessian (times its mean |diagonal|).
 SHIFT_START = 0.1
+# The least Hessian shift (times its mean |diagonal|) of the Newton steps of ``improve`` and
+# ``winslow.minimise_nsf`` after a CG solve that met negative curvature (the exact Hessian of
+# w^p is indefinite at the high exponents; CG then stops early and the line search creeps along
+# its direction). In one process from the same start (``bench_scaling.py`` families, 1e4 cells):
+# the dome's polish 49 -> 33 Newton steps (p = 16: 27 -> 11), the boundary layer 88 -> 77,
+# the engine 30 -> 29; 1e-1: 34, 81, 29; 1e-3: 35 on the dome; 1e-4: 39.
+INDEFINITE_SHIFT = 1e-2
 # Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
 STAGE_RETRIES = 3
 # The last eps of Garanzha's schedule (in units of the target determinant).
@@ -555,7 +562,8 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     residual is then a SNES domain error); the Jacobian is the Hessian plus ``shift[0]`` times
     its mean |diagonal|. The barrier's Hessian is indefinite where cells are folded or
     distorted, and the Newton step is then no descent direction (the line search fails); the
-    diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. For AMG the
+    diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. With
+    ``check`` and CG, the shift also follows each CG solve (:func:`_curvature_shift`). For AMG the
     matrix gets the rigid motions as near null space. A Krylov solve gives a step that is
     only nearly zero at the held nodes (the preconditioner mixes them with the free ones), so
     it is set to zero there after every solve.
@@ -584,8 +592,12 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
                 return
         system.residual(snes, x, b)
 
+    by_curvature = check and options.get("ksp_type") == "cg"
+
     def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
         system.jacobian(snes, x, A, P)
+        if by_curvature and snes.getIterationNumber() > 0:  # the last CG solve was this one's
+            shift[0] = _curvature_shift(shift[0], snes.getKSP().getConvergedReason())
         if shift[0] > 0.0:
             diagonal = A.getDiagonal()
             scale = diagonal.norm(PETSc.NormType.NORM_1) / diagonal.getSize()
@@ -597,6 +609,17 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     snes.setJacobian(jacobian, system.A, system.P)
     with options_scope(prefix, options):
         snes.setFromOptions()
+
+
+def _curvature_shift(shift: float, reason: int) -> float:
+    """The Hessian shift after a CG solve: ``INDEFINITE_SHIFT`` up after negative curvature.
+
+    Tenfold up (from ``INDEFINITE_SHIFT``) when CG met negative curvature, tenfold down (to 0
+    below it) when it did not.
+    """
+    if reason == PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_MAT:
+        return max(10.0 * shift, INDEFINITE_SHIFT)
+    return shift / 10.0 if shift > INDEFINITE_SHIFT else 0.0
 
 
 def _record(record: EnergyResult, snes: PETSc.SNES) -> int:
