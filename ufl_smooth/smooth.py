@@ -65,6 +65,11 @@ POLISH_RTOL = 1e-3
 # two-surface Delaunay mesh 0.758 -> 0.788, t11 0.501 -> 0.532, recombined channel 0.639 ->
 # 0.686); p = 32 was worse on quadrilaterals (t11 0.407, U grid 0.533).
 POLISH_P = 16.0
+# The polish is skipped where the worst cell's shape is 1 to the contract's tolerance: every
+# cell is ideal by the polish's measure, and nothing it finds counts as better (the perturbed
+# squares after the paper's stage, 1 - 9e-10 at 1e4 cells, and the hexahedral cube: 6-7
+# Newton steps, a third to two thirds of the run).
+POLISH_IDEAL = RTOL
 # The robust default's energy stages stop when their purpose is served, not at the minimiser
 # (``benchmarks/bench_folded.py --corpus``, 44 meshes: 2,902 Newton steps in all before,
 # 2,298 after, the worst cells equal to 1e-4): the untangling at the first valid iterate,
@@ -267,6 +272,13 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             X.x.array[:], figures = x_input, before
         start_figures, start_x = figures, X.x.array.copy()
         start = time.perf_counter()
+        if figures.worst_shape >= 1.0 - POLISH_IDEAL:  # no cell for the polish to lift
+            stages.append({"stage": f"polish from the {source}", "time_s": 0.0,
+                           "converged": True, "iterations": 0, "skipped": "cells ideal",
+                           **figures.as_dict(), **slid})
+            if not contract or not shortfalls(figures, before):
+                return run, stages, figures
+            continue
         record = improve_stage(X, polish_bcs, orientation, p=POLISH_P, rtol=POLISH_RTOL,
                                petsc_options_prefix=f"{prefix}improve_", **polish_options)
         figures = meter()

@@ -1,4 +1,4 @@
-"""The polish's Newton matrix under CG: the Hessian of w^p in F, exact or projected."""
+"""The polish: its Newton matrix under CG (exact, projected, shifted) and when it is skipped."""
 
 import dolfinx
 import numpy as np
@@ -67,3 +67,26 @@ def test_negative_curvature_raises_the_shift_and_convergence_lowers_it():
     assert _curvature_shift(10 * INDEFINITE_SHIFT, reason.CONVERGED_RTOL) == pytest.approx(
         INDEFINITE_SHIFT)
     assert _curvature_shift(INDEFINITE_SHIFT, reason.CONVERGED_RTOL) == 0.0
+
+
+@pytest.mark.mpi
+def test_the_polish_is_skipped_where_every_cell_is_ideal():
+    """On a perturbed square the paper's stage ends at the uniform grid (to its tolerance): no
+    cell is left for the polish to lift, so it does not run, and the result holds the contract."""
+    import ufl_smooth
+
+    result = ufl_smooth.smooth(gallery.perturbed_square(11, amplitude=0.3, seed=3))
+    stages = {s["stage"]: s for s in result.stages}
+    polish = stages["polish from the result"]
+    assert result.converged and polish["skipped"] and polish["iterations"] == 0
+    assert stages["paper"]["worst_shape"] >= 1.0 - 1e-6
+    assert result.quality_after["worst_shape"] >= 1.0 - 1e-6
+
+
+@pytest.mark.mpi
+def test_the_polish_runs_where_a_cell_is_not_ideal():
+    import ufl_smooth
+
+    result = ufl_smooth.smooth(gallery.annulus(6, cell="triangle"))
+    polish = {s["stage"]: s for s in result.stages}["polish from the result"]
+    assert "skipped" not in polish and polish["iterations"] > 0
