@@ -22,6 +22,7 @@ The loops (:func:`_untangle`, :func:`_improve`) are written once over an assembl
 
 import dataclasses
 import time
+from collections.abc import Callable
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -34,6 +35,7 @@ from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.forms.shape_energy import (
     IDEAL_SIMPLICES,
     oriented_area,
+    polish_density,
     polish_energy,
     quadrature_rule,
     reference_measure,
@@ -89,6 +91,13 @@ LINEAR_SOLVERS = ("auto", "lu", "krylov")
 THETA = 1.0 / 128.0
 # First Levenberg-Marquardt shift of the Hessian (times its mean |diagonal|).
 SHIFT_START = 0.1
+# The least Hessian shift (times its mean |diagonal|) of the Newton steps of ``improve`` and
+# ``winslow.minimise_nsf`` after a CG solve that met negative curvature (the exact Hessian of
+# w^p is indefinite at the high exponents; CG then stops early and the line search creeps along
+# its direction). In one process from the same start (``bench_scaling.py`` families, 1e4 cells):
+# the dome's polish 49 -> 33 Newton steps (p = 16: 27 -> 11), the boundary layer 88 -> 77,
+# the engine 30 -> 29; 1e-1: 34, 81, 29; 1e-3: 35 on the dome; 1e-4: 39.
+INDEFINITE_SHIFT = 1e-2
 # Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
 STAGE_RETRIES = 3
 # The last eps of Garanzha's schedule (in units of the target determinant).
@@ -103,6 +112,17 @@ SIGMA_FLOOR = {"projected": 0.7, "exact": 0.1}
 # Newton matrices of the untangling: the Hessian in F projected point by point onto the positive
 # semi-definite tensors (``ufl_smooth.projected_newton``), or UFL's exact Hessian.
 HESSIANS = ("projected", "exact")
+# The polish's Newton matrix under CG + GAMG on 2D meshes of order 2, from the stage at this
+# exponent on: the Hessian of w^p in F projected point by point onto the positive semi-definite
+# tensors (``ufl_smooth.projected_newton``). The exact one is indefinite and CG stops at
+# negative curvature (on the dome of 1e4 cells, 22 of the p = 16 stage's 23 Newton steps, each
+# then a short step). Fewer Newton steps everywhere (the Q2 dome of 1e4 cells 99 -> 60, the dome
+# 44 -> 33, the boundary layer 197 -> 161), but a step costs more (the tensors' evaluation and
+# projection): in one process the Q2 dome of 2,500 cells 38.5 -> 36.3 s, the dome of 1e4
+# 6.1-9.0 -> 9.1-9.3 s, the boundary layer 16.9-18.8 -> 20.8-23.1 s; in 3D (LAPACK's eigh of
+# 9 x 9 tensors) the robust cube of 10,648 hexahedra 19.3 -> 66.6 s and 400 -> 1,169 MB. Not at
+# p = 1 (7 -> 30 steps on the dome), nor with LU (``bench_folded.py --corpus``: 1,418 -> 1,504).
+PROJECTED_FROM = 2.0
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
 WORST_DIP = 5e-3
@@ -131,6 +151,9 @@ class EnergyResult:
             ``forms.shape_energy.quadrature_rule``).
         linear_solver: ``"lu-mumps"`` or ``"cg-gamg"`` (see ``linear_solver`` of the calls).
         linear_iterations: Krylov iterations over all Newton steps (1 per step with LU).
+        exponents: improve: per stage of the continuation in p, its exponent, Newton
+            iterations (repeats included) and, with ``watch_worst``, the worst shape of its
+            best iterate.
     """
 
     converged: bool
@@ -146,6 +169,7 @@ class EnergyResult:
     quadrature: str = "checked points"
     linear_solver: str = ""
     linear_iterations: int = 0
+    exponents: list[dict] = dataclasses.field(default_factory=list)
 
 
 class _Energy:
@@ -538,7 +562,8 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     residual is then a SNES domain error); the Jacobian is the Hessian plus ``shift[0]`` times
     its mean |diagonal|. The barrier's Hessian is indefinite where cells are folded or
     distorted, and the Newton step is then no descent direction (the line search fails); the
-    diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. For AMG the
+    diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. With
+    ``check`` and CG, the shift also follows each CG solve (:func:`_curvature_shift`). For AMG the
     matrix gets the rigid motions as near null space. A Krylov solve gives a step that is
     only nearly zero at the held nodes (the preconditioner mixes them with the free ones), so
     it is set to zero there after every solve.
@@ -567,8 +592,12 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
                 return
         system.residual(snes, x, b)
 
+    by_curvature = check and options.get("ksp_type") == "cg"
+
     def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
         system.jacobian(snes, x, A, P)
+        if by_curvature and snes.getIterationNumber() > 0:  # the last CG solve was this one's
+            shift[0] = _curvature_shift(shift[0], snes.getKSP().getConvergedReason())
         if shift[0] > 0.0:
             diagonal = A.getDiagonal()
             scale = diagonal.norm(PETSc.NormType.NORM_1) / diagonal.getSize()
@@ -580,6 +609,17 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     snes.setJacobian(jacobian, system.A, system.P)
     with options_scope(prefix, options):
         snes.setFromOptions()
+
+
+def _curvature_shift(shift: float, reason: int) -> float:
+    """The Hessian shift after a CG solve: ``INDEFINITE_SHIFT`` up after negative curvature.
+
+    Tenfold up (from ``INDEFINITE_SHIFT``) when CG met negative curvature, tenfold down (to 0
+    below it) when it did not.
+    """
+    if reason == PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_MAT:
+        return max(10.0 * shift, INDEFINITE_SHIFT)
+    return shift / 10.0 if shift > INDEFINITE_SHIFT else 0.0
 
 
 def _record(record: EnergyResult, snes: PETSc.SNES) -> int:
@@ -634,6 +674,14 @@ class _StopWhenValid:
         if fnorm <= self.rtol * self.fnorm0:
             return reason.CONVERGED_FNORM_RELATIVE
         return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
+
+
+def _polish_density_hessian(X, orientation, p, cellname: str):
+    """d^2 (w^p) / dF^2 at X (``forms.shape_energy.polish_density``), shape (d, d, d, d)."""
+    F, _ = shape_jacobian(X, orientation, cellname)
+    F = ufl.variable(F)
+    f = polish_density(F, ufl.det(F) * orientation, p)
+    return ufl.diff(ufl.diff(f, F), F)
 
 
 def _exponents(p: float) -> list[float]:
@@ -850,24 +898,51 @@ def improve(
                     watch_worst=watch_worst)
 
 
+@dataclasses.dataclass(frozen=True)
+class StageEnergy:
+    """The energy :func:`_improve` minimises, per part and stage exponent q (a Constant).
+
+    Attributes:
+        energy: ``(X, part, q) -> form``: the part's energy (``part`` an :class:`_Energy`).
+        density_hessian: ``(X, part, q) -> tensor``: its density's d^2 f / dF^2 (for the
+            projected Newton matrix under CG, see ``PROJECTED_FROM``), or None (exact Hessian).
+        name: the caller's name, for errors.
+        quadrature: the record's ``quadrature`` (None: the polish's rule).
+    """
+
+    energy: Callable
+    density_hessian: Callable | None = None
+    name: str = "improve"
+    quadrature: str | None = None
+
+
+POLISH = StageEnergy(
+    energy=lambda x, s, q: polish_energy(x, s.o, q, s.cellname, s.degree, s.interior),
+    density_hessian=lambda x, s, q: _polish_density_hessian(x, s.o, q, s.cellname))
+
+
 def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, prefix: str,
-             sliding=None, watch_worst: bool = False) -> EnergyResult:
-    """:func:`improve` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's)."""
+             sliding=None, watch_worst: bool = False,
+             energy: StageEnergy = POLISH) -> EnergyResult:
+    """:func:`improve` on an assembly backend (:class:`_MeshSystem` or a mixed mesh's).
+
+    ``energy``: what is minimised (the polish's sum of w^p, or another, e.g. the NSF of
+    ``ufl_smooth.winslow``: one stage if ``p`` is 1), by the same continuation in p.
+    """
     start = time.perf_counter()
     solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
     setup = system.setup
     if inverted := setup.count_inverted():
-        raise ValueError(f"improve needs a valid mesh; {inverted} cells are inverted "
+        raise ValueError(f"{energy.name} needs a valid mesh; {inverted} cells are inverted "
                          "(untangle first)")
-    record = EnergyResult(False, 0, 0, 0, 0, [], 0.0,
-                          quadrature="interior" if setup.interior else "checked points",
+    quadrature = energy.quadrature or ("interior" if setup.interior else "checked points")
+    record = EnergyResult(False, 0, 0, 0, 0, [], 0.0, quadrature=quadrature,
                           linear_solver=solver_name)
     stage_p, target_p = setup.constants(1.0), setup.constants(p)
-    stage_energies = [polish_energy(x, s.o, q, s.cellname, s.degree, s.interior)
+    stage_energies = [energy.energy(x, s, q)
                       for x, s, q in zip(setup.positions, setup.parts, stage_p, strict=True)]
     stage_energy = [dolfinx.fem.form(E) for E in stage_energies]
-    target_energy = [dolfinx.fem.form(polish_energy(x, s.o, q, s.cellname, s.degree,
-                                                    s.interior))
+    target_energy = [dolfinx.fem.form(energy.energy(x, s, q))
                      for x, s, q in zip(setup.positions, setup.parts, target_p, strict=True)]
     # collective: every rank reaches it in the same callback; the input is valid (see above)
     point = _Point(system, valid=True)
@@ -879,19 +954,34 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
                         "snes_max_funcs": 100 * max_it}
     shift, constrained = [0.0], None
+    residuals, hessians = setup.derivatives(stage_energies)
+    projections = []
+    projected = all(s.degree >= 2 and s.mesh.topology.dim == 2 for s in setup.parts)
+    if solver_name == "cg-gamg" and energy.density_hessian is not None and projected:
+        projections = [ProjectedHessian(x, energy.density_hessian(x, s, q),
+                                        shape_jacobian(x, s.o, s.cellname)[0], s.cellname,
+                                        s.degree, s.interior)
+                       for x, s, q in zip(setup.positions, setup.parts, stage_p, strict=True)]
+        hessians = [projection.form for projection in projections]
     try:
-        snes = system.start(*setup.derivatives(stage_energies), prefix)
+        snes = system.start(residuals, hessians, prefix)
         _configure(system, snes, point, stage_energy, prefix, options, shift, check=True)
+        if projections:
+            _project_before_assembly(snes, system, projections)
         snes.setConvergenceTest(track.converged)
         constrained = sliding.attach(snes) if sliding is not None else None
         previous_worst, dips = None, 0
         for q in _exponents(p):
             for c in stage_p:
                 c.value = q
+            for projection in projections:
+                projection.project = q >= PROJECTED_FROM
+            iterations = record.iterations
             _solve_stage(system, snes, track, record, shift, prefix, level_options,
                          constrained)
+            record.exponents.append({"p": q, "iterations": record.iterations - iterations})
             if watch_worst:  # the stage's best iterate is in the parts now
-                worst = setup.worst_shape()
+                worst = record.exponents[-1]["worst"] = setup.worst_shape()
                 dips = dips + 1 if previous_worst is not None and (
                     worst < previous_worst - WORST_DIP * abs(previous_worst)) else 0
                 if dips == 2:
@@ -914,10 +1004,14 @@ def _solve_stage(system, snes, track, record: EnergyResult, shift: list, prefix:
     """One stage of a minimisation; the parts hold its best iterate after it.
 
     SNES runs from the stage's start, and again up to ``STAGE_RETRIES`` times with a tenfold
-    larger Hessian shift after a failed line search.
+    larger Hessian shift after a failed line search. The repeats continue the stage: their
+    ``rtol`` is relative to the residual at the stage's start, not at the repeat's (a line
+    search that fails near the minimiser, at round-off, would otherwise restart the count:
+    the unstructured TFI quads' p = 1 stage took 7 steps, then 30 more, shifted, from a
+    residual 150 times smaller to 1e-3 of that).
     """
-    for _ in range(1 + STAGE_RETRIES):
-        track.start_stage()
+    for attempt in range(1 + STAGE_RETRIES):
+        track.start_stage(first=attempt == 0)
         if constrained is not None:
             constrained.rebase()  # the chart at the stage's start
         with options_scope(prefix, level_options):
@@ -946,20 +1040,25 @@ class _Tracker:
         self.best_value = point.energy(target_energy)
         self.history: list[float] = []
 
-    def start_stage(self) -> None:
-        """Reset the stage's records to the current point (the previous stage's best)."""
+    def start_stage(self, first: bool = True) -> None:
+        """Reset the stage's records to the current point (the previous stage's best).
+
+        ``first``: the first solve of a stage (its repeats keep the residual it started at).
+        """
         self.system.vector.copy(self.stage_x)
         self.point.at(self.system.vector)
         self.point.new_parameters()  # p has changed
         self.stage_value = self.previous = self.point.energy(self.stage_energy)
-        self.fnorm0 = None
+        if first:
+            self.fnorm0 = None
 
     def converged(self, snes: PETSc.SNES, it: int, norms) -> int:
         """Relative residual test, round-off stagnation test; records the iterate."""
         _, _, fnorm = norms
         reason = PETSc.SNES.ConvergedReason
         if it == 0:
-            self.fnorm0 = fnorm
+            if self.fnorm0 is None:
+                self.fnorm0 = fnorm
             return reason.ITERATING
         x = snes.getSolution()
         self.point.at(x)
@@ -995,4 +1094,4 @@ class _Tracker:
         self.stage_x.destroy()
 
 
-__all__ = ["EnergyResult", "improve", "untangle"]
+__all__ = ["EnergyResult", "StageEnergy", "improve", "untangle"]
