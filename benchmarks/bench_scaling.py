@@ -576,20 +576,26 @@ def growth_text(rows: list[dict]) -> str:
 
 
 def plot_families(rows: list[dict], path: pathlib.Path) -> None:
-    """Log-log time over floor against cells, per family (robust default, one rank)."""
+    """Log-log time over floor against cells, per family (one rank; robust solid, paper dotted).
+
+    Of several rows of one family, method and size the last one is drawn (later files win).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    for family in dict.fromkeys(r["family"] for r in rows):
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    families = list(dict.fromkeys(r["family"] for r in rows if r["method"] != "gmsh"))
+    colours = plt.get_cmap("tab10")
+    for k, family in enumerate(families):
         for method, style in (("robust", "-"), ("paper", ":")):
-            chosen = sorted((r for r in rows if r["family"] == family and r["ranks"] == 1
-                             and r["method"] == method), key=lambda r: r["cells"])
-            if chosen:
-                ax.loglog([r["cells"] for r in chosen], [r["ratio_to_floor"] for r in chosen],
-                          ls=style, marker="o", label=f"{family} ({method})")
+            last = {r["cells"]: r for r in rows if r["family"] == family and r["ranks"] == 1
+                    and r["method"] == method}
+            if last:
+                cells = sorted(last)
+                ax.loglog(cells, [last[c]["ratio_to_floor"] for c in cells], ls=style,
+                          marker="o", color=colours(k % 10), label=f"{family} ({method})")
     ax.axhline(10.0, color="k", lw=0.8, ls="--")
     ax.set_xlabel("cells")
     ax.set_ylabel("time / vector Poisson floor")
