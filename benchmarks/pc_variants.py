@@ -1,0 +1,112 @@
+"""Experimental preconditioners for J (issue 14): K^-1 D K^-1 composed with a local solve on J."""
+import sys
+import time
+
+import mpi4py.MPI  # noqa: F401  (before petsc4py)
+import numpy as np
+from petsc4py import PETSc
+
+from ufl_smooth.preconditioner import PicardSquared
+
+
+class Composite(PicardSquared):
+    """Multiplicative: x = P1 b; x += L (b - J x) [; x += P1 (b - J x)] with L local on J.
+
+    Options (prefix <pc>composite_): order = after|before|both|sandwich, block = nodes/block.
+    """
+
+    def setUp(self, pc):  # noqa: N802
+        super().setUp(pc)
+        if not self.squared or self.direct:
+            return
+        J, _ = pc.getOperators()
+        prefix = f"{pc.getOptionsPrefix() or ''}local_"
+        opts = PETSc.Options(pc.getOptionsPrefix() or "")
+        self.order = opts.getString("composite_order", "after")
+        block = opts.getInt("composite_block", 400)
+        if getattr(self, "_local", None) is None:
+            self._local = PETSc.KSP().create(J.comm)
+            self._local.setOptionsPrefix(prefix)
+            self._local.setType("preonly")
+            lopts = PETSc.Options(prefix)
+            n = J.getLocalSize()[0]
+            for key, value in {"pc_type": "bjacobi", "sub_pc_type": "lu"}.items():
+                if not lopts.hasName(key):
+                    lopts[key] = value
+            lopts["pc_bjacobi_local_blocks"] = max(1, n // block)
+            self._local.setFromOptions()
+            self._r = J.createVecLeft()
+            self._y = J.createVecLeft()
+        self._local.setOperators(J)
+        self._local.setUp()
+        self._J = J
+
+    def _p1(self, b, x):
+        self._solve_components(b, self._work)
+        self._work.pointwiseMult(self._work, self._scale)
+        self._solve_components(self._work, x)
+
+    def _correct(self, b, x, stage):
+        self._J.mult(x, self._r)
+        self._r.aypx(-1.0, b)
+        stage(self._r, self._y)
+        x.axpy(1.0, self._y)
+
+    def apply(self, pc, b, x):  # noqa: D102
+        if not self.squared or self.direct:
+            return super().apply(pc, b, x)
+        local = self._local.solve
+        if self.order in ("after", "both"):
+            self._p1(b, x)
+            self._correct(b, x, local)
+            if self.order == "both":
+                self._correct(b, x, self._p1)
+        elif self.order == "before":
+            local(b, x)
+            self._correct(b, x, self._p1)
+        elif self.order == "sandwich":
+            local(b, x)
+            self._correct(b, x, self._p1)
+            self._correct(b, x, local)
+
+
+def lpc_is_bjacobi(ksp):
+    return ksp.getPC().getType() == "bjacobi"
+
+
+def run(family, cells, variant_names, variants):
+    sys.path.insert(0, "/work/main/benchmarks")
+    import families
+    import ufl_smooth
+    from bench_scaling import KrylovLog
+    from ufl_smooth import preconditioner
+
+    preconditioner.DIRECT_MAX_UNKNOWNS = 0
+    mesh = families.build(family, cells)
+    for name in variant_names:
+        t = time.perf_counter()
+        with KrylovLog() as log:
+            r = ufl_smooth.smooth(mesh, method="paper", petsc_options=variants[name])
+        its = [s["iterations"] for s in log.solves]
+        print(family, cells, name, round(time.perf_counter() - t, 2), r.iterations, r.converged,
+              round(r.timings["linear_solve"], 2), its, flush=True)
+
+
+C = {"pc_python_type": "pc_variants.Composite"}
+VARIANTS = {
+    "base": {},
+    "after400lu": C | {"composite_order": "after", "composite_block": 400},
+    "both400lu": C | {"composite_order": "both", "composite_block": 400},
+    "before400lu": C | {"composite_order": "before", "composite_block": 400},
+    "sand400lu": C | {"composite_order": "sandwich", "composite_block": 400},
+    "after100lu": C | {"composite_order": "after", "composite_block": 100},
+    "after1600lu": C | {"composite_order": "after", "composite_block": 1600},
+    "both4000lu": C | {"composite_order": "both", "composite_block": 4000},
+    "sand1600lu": C | {"composite_order": "sandwich", "composite_block": 1600},
+    "both1600lu": C | {"composite_order": "both", "composite_block": 1600},
+    "afterilu": C | {"composite_order": "after", "composite_block": 400, "local_sub_pc_type": "ilu"},
+}
+
+if __name__ == "__main__":
+    sys.path.insert(0, "/work/wt-pc/benchmarks")
+    run(sys.argv[1], float(sys.argv[2]), sys.argv[3].split(","), VARIANTS)
