@@ -107,6 +107,79 @@ VARIANTS = {
     "afterilu": C | {"composite_order": "after", "composite_block": 400, "local_sub_pc_type": "ilu"},
 }
 
+# --- P = K_h D^-1 K_h with K_h the Picard matrix of the metric sqrt(G) -------------------
+
+def sqrt_metric(G):
+    """The SPD square root of a 2x2 SPD G: (G + sqrt(det G) I) / sqrt(tr G + 2 sqrt(det G))."""
+    import ufl
+
+    s = ufl.sqrt(ufl.det(G))
+    return (G + s * ufl.Identity(2)) / ufl.sqrt(ufl.tr(G) + 2 * s)
+
+
+class HalfMetric(PicardSquared):
+    """K_h^-1 D K_h^-1 in Newton steps, K_h assembled from ``self.half_form`` (set from outside)."""
+
+    half_form = None
+    bcs = None
+
+    def setUp(self, pc):  # noqa: N802
+        if not self.squared or self.direct or self.half_form is None:
+            return super().setUp(pc)
+        import dolfinx.fem.petsc
+
+        J, K = pc.getOperators()
+        if getattr(self, "_K_h", None) is None:
+            self._K_h = dolfinx.fem.petsc.assemble_matrix(self.half_form, bcs=self.bcs)
+        else:
+            self._K_h.zeroEntries()
+            dolfinx.fem.petsc.assemble_matrix(self._K_h, self.half_form, bcs=self.bcs)
+        self._K_h.assemble()
+        self._K_h.setBlockSize(K.getBlockSize())
+        pc.setOperators(J, self._K_h)
+        try:
+            super().setUp(pc)
+        finally:
+            pc.setOperators(J, K)
+
+
+def install_half_metric():
+    """Give every SmoothingProblem's HalfMetric PC the form of K_h."""
+    import dolfinx
+    import ufl
+
+    from ufl_smooth import problem
+    from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual
+
+    original = problem.SmoothingProblem.__init__
+
+    def init(self, X, target, bcs, **kwargs):
+        original(self, X, target, bcs, **kwargs)
+        pc = self.solver.getKSP().getPC()
+        if pc.getType() != "python" or self.T is None:
+            return
+        context = pc.getPythonContext()
+        if not isinstance(context, HalfMetric):
+            return
+        mesh = X.function_space.mesh
+        T = self.T
+        G = T.T * T
+        degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmaps[0].degree)
+        F = residual(X, ufl.TestFunction(X.function_space), conductivity(sqrt_metric(G)),
+                     degree)
+        context.half_form = dolfinx.fem.form(ufl.derivative(F, X))
+        context.bcs = bcs
+
+    problem.SmoothingProblem.__init__ = init
+
+
+VARIANTS["half"] = {"pc_python_type": "pc_variants.HalfMetric"}
+
+
 if __name__ == "__main__":
     sys.path.insert(0, "/work/wt-pc/benchmarks")
-    run(sys.argv[1], float(sys.argv[2]), sys.argv[3].split(","), VARIANTS)
+    import pc_variants  # the module PETSc imports the PC classes from (not __main__)
+
+    pc_variants.install_half_metric()
+    pc_variants.run(sys.argv[1], float(sys.argv[2]), sys.argv[3].split(","), VARIANTS)
+
