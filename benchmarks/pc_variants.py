@@ -180,15 +180,25 @@ def install_half_metric():
         T = self.T
         G = T.T * T
         degree = quadrature_degree(mesh.basix_cell().name, mesh.geometry.cmaps[0].degree)
-        F = residual(X, ufl.TestFunction(X.function_space), conductivity(sqrt_metric(G)),
-                     degree)
+        import os
+
+        power = float(os.environ.get("HALF_POWER", "0.5"))
+        root = sqrt_metric(G)
+        H = {0.5: root, 0.25: sqrt_metric(root), 0.75: root * sqrt_metric(root),
+             1.0: G, 0.0: ufl.Identity(2), 0.125: sqrt_metric(sqrt_metric(root))}[power]
+        F = residual(X, ufl.TestFunction(X.function_space), conductivity(H), degree)
         context.half_form = dolfinx.fem.form(ufl.derivative(F, X))
         context.bcs = bcs
 
     problem.SmoothingProblem.__init__ = init
 
 
-VARIANTS["half"] = {"pc_python_type": "pc_variants.HalfMetric"}
+H = {"pc_python_type": "pc_variants.HalfMetric"}
+VARIANTS["half"] = H
+VARIANTS["halflu"] = H | {"picard_pc_type": "lu", "picard_pc_factor_mat_solver_type": "mumps"}
+VARIANTS["halfthr05"] = H | {"picard_pc_gamg_threshold": 0.05}
+VARIANTS["halfthr02"] = H | {"picard_pc_gamg_threshold": 0.02}
+VARIANTS["halfsor4"] = H | {"picard_mg_levels_ksp_max_it": 4}
 
 
 if __name__ == "__main__":
