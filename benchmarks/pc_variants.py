@@ -82,6 +82,16 @@ def run(family, cells, variant_names, variants):
     from ufl_smooth import preconditioner
 
     preconditioner.DIRECT_MAX_UNKNOWNS = 0
+    original = preconditioner.PicardSquared.next_solve
+    digits = []
+
+    def next_solve(self, ksp, first):
+        if not first:
+            digits.append((ksp.getIterationNumber(), ksp.getConvergedReason(),
+                           round(-np.log10(ksp.getTolerances()[0]), 1)))
+        return original(self, ksp, first)
+
+    preconditioner.PicardSquared.next_solve = next_solve
     mesh = families.build(family, cells)
     for name in variant_names:
         t = time.perf_counter()
@@ -90,6 +100,8 @@ def run(family, cells, variant_names, variants):
         its = [s["iterations"] for s in log.solves]
         print(family, cells, name, round(time.perf_counter() - t, 2), r.iterations, r.converged,
               round(r.timings["linear_solve"], 2), its, flush=True)
+        print("   (its, reason, digits)", digits, flush=True)
+        digits.clear()
 
 
 C = {"pc_python_type": "pc_variants.Composite"}

@@ -27,10 +27,13 @@ as long as J has at most ``DIRECT_MAX_UNKNOWNS`` rows.
 
 import math
 
+import dolfinx.fem.petsc
 import numpy as np
+import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from ufl_smooth.forms.harmonic_map import conductivity, residual
 from ufl_smooth.options import OptionsScope
 
 INNER_DEFAULTS = {
@@ -50,18 +53,47 @@ LU_LAG = 3
 DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory grows fast
 
 
+# The metric of the Newton steps' Picard solves is G^(1/2^METRIC_ROOTS) (2D; module docstring):
+# on the boundary layer at 3e4 cells G^(1/4) took 99 GMRES iterations in 8 Newton steps,
+# G^(1/2) 187 in 8, G itself 16 steps at the cap, G^0 (= I) 19 steps.
+METRIC_ROOTS = 2
+
+
+def matrix_sqrt(G):
+    """The SPD square root of a 2 x 2 SPD matrix: (G + sqrt(det G) I) / sqrt(tr G + 2 sqrt(det G))."""
+    root_det = ufl.sqrt(ufl.det(G))
+    return (G + root_det * ufl.Identity(2)) / ufl.sqrt(ufl.tr(G) + 2 * root_det)
+
+
+def root_metric_picard_form(X, G, degree: int):
+    """The Picard matrix of Eq. 33 with the metric G replaced by G^(1/2^METRIC_ROOTS).
+
+    ``None`` in 3D (no closed-form root there) or with ``METRIC_ROOTS`` = 0: the Newton steps
+    then use K itself.
+    """
+    if G.ufl_shape != (2, 2) or METRIC_ROOTS == 0:
+        return None
+    for _ in range(METRIC_ROOTS):
+        G = matrix_sqrt(G)
+    F = residual(X, ufl.TestFunction(X.function_space), conductivity(G), degree)
+    return dolfinx.fem.form(ufl.derivative(F, X))
+
+
 class PicardSquared:
     """PETSc python PC: ``K_s^-1 D K_s^-1`` per coordinate component (``K_s^-1`` unsquared).
 
     Its preconditioning matrix must be the Picard matrix K (interleaved x, y (, z) unknowns,
     block size d).
     ``direct`` becomes True when a Newton solve was too slow (:meth:`next_solve`); Newton
-    steps then use the lagged LU of J.
+    steps then use the lagged LU of J. Where J is too large for that, ``root_metric``
+    becomes True instead: Newton steps then build K_s from the root metric
+    (:meth:`use_root_metric`).
     """
 
     def __init__(self):
         self.squared = True
         self.direct = False
+        self.root_metric = False  # K_s from the root metric in Newton steps
         self._components = None
         self._K_s = None
         self._inner = None
@@ -72,6 +104,28 @@ class PicardSquared:
         self._max_it = None  # the outer KSP's own limit
         self._digits = 1.0  # digits the last Newton solve had to gain
         self._scale = None
+        self._root_form = None  # the Picard form of the root metric (Newton steps)
+        self._root_bcs = None
+        self._K_root = None
+
+    def use_root_metric(self, form, bcs: list) -> None:
+        """Build Newton steps' K_s from ``form`` (:func:`root_metric_picard_form`), not K.
+
+        Without it (or with ``form`` None) both solves use K's own x-x block.
+        """
+        self._root_form, self._root_bcs = form, bcs
+
+    def _newton_picard(self, K: PETSc.Mat) -> PETSc.Mat:
+        """The Picard matrix of the root metric at the current X (K if there is none)."""
+        if self._root_form is None:
+            return K
+        if self._K_root is None:
+            self._K_root = dolfinx.fem.petsc.create_matrix(self._root_form)
+            self._K_root.setBlockSize(K.getBlockSize())
+        self._K_root.zeroEntries()
+        dolfinx.fem.petsc.assemble_matrix(self._K_root, self._root_form, bcs=self._root_bcs)
+        self._K_root.assemble()
+        return self._K_root
 
     def next_solve(self, ksp: PETSc.KSP, first: bool) -> None:
         """Judge the Newton solve ``ksp`` just did (unless ``first``) and cap the next one.
@@ -92,6 +146,7 @@ class PicardSquared:
                 self._since_factor = LU_LAG
             elif slow:
                 self.direct = ksp.getOperators()[0].getSize()[0] <= DIRECT_MAX_UNKNOWNS
+                self.root_metric = not self.direct and self._root_form is not None
             self._digits = digits
         cap = self._max_it if self.direct else min(
             self._max_it, int(ITERATIONS_PER_DIGIT * (self._digits + 1)))
@@ -133,27 +188,31 @@ class PicardSquared:
                                                    INNER_DEFAULTS.items()
                                                    if not given.hasName(key)})
             self._work = K.createVecLeft()
+            if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric", False):
+                self.root_metric = self._root_form is not None  # from the first Newton step
         if self.direct and self.squared:
             self._set_up_direct(pc)
             return
+        J = pc.getOperators()[0]
+        picard = self._newton_picard(K) if self.squared and self.root_metric else K
         if self.squared:
-            self._set_scale(pc)
+            self._set_scale(J, picard)
         # GAMG reads its level options at every set-up: the defaults are there while it does.
         with self._defaults:
             if first:
                 self._inner.setFromOptions()
-            x = self._components[0]
-            self._K_s = K.createSubMatrix(x, x, submat=self._K_s)
+            x = self._components[0]  # K and K_root have one pattern: the submatrix is reused
+            self._K_s = picard.createSubMatrix(x, x, submat=self._K_s)
             self._inner.setOperators(self._K_s)
             self._inner.setUp()
 
-    def _set_scale(self, pc: PETSc.PC) -> None:
+    def _set_scale(self, J: PETSc.Mat, K: PETSc.Mat) -> None:
         """D of P = K D^-1 K, row by row diag(P) ~ diag(J): D_i = sum_j K_ij^2 / |J_ii|.
 
         (diag(K D^-1 K)_i = sum_j K_ij^2 / D_j, with D_j ~ D_i nearby.) Scaled to geometric
-        mean 1, so that GMRES's residuals keep their size; 1 where J_ii = 0.
+        mean 1, so that GMRES's residuals keep their size; 1 where J_ii = 0. K is the matrix
+        whose x-x block the solves use.
         """
-        J, K = pc.getOperators()
         indptr, _, values = K.getValuesCSR()
         squares = np.add.reduceat(values**2, indptr[:-1]) if len(values) else np.zeros(0)
         squares[indptr[:-1] == indptr[1:]] = 0.0
@@ -188,7 +247,7 @@ class PicardSquared:
 
     def destroy(self, pc: PETSc.PC) -> None:
         """Free the inner solver and its matrix."""
-        for obj in [self._inner, self._lu, self._K_s, self._work, self._scale,
+        for obj in [self._inner, self._lu, self._K_s, self._K_root, self._work, self._scale,
                     *(self._components or [])]:
             if obj is not None:
                 obj.destroy()
