@@ -105,18 +105,25 @@ class PicardSquared:
         self._digits = 1.0  # digits the last Newton solve had to gain
         self._scale = None
         self._root_form = None  # the Picard form of the root metric (Newton steps)
+        self._make_root_form = None
         self._root_bcs = None
         self._K_root = None
 
-    def use_root_metric(self, form, bcs: list) -> None:
-        """Build Newton steps' K_s from ``form`` (:func:`root_metric_picard_form`), not K.
+    def use_root_metric(self, make_form, bcs: list) -> None:
+        """Newton steps' K_s may come from the form ``make_form()`` returns, not from K.
 
-        Without it (or with ``form`` None) both solves use K's own x-x block.
+        ``make_form`` (:func:`root_metric_picard_form` of the problem) is called when the
+        root metric is first needed; if it returns None, K is used throughout.
         """
-        self._root_form, self._root_bcs = form, bcs
+        self._make_root_form, self._root_bcs = make_form, bcs
+
+    def _has_root_metric(self) -> bool:
+        return self._root_form is not None or self._make_root_form is not None
 
     def _newton_picard(self, K: PETSc.Mat) -> PETSc.Mat:
         """The Picard matrix of the root metric at the current X (K if there is none)."""
+        if self._root_form is None and self._make_root_form is not None:
+            self._root_form, self._make_root_form = self._make_root_form(), None
         if self._root_form is None:
             return K
         if self._K_root is None:
@@ -146,7 +153,7 @@ class PicardSquared:
                 self._since_factor = LU_LAG
             elif slow:
                 self.direct = ksp.getOperators()[0].getSize()[0] <= DIRECT_MAX_UNKNOWNS
-                self.root_metric = not self.direct and self._root_form is not None
+                self.root_metric = not self.direct and self._has_root_metric()
             self._digits = digits
         cap = self._max_it if self.direct else min(
             self._max_it, int(ITERATIONS_PER_DIGIT * (self._digits + 1)))
@@ -189,7 +196,7 @@ class PicardSquared:
                                                    if not given.hasName(key)})
             self._work = K.createVecLeft()
             if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric", False):
-                self.root_metric = self._root_form is not None  # from the first Newton step
+                self.root_metric = self._has_root_metric()  # from the first Newton step
         if self.direct and self.squared:
             self._set_up_direct(pc)
             return

@@ -107,7 +107,7 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
             step["pc"] = pc.getPythonContext()
             if chain:  # its Newton steps' Picard solves use a root of the metric
-                step["pc"].use_root_metric(root_metric_picard_form(X, G, degree), bcs)
+                step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs)
             self.solver.setJacobian(assemble_jacobian, self.A, self.K, kargs=jacobian)
 
     @property

@@ -1,0 +1,177 @@
+"""PicardSquared with the Newton steps' Picard solves built from the metric's fourth root."""
+
+import dolfinx
+import dolfinx.fem.petsc
+import numpy as np
+import pytest
+import ufl
+from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import ufl_smooth
+from ufl_smooth import preconditioner
+from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
+from ufl_smooth.meshes import create_mesh, structured_quads
+from ufl_smooth.preconditioner import matrix_sqrt, root_metric_picard_form
+
+
+def stretched_annulus(n: int, ratio: float = 100.0):
+    """Quarter annulus (radii 1, 2), n x n corners, first radial cell 1/ratio of the mean."""
+    q = 2.0
+    for _ in range(200):  # fixed point of q: h0 (q^(n-1) - 1) / (q - 1) = 1, h0 = 1/(ratio (n-1))
+        q = (1.0 + (q - 1.0) * ratio * (n - 1)) ** (1.0 / (n - 1))
+    spacing = q ** np.arange(n - 1)
+    r = 1.0 + np.concatenate([[0.0], np.cumsum(spacing / spacing.sum())])
+    R, theta = np.meshgrid(r, np.linspace(0.0, np.pi / 2, n), indexing="xy")
+    x = np.stack([(R * np.cos(theta)).ravel(), (R * np.sin(theta)).ravel()], axis=1)
+    return create_mesh(MPI.COMM_WORLD, structured_quads(n, n), x, "quadrilateral")
+
+
+def test_matrix_sqrt_squares_to_the_matrix():
+    """The closed-form root of a 2 x 2 SPD matrix, evaluated by dolfinx: S S = G, S = S^T."""
+    mesh = dolfinx.mesh.create_unit_square(MPI.COMM_SELF, 1, 1)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        A = rng.normal(size=(2, 2))
+        G = A @ A.T + 0.1 * np.eye(2)
+        S = matrix_sqrt(dolfinx.fem.Constant(mesh, G))
+        expression = dolfinx.fem.Expression(S, np.zeros((1, 2)))
+        root = expression.eval(mesh, np.array([0], dtype=np.int32)).reshape(2, 2)
+        assert np.allclose(root @ root, G, rtol=1e-13, atol=1e-13)
+        assert np.allclose(root, root.T, atol=1e-14)
+        assert np.all(np.linalg.eigvalsh(root) > 0)
+
+
+def newton_operators(mesh):
+    """(problem, J, K) at the input mesh, neighbour target: the stored Newton Jacobian."""
+    smoothing, X, bc = smoothing_problem(mesh)
+    F = X.x.petsc_vec.duplicate()
+    smoothing.solver.computeFunction(X.x.petsc_vec, F)
+    smoothing.solver.computeJacobian(X.x.petsc_vec, smoothing.A)
+    F.destroy()
+    return smoothing, X, bc
+
+
+def fourth_root_picard(smoothing, X, bc) -> PETSc.Mat:
+    """The Picard matrix of G^(1/4), G = T^T T, the root taken by numpy per cell (DG0)."""
+    T = smoothing.T.x.array.reshape(-1, 2, 2)
+    values, vectors = np.linalg.eigh(np.einsum("cki,ckj->cij", T, T))
+    root = np.einsum("cik,ck,cjk->cij", vectors, values**0.25, vectors)
+    R = dolfinx.fem.Function(smoothing.T.function_space)
+    R.x.array[:] = root.ravel()
+    mesh = X.function_space.mesh
+    degree = quadrature_degree(mesh.basix_cell().name, 1)
+    F = residual(X, ufl.TestFunction(X.function_space), conductivity(R), degree)
+    K = dolfinx.fem.petsc.assemble_matrix(dolfinx.fem.form(ufl.derivative(F, X)), bcs=[bc])
+    K.assemble()
+    return K
+
+
+def component_solve(K_s: PETSc.Mat, b: PETSc.Vec, components) -> PETSc.Vec:
+    """K_s^-1 applied to each component of b, by MUMPS LU."""
+    lu = PETSc.KSP().create(b.comm)
+    lu.setOperators(K_s)
+    lu.setType("preonly")
+    lu.getPC().setType("lu")
+    lu.getPC().setFactorSolverType("mumps")
+    x = b.duplicate()
+    for component in components:
+        b_c, x_c = b.getSubVector(component), x.getSubVector(component)
+        lu.solve(b_c, x_c)
+        b.restoreSubVector(component, b_c)
+        x.restoreSubVector(component, x_c)
+    lu.destroy()
+    return x
+
+
+@pytest.mark.mpi
+def test_root_metric_pc_is_its_definition():
+    """P^-1 b = K_r^-1 D K_r^-1 b (exact inner solves), K_r of G^(1/4), D from K_r and J."""
+    smoothing, X, bc = newton_operators(stretched_annulus(9))
+    J, K = smoothing.A, smoothing.K
+    mesh = X.function_space.mesh
+    G = target_metric(smoothing.T, "gram")
+    form = root_metric_picard_form(X, G, quadrature_degree(mesh.basix_cell().name, 1))
+    prefix = "test_root_metric_"
+    database = PETSc.Options(prefix)
+    database["picard_pc_type"] = "lu"
+    database["picard_pc_factor_mat_solver_type"] = "mumps"
+    context = preconditioner.PicardSquared()
+    context.use_root_metric(lambda: form, [bc])
+    context.root_metric = True
+    pc = PETSc.PC().createPython(context, comm=mesh.comm)
+    pc.setOptionsPrefix(prefix)
+    pc.setOperators(J, K)
+    try:
+        pc.setUp()
+        b = J.createVecLeft()
+        b.setRandom(PETSc.Random().create(mesh.comm))
+        applied = b.duplicate()
+        pc.apply(b, applied)
+
+        K_r = fourth_root_picard(smoothing, X, bc)
+        start, end = K_r.getOwnershipRange()
+        components = [PETSc.IS().createStride((end - start) // 2, start + c, 2, comm=mesh.comm)
+                      for c in range(2)]
+        indptr, _, values = K_r.getValuesCSR()
+        squares = np.add.reduceat(values**2, indptr[:-1])
+        scale = squares / np.abs(J.getDiagonal().array_r)
+        log_mean = mesh.comm.allreduce(np.log(scale).sum()) / K_r.getSize()[0]
+        K_s = K_r.createSubMatrix(components[0], components[0])
+        expected = component_solve(K_s, b, components)
+        expected.array[:] *= scale / np.exp(log_mean)
+        expected = component_solve(K_s, expected, components)
+        expected.axpy(-1.0, applied)
+        assert expected.norm() <= 1e-9 * applied.norm()
+        # not K's own PC: the root metric changed the application
+        context.root_metric = False
+        context.setUp(pc)  # (PETSc would not set up again: its operators did not change)
+        plain = b.duplicate()
+        pc.apply(b, plain)
+        plain.axpy(-1.0, applied)
+        assert plain.norm() > 1e-3 * applied.norm()
+    finally:
+        pc.destroy()
+        for key in ("picard_pc_type", "picard_pc_factor_mat_solver_type"):
+            del database[key]
+        smoothing.destroy()
+
+
+def test_root_metric_is_k_in_3d_and_when_switched_off(monkeypatch):
+    """No closed-form root in 3D, and METRIC_ROOTS = 0: no form, the PC keeps K."""
+    mesh = dolfinx.mesh.create_unit_square(MPI.COMM_WORLD, 2, 2, dolfinx.mesh.CellType.quadrilateral)
+    V = dolfinx.fem.functionspace(mesh, ("Lagrange", 1, (2,)))
+    X = dolfinx.fem.Function(V)
+    assert root_metric_picard_form(X, ufl.Identity(3), 2) is None
+    monkeypatch.setattr(preconditioner, "METRIC_ROOTS", 0)
+    assert root_metric_picard_form(X, ufl.Identity(2), 2) is None
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(("forced", "n"), [(True, 41), (False, 101)],
+                         ids=["root-from-start", "switch"])
+def test_newton_krylov_with_the_root_metric_reaches_lus_mesh(monkeypatch, forced, n):
+    """Boundary layer, LU switch off: Newton converges with the root metric, to LU's mesh.
+
+    (Without ``pc_picard_root_metric`` the PC takes it after its first slow solve, which
+    the 1e4-cell grid has: 22 GMRES iterations for one digit.)
+    """
+    mesh = stretched_annulus(n)
+    lu = ufl_smooth.smooth(mesh, method="paper", linear_solver="lu", rtol=1e-10)
+    monkeypatch.setattr(preconditioner, "DIRECT_MAX_UNKNOWNS", 0)
+    used = []
+    original = preconditioner.PicardSquared._newton_picard
+
+    def counted(self, K):
+        used.append(1)
+        return original(self, K)
+
+    monkeypatch.setattr(preconditioner.PicardSquared, "_newton_picard", counted)
+    options = {"pc_picard_root_metric": True} if forced else {}
+    krylov = ufl_smooth.smooth(mesh, method="paper", linear_solver="krylov", rtol=1e-10,
+                               petsc_options=options)
+    assert lu.converged and krylov.converged and krylov.inverted_cells_after == 0
+    assert used  # the switch, too, took the root metric on this grid
+    difference = nodes_by_input_index(krylov.mesh) - nodes_by_input_index(lu.mesh)
+    assert max_over_ranks(np.abs(difference).max()) < 1e-8
