@@ -25,13 +25,14 @@ from bench_scaling import KrylovLog
 VARIANTS = {"metric": ({}, 0), "switch": ({}, 2), "root": ({"pc_picard_root_metric": True}, 2)}
 
 
-def run(family: str, cells: float, names: list[str]) -> list[dict]:
+def run(family: str, cells: float, names: list[str], extra: dict | None = None) -> list[dict]:
     """One smoothing run per variant on the same mesh."""
     preconditioner.DIRECT_MAX_UNKNOWNS = 0
     mesh = build(family, cells)
     rows = []
     for name in names:
         options, roots = VARIANTS[name]
+        options = options | (extra or {})
         preconditioner.METRIC_ROOTS = roots
         start = time.perf_counter()
         with KrylovLog() as log:
@@ -42,7 +43,7 @@ def run(family: str, cells: float, names: list[str]) -> list[dict]:
                      "gmres": [i for s in log.solves for i in s["iterations"]],
                      "seconds": time.perf_counter() - start,
                      "linear_solve_seconds": result.timings["linear_solve"],
-                     "ranks": MPI.COMM_WORLD.size})
+                     "options": options, "ranks": MPI.COMM_WORLD.size})
         if MPI.COMM_WORLD.rank == 0:
             row = rows[-1]
             print(f"{family} {row['cells']} {name}: {row['newton_steps']} steps, "
@@ -57,9 +58,11 @@ def main():
     parser.add_argument("family")
     parser.add_argument("cells", type=float)
     parser.add_argument("--variants", default="metric,switch,root")
+    parser.add_argument("--options", nargs="*", default=[], help="PETSc key=value pairs")
     parser.add_argument("--out")
     args = parser.parse_args()
-    rows = run(args.family, args.cells, args.variants.split(","))
+    extra = dict(pair.split("=", 1) for pair in args.options)
+    rows = run(args.family, args.cells, args.variants.split(","), extra)
     if args.out and MPI.COMM_WORLD.rank == 0:
         with open(args.out, "w") as f:
             json.dump(rows, f, indent=1)
