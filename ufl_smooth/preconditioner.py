@@ -23,6 +23,17 @@ constant D and GMRES needs many iterations per digit (dome 316^2: 46 to 197 per 
 :meth:`PicardSquared.next_solve`), the PC switches to the MUMPS LU of J itself, refactored
 every ``LU_LAG`` Newton steps and reused in between (GMRES makes up for the stale factors),
 as long as J has at most ``DIRECT_MAX_UNKNOWNS`` rows.
+
+Above that the Newton steps' two solves use K_r, the Picard matrix of the metric's fourth
+root G^(1/4), instead of K (:func:`root_metric_picard_form`, 2D only). Why: with
+A = sqrt(det G) G^-1 the conductivity of Eq. 33, the fourth-order part of J is about linear
+in A (the chain-rule term differentiates A once; its second-order part cancels K's), so its
+anisotropy is that of A, while K D^-1 K's is A's squared: on a stretched boundary layer
+(A_11 / A_22 ~ 1e4 at the wall) K D^-1 K is far too anisotropic. The Picard matrix of
+G^(1/2) has conductivity A^(1/2), whose square has A's anisotropy (measured: 177 against
+441 GMRES iterations, 8 against 16 Newton steps, on the 3e4-cell boundary layer); G^(1/4),
+milder still, is easier for one AMG V-cycle and was better again (98 in 8 steps; with
+exact inner solves G^(1/2) beat it in the first steps). D is fitted to K_r as it was to K.
 """
 
 import math
@@ -53,9 +64,9 @@ LU_LAG = 3
 DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory grows fast
 
 
-# The metric of the Newton steps' Picard solves is G^(1/2^METRIC_ROOTS) (2D; module docstring):
-# on the boundary layer at 3e4 cells G^(1/4) took 99 GMRES iterations in 8 Newton steps,
-# G^(1/2) 187 in 8, G itself 16 steps at the cap, G^0 (= I) 19 steps.
+# The root metric (module docstring) is G^(1/2^METRIC_ROOTS), measured on the boundary layer
+# at 3e4 cells: G^(1/4) 98 GMRES iterations in 8 Newton steps, G^(1/2) 177 in 8, G^(3/4)
+# 282 in 10, G itself 441 in 16 (mostly at the cap), G^0 = I 19 steps at the cap.
 METRIC_ROOTS = 2
 
 
