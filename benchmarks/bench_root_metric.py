@@ -15,12 +15,12 @@ import json
 import time
 
 import mpi4py.MPI  # noqa: F401  (before dolfinx)
+from bench_scaling import KrylovLog
 from families import build
 from mpi4py import MPI
 
 import ufl_smooth
 from ufl_smooth import preconditioner
-from bench_scaling import KrylovLog
 
 VARIANTS = {"metric": ({}, 0), "switch": ({}, 2), "root": ({"pc_picard_root_metric": True}, 2)}
 

@@ -8,10 +8,10 @@ import ufl
 from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem
 from mpi4py import MPI
 from petsc4py import PETSc
+from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
 
 import ufl_smooth
 from ufl_smooth import preconditioner
-from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
 from ufl_smooth.meshes import create_mesh, structured_quads
 from ufl_smooth.preconditioner import matrix_sqrt, root_metric_picard_form
 
@@ -140,7 +140,8 @@ def test_root_metric_pc_is_its_definition():
 
 def test_root_metric_is_k_in_3d_and_when_switched_off(monkeypatch):
     """No closed-form root in 3D, and METRIC_ROOTS = 0: no form, the PC keeps K."""
-    mesh = dolfinx.mesh.create_unit_square(MPI.COMM_WORLD, 2, 2, dolfinx.mesh.CellType.quadrilateral)
+    mesh = dolfinx.mesh.create_unit_square(MPI.COMM_WORLD, 2, 2,
+                                           dolfinx.mesh.CellType.quadrilateral)
     V = dolfinx.fem.functionspace(mesh, ("Lagrange", 1, (2,)))
     X = dolfinx.fem.Function(V)
     assert root_metric_picard_form(X, ufl.Identity(3), 2) is None

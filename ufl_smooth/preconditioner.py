@@ -71,7 +71,7 @@ METRIC_ROOTS = 2
 
 
 def matrix_sqrt(G):
-    """The SPD square root of a 2 x 2 SPD matrix: (G + sqrt(det G) I) / sqrt(tr G + 2 sqrt(det G))."""
+    """The SPD root of a 2 x 2 SPD matrix, (G + sqrt(det G) I) / sqrt(tr G + 2 sqrt(det G))."""
     root_det = ufl.sqrt(ufl.det(G))
     return (G + root_det * ufl.Identity(2)) / ufl.sqrt(ufl.tr(G) + 2 * root_det)
 
