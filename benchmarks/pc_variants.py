@@ -1,4 +1,14 @@
-"""Experimental preconditioners for J (issue 14): K^-1 D K^-1 composed with a local solve on J."""
+"""One-off preconditioner variants for J (issue 14; DECISIONS.md, stretched grids).
+
+``Composite``: K^-1 D K^-1 composed multiplicatively with block Jacobi (LU blocks) on the
+stored J. ``HalfMetric``: K_h^-1 D K_h^-1 from the Picard matrix of a power of the metric,
+G^p with p from the environment variable HALF_POWER (0, 1/8, 1/4, 3/8, 1/2, 3/4, 1), from
+the first Newton step (the kept version is ``PicardSquared.root_metric``). The LU switch is
+off. Prints Newton steps, GMRES iterations per step and (iterations, reason, digits asked)::
+
+    python benchmarks/pc_variants.py boundary-layer 1e4 base,half,both1600lu
+"""
+import os
 import sys
 import time
 
@@ -75,10 +85,10 @@ def lpc_is_bjacobi(ksp):
 
 
 def run(family, cells, variant_names, variants):
-    sys.path.insert(0, "/work/main/benchmarks")
     import families
-    import ufl_smooth
     from bench_scaling import KrylovLog
+
+    import ufl_smooth
     from ufl_smooth import preconditioner
 
     preconditioner.DIRECT_MAX_UNKNOWNS = 0
@@ -116,7 +126,8 @@ VARIANTS = {
     "both4000lu": C | {"composite_order": "both", "composite_block": 4000},
     "sand1600lu": C | {"composite_order": "sandwich", "composite_block": 1600},
     "both1600lu": C | {"composite_order": "both", "composite_block": 1600},
-    "afterilu": C | {"composite_order": "after", "composite_block": 400, "local_sub_pc_type": "ilu"},
+    "afterilu": C | {"composite_order": "after", "composite_block": 400,
+                     "local_sub_pc_type": "ilu"},
 }
 
 # --- P = K_h D^-1 K_h with K_h the Picard matrix of the metric sqrt(G) -------------------
@@ -174,9 +185,9 @@ def install_half_metric():
     """Give every SmoothingProblem's HalfMetric PC the form of K_h."""
     import dolfinx
     import ufl
+    from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual
 
     from ufl_smooth import problem
-    from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual
 
     original = problem.SmoothingProblem.__init__
 
@@ -197,7 +208,8 @@ def install_half_metric():
         power = float(os.environ.get("HALF_POWER", "0.5"))
         root = sqrt_metric(G)
         H = {0.5: root, 0.25: sqrt_metric(root), 0.75: root * sqrt_metric(root),
-             1.0: G, 0.0: ufl.Identity(2), 0.125: sqrt_metric(sqrt_metric(root))}[power]
+             1.0: G, 0.0: ufl.Identity(2), 0.125: sqrt_metric(sqrt_metric(root)),
+             0.375: sqrt_metric(root) * sqrt_metric(sqrt_metric(root))}[power]
         F = residual(X, ufl.TestFunction(X.function_space), conductivity(H), degree)
         context.half_form = dolfinx.fem.form(ufl.derivative(F, X))
         context.bcs = bcs
@@ -210,11 +222,13 @@ VARIANTS["half"] = H
 VARIANTS["halflu"] = H | {"picard_pc_type": "lu", "picard_pc_factor_mat_solver_type": "mumps"}
 VARIANTS["halfthr05"] = H | {"picard_pc_gamg_threshold": 0.05}
 VARIANTS["halfthr02"] = H | {"picard_pc_gamg_threshold": 0.02}
+VARIANTS["half2v"] = H | {"picard_ksp_type": "richardson", "picard_ksp_max_it": 2,
+                         "picard_ksp_norm_type": "none"}
 VARIANTS["halfsor4"] = H | {"picard_mg_levels_ksp_max_it": 4}
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, "/work/wt-pc/benchmarks")
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import pc_variants  # the module PETSc imports the PC classes from (not __main__)
 
     pc_variants.install_half_metric()
