@@ -213,8 +213,7 @@ def test_forcing_floor_stops_over_solving_the_last_newton_step(monkeypatch):
 @pytest.mark.parametrize("build", [lambda: gallery.perturbed_square(13),
                                    lambda: gallery.annulus(4, **Q2_ANNULUS)], ids=["Q1", "Q2"])
 def test_chain_rule_operator_is_the_stored_jacobian(build):
-    """J v, J^T v and diag(J) of the unstored K + B M equal the stored J's, as does the
-    matrix it assembles for a factorisation."""
+    """J v, J^T v and diag(J) of the unstored K + B M equal the stored J's."""
     from ufl_smooth.chain_rule import chain_rule_operator
 
     smoothing, F, J, K = newton_system(build())
@@ -232,13 +231,6 @@ def test_chain_rule_operator_is_the_stored_jacobian(build):
         stored, applied = J.getDiagonal(), operator.getDiagonal()
         assert max_over_ranks(np.abs(applied.array - stored.array).max()) < 1e-12 * (
             max_over_ranks(np.abs(stored.array).max()))
-        for _ in range(2):  # made, then refreshed in place
-            assembled = operator.getPythonContext().stored()
-            difference = J.copy()
-            difference.axpy(-1.0, assembled, PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
-            assert difference.norm(PETSc.NormType.FROBENIUS) < 1e-12 * J.norm(
-                PETSc.NormType.FROBENIUS)
-            difference.destroy()
     finally:
         operator.destroy()
         smoothing.destroy()

@@ -58,30 +58,11 @@ def row_sums(indptr: np.ndarray, values: np.ndarray) -> np.ndarray:
     return sums
 
 
-def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
-    """C = B M, the storage of the Jacobian J = C + K.
-
-    The target map M couples every cell's T to the cell's own nodes (explicit zeros where the
-    rule does not), so C's pattern contains K's and J is assembled in C without a union copy.
-    Checked here: C refuses new nonzeros, so adding K fails if the invariant is broken.
-    """
-    C = B.matMult(M)
-    C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-    try:  # (with 0.0 PETSc skips the addition; C's values are overwritten at every Jacobian)
-        C.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-    except PETSc.Error:
-        C.destroy()
-        raise RuntimeError("the target map's pattern does not cover the Picard matrix's "
-                           "(target.py's own-cell entries are missing)") from None
-    return C
-
-
 class ChainRuleOperator:
     """PETSc python Mat context: J v = K v + B (M v) in a Newton step, K v in a Picard step.
 
     ``newton`` is set by the Jacobian callback before each solve; B and K are assembled in
-    place there. Create the Mat with :func:`chain_rule_operator`. :meth:`stored` assembles J
-    when a factorisation needs it (``PicardSquared``'s switch to LU).
+    place there. Create the Mat with :func:`chain_rule_operator`.
     """
 
     def __init__(self, K: PETSc.Mat, B: PETSc.Mat, M: PETSc.Mat):
@@ -89,17 +70,6 @@ class ChainRuleOperator:
         self.newton = True
         self._t = M.createVecLeft()
         self._m_at_b = aligned_transpose(B, M)
-        self._stored = None
-
-    def stored(self) -> PETSc.Mat:
-        """J = K + B M of the current K and B as an assembled matrix (kept and refreshed)."""
-        if self._stored is None:
-            self._stored = chain_rule_matrix(self.B, self.M, self.K)
-        else:
-            self.B.matMult(self.M, result=self._stored)
-            self._stored.axpy(1.0, self.K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-        self._stored.assemble()
-        return self._stored
 
     def mult(self, mat: PETSc.Mat, x: PETSc.Vec, y: PETSc.Vec) -> None:  # noqa: D102
         self.K.mult(x, y)
@@ -126,8 +96,6 @@ class ChainRuleOperator:
 
     def destroy(self, mat: PETSc.Mat) -> None:  # noqa: D102
         self._t.destroy()
-        if self._stored is not None:
-            self._stored.destroy()
 
 
 def chain_rule_operator(K: PETSc.Mat, B: PETSc.Mat, M: PETSc.Mat) -> PETSc.Mat:
