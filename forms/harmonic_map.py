@@ -73,6 +73,12 @@ def conductivity(G):
     return adjugate(G) / ufl.sqrt(ufl.det(G))
 
 
+def matrix_sqrt(G):
+    """The SPD root of a 2 x 2 SPD matrix, (G + sqrt(det G) I) / sqrt(tr G + 2 sqrt(det G))."""
+    root_det = ufl.sqrt(ufl.det(G))
+    return (G + root_det * ufl.Identity(2)) / ufl.sqrt(ufl.tr(G) + 2 * root_det)
+
+
 def residual(X, w, A, degree: int):
     """Eq. 33: sum over cells of the reference integral of (grad_xi X) A : grad_xi w."""
     weight, dx = reference_measure(ufl.domain.extract_unique_domain(X), degree)

@@ -8,12 +8,18 @@ import ufl
 from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem
 from mpi4py import MPI
 from petsc4py import PETSc
-from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
+from ufl_smooth.forms.harmonic_map import (
+    conductivity,
+    matrix_sqrt,
+    quadrature_degree,
+    residual,
+    target_metric,
+)
 
 import ufl_smooth
 from ufl_smooth import preconditioner
 from ufl_smooth.meshes import create_mesh, structured_quads
-from ufl_smooth.preconditioner import matrix_sqrt, root_metric_picard_form
+from ufl_smooth.preconditioner import root_metric_picard_form
 
 
 def stretched_annulus(n: int, ratio: float = 100.0):

@@ -44,7 +44,7 @@ import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from ufl_smooth.forms.harmonic_map import conductivity, residual
+from ufl_smooth.forms.harmonic_map import conductivity, matrix_sqrt, residual
 from ufl_smooth.options import OptionsScope
 
 INNER_DEFAULTS = {
@@ -68,12 +68,6 @@ DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory gr
 # at 3e4 cells: G^(1/4) 98 GMRES iterations in 8 Newton steps, G^(1/2) 177 in 8, G^(3/4)
 # 282 in 10, G itself 441 in 16 (mostly at the cap), G^0 = I 19 steps at the cap.
 METRIC_ROOTS = 2
-
-
-def matrix_sqrt(G):
-    """The SPD root of a 2 x 2 SPD matrix, (G + sqrt(det G) I) / sqrt(tr G + 2 sqrt(det G))."""
-    root_det = ufl.sqrt(ufl.det(G))
-    return (G + root_det * ufl.Identity(2)) / ufl.sqrt(ufl.tr(G) + 2 * root_det)
 
 
 def root_metric_picard_form(X, G, degree: int):
