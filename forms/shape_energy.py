@@ -158,6 +158,14 @@ def untangling_density_hessian(X, orientation, lam, eps, theta, cellname: str):
     return ufl.diff(ufl.diff(f, F), F)
 
 
+def polish_density_hessian(X, orientation, p, cellname: str):
+    """d^2 (w^p) / dF^2 of :func:`polish_density` at X: a tensor of shape (d, d, d, d)."""
+    F, _ = shape_jacobian(X, orientation, cellname)
+    F = ufl.variable(F)
+    f = polish_density(F, ufl.det(F) * orientation, p)
+    return ufl.diff(ufl.diff(f, F), F)
+
+
 def hessian_in_shape_jacobian(H, X, cellname: str, degree: int, interior: bool = False):
     """The energy's Newton matrix from a per-point Hessian H in F: sum of H : dF(u) : dF(v).
 

@@ -7,10 +7,10 @@ import ufl
 from test_untangle import orientation_function, setup
 from test_untangle_projected import MESHES, dense
 from ufl_smooth.forms import shape_energy
+from ufl_smooth.forms.shape_energy import polish_density_hessian
 
 from ufl_smooth import gallery
 from ufl_smooth.projected_newton import ProjectedHessian
-from ufl_smooth.untangle import _polish_density_hessian
 
 
 def polish_parts(mesh, p: float):
@@ -19,7 +19,7 @@ def polish_parts(mesh, p: float):
     o = orientation_function(mesh, orientation)
     q = dolfinx.fem.Constant(mesh, p)
     cellname, degree = mesh.basix_cell().name, mesh.geometry.cmaps[0].degree
-    projection = ProjectedHessian(X, _polish_density_hessian(X, o, q, cellname),
+    projection = ProjectedHessian(X, polish_density_hessian(X, o, q, cellname),
                                   shape_energy.shape_jacobian(X, o, cellname)[0], cellname,
                                   degree, False)
     energy = shape_energy.polish_energy(X, o, q, cellname, degree)

@@ -35,7 +35,7 @@ from ufl_smooth.coordinates import coordinate_function
 from ufl_smooth.forms.shape_energy import (
     IDEAL_SIMPLICES,
     oriented_area,
-    polish_density,
+    polish_density_hessian,
     polish_energy,
     quadrature_rule,
     reference_measure,
@@ -676,14 +676,6 @@ class _StopWhenValid:
         return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
 
 
-def _polish_density_hessian(X, orientation, p, cellname: str):
-    """d^2 (w^p) / dF^2 at X (``forms.shape_energy.polish_density``), shape (d, d, d, d)."""
-    F, _ = shape_jacobian(X, orientation, cellname)
-    F = ufl.variable(F)
-    f = polish_density(F, ufl.det(F) * orientation, p)
-    return ufl.diff(ufl.diff(f, F), F)
-
-
 def _exponents(p: float) -> list[float]:
     """The continuation in p of :func:`improve`: 1, 2, 4, ... up to p (or p alone if p <= 1)."""
     stages = [1.0]
@@ -918,7 +910,7 @@ class StageEnergy:
 
 POLISH = StageEnergy(
     energy=lambda x, s, q: polish_energy(x, s.o, q, s.cellname, s.degree, s.interior),
-    density_hessian=lambda x, s, q: _polish_density_hessian(x, s.o, q, s.cellname))
+    density_hessian=lambda x, s, q: polish_density_hessian(x, s.o, q, s.cellname))
 
 
 def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, prefix: str,
