@@ -160,25 +160,12 @@ class HalfMetric(PicardSquared):
         self._K_h.assemble()
         self._K_h.setBlockSize(K.getBlockSize())
         super().setUp(pc)  # inner solver on K's x-x block, D from K: both replaced below
-        self._set_scale_from(J, self._K_h)
+        self._set_scale(J, self._K_h)
         x = self._components[0]
         with self._defaults:
             self._K_hs = self._K_h.createSubMatrix(x, x, submat=getattr(self, "_K_hs", None))
             self._inner.setOperators(self._K_hs)
             self._inner.setUp()
-
-    def _set_scale_from(self, J, K):
-        indptr, _, values = K.getValuesCSR()
-        squares = np.add.reduceat(values**2, indptr[:-1])
-        diagonal = J.getDiagonal()
-        d = np.abs(diagonal.array_r)
-        usable = (d > 0) & (squares > 0)
-        scale = np.where(usable, squares / np.where(usable, d, 1.0), 1.0)
-        comm = K.getComm().tompi4py()
-        from mpi4py import MPI
-        mean = comm.allreduce(float(np.log(scale).sum()), op=MPI.SUM) / K.getSize()[0]
-        self._scale.array_w[:] = scale / np.exp(mean)
-        diagonal.destroy()
 
 
 def install_half_metric():
