@@ -15,6 +15,19 @@ from ufl_smooth.problem import SmoothingProblem
 from ufl_smooth.target import build_target
 
 
+def mumps_lu(A=None, comm=None):
+    """A KSP that solves with MUMPS LU (on ``A`` if given; the caller destroys it)."""
+    from petsc4py import PETSc
+
+    ksp = PETSc.KSP().create(A.comm if A is not None else comm)
+    if A is not None:
+        ksp.setOperators(A)
+    ksp.setType("preonly")
+    ksp.getPC().setType("lu")
+    ksp.getPC().setFactorSolverType("mumps")
+    return ksp
+
+
 def nodes_by_input_index(mesh) -> dict:
     """Owned node positions keyed by input global index, gathered on every rank."""
     geometry = mesh.geometry

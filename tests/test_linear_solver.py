@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem
+from helpers import max_over_ranks, mumps_lu, nodes_by_input_index, smoothing_problem
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -68,11 +68,7 @@ def test_picard_squared_solves_the_exact_newton_system():
     """GMRES + PicardSquared gives LU's Newton step, where GMRES + GAMG on J does not."""
     smoothing, F, J, K = newton_system(gallery.perturbed_square(41))
     dx, _ = solve(J, K, F, {})
-    lu = PETSc.KSP().create(F.comm)
-    lu.setOperators(J)
-    lu.setType("preonly")
-    lu.getPC().setType("lu")
-    lu.getPC().setFactorSolverType("mumps")
+    lu = mumps_lu(J)
     dx_lu = F.duplicate()
     lu.solve(F, dx_lu)
     dx.axpy(-1.0, dx_lu)

@@ -14,6 +14,7 @@ import warnings
 import dolfinx
 import numpy as np
 import pytest
+from helpers import mumps_lu
 from mpi4py import MPI
 from petsc4py import PETSc
 from ufl_smooth.forms.shape_energy import polish_energy, untangling_energy
@@ -406,10 +407,7 @@ def test_newton_on_the_global_system_converges_quadratically(meshes):
                            for X, s, q in zip(field.parts, setup.parts, setup.constants(1.0),
                                               strict=True)])
     system = GlobalSystem(field, F, H)
-    ksp = PETSc.KSP().create(field.comm)
-    ksp.setType("preonly")
-    ksp.getPC().setType("lu")
-    ksp.getPC().setFactorSolverType("mumps")
+    ksp = mumps_lu(comm=field.comm)
     b, dx = field.vector.duplicate(), field.vector.duplicate()
     norms = []
     try:

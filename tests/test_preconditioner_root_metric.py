@@ -5,7 +5,7 @@ import dolfinx.fem.petsc
 import numpy as np
 import pytest
 import ufl
-from helpers import max_over_ranks, nodes_by_input_index, smoothing_problem
+from helpers import max_over_ranks, mumps_lu, nodes_by_input_index, smoothing_problem
 from mpi4py import MPI
 from petsc4py import PETSc
 from ufl_smooth.forms.harmonic_map import (
@@ -76,11 +76,7 @@ def fourth_root_picard(smoothing, X, bc) -> PETSc.Mat:
 
 def component_solve(K_s: PETSc.Mat, b: PETSc.Vec, components) -> PETSc.Vec:
     """K_s^-1 applied to each component of b, by MUMPS LU."""
-    lu = PETSc.KSP().create(b.comm)
-    lu.setOperators(K_s)
-    lu.setType("preonly")
-    lu.getPC().setType("lu")
-    lu.getPC().setFactorSolverType("mumps")
+    lu = mumps_lu(K_s)
     x = b.duplicate()
     for component in components:
         b_c, x_c = b.getSubVector(component), x.getSubVector(component)
