@@ -87,11 +87,20 @@ def quadrature_rule(cellname: str, degree: int, interior: bool = False) -> dict:
             "quadrature_weights": weights}
 
 
-def shape_jacobian(X, orientation, cellname: str):
-    """``(F, D)``: F = grad_xi X W^-1 and its oriented determinant D = det(F) orientation."""
+def shape_jacobian(X, orientation, cellname: str, stretch=None):
+    """``(F, D)``: F = grad_xi X W^-1 and its oriented determinant D = det(F) orientation.
+
+    ``stretch``: for quadrilaterals and hexahedra, a per-cell (DG0) vector s of product 1
+    that makes the ideal cell the box ``W = diag(s)`` instead of the unit square (cube): a
+    rectangle of side ratio s_0 / s_1 is then ideal (F = I up to a factor). The quality
+    contract's quad measure (the corner scaled Jacobian) does not see aspect ratio, so the
+    polish need not fight it (``ufl_smooth.untangle.POLISH_TARGET``).
+    """
     F = reference_gradient(X)
     if cellname in IDEAL_SIMPLICES:
         F = F * ufl.inv(ufl.as_matrix(IDEAL_SIMPLICES[cellname]))
+    elif stretch is not None:  # F = grad_xi X diag(s)^-1
+        F = F * ufl.diag(ufl.as_vector([1 / stretch[i] for i in range(stretch.ufl_shape[0])]))
     return F, ufl.det(F) * orientation
 
 
@@ -158,33 +167,40 @@ def untangling_density_hessian(X, orientation, lam, eps, theta, cellname: str):
     return ufl.diff(ufl.diff(f, F), F)
 
 
-def polish_density_hessian(X, orientation, p, cellname: str):
+def polish_density_hessian(X, orientation, p, cellname: str, stretch=None):
     """d^2 (w^p) / dF^2 of :func:`polish_density` at X: a tensor of shape (d, d, d, d)."""
-    F, _ = shape_jacobian(X, orientation, cellname)
+    F, _ = shape_jacobian(X, orientation, cellname, stretch)
     F = ufl.variable(F)
     f = polish_density(F, ufl.det(F) * orientation, p)
     return ufl.diff(ufl.diff(f, F), F)
 
 
-def hessian_in_shape_jacobian(H, X, cellname: str, degree: int, interior: bool = False):
+def hessian_in_shape_jacobian(H, X, cellname: str, degree: int, interior: bool = False,
+                              stretch=None):
     """The energy's Newton matrix from a per-point Hessian H in F: sum of H : dF(u) : dF(v).
 
     With H = :func:`untangling_density_hessian` this is the exact Hessian of
     :func:`untangling_energy`; with H projected onto the positive semi-definite tensors point
-    by point it is the projected Newton matrix.
+    by point it is the projected Newton matrix. ``stretch``: the ideal box of H's F
+    (:func:`shape_jacobian`).
     """
     V = X.function_space
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
-    dF_u, _ = shape_jacobian(u, 1.0, cellname)
-    dF_v, _ = shape_jacobian(v, 1.0, cellname)
+    dF_u, _ = shape_jacobian(u, 1.0, cellname, stretch)
+    dF_v, _ = shape_jacobian(v, 1.0, cellname, stretch)
     i, j, k, m = ufl.indices(4)
     weight, dx = reference_measure(X, quadrature_rule(cellname, degree, interior), cellname)
     return H[i, j, k, m] * dF_u[k, m] * dF_v[i, j] * weight * dx
 
 
-def polish_energy(X, orientation, p, cellname: str, degree: int, interior: bool = False):
-    """Sum over cells of the reference integral of :func:`polish_density`."""
-    F, D = shape_jacobian(X, orientation, cellname)
+def polish_energy(X, orientation, p, cellname: str, degree: int, interior: bool = False,
+                  stretch=None):
+    """Sum over cells of the reference integral of :func:`polish_density`.
+
+    ``stretch`` (quadrilaterals, hexahedra): each cell's ideal box (:func:`shape_jacobian`);
+    its product is 1, so D and the reference measure are those of the unit square (cube).
+    """
+    F, D = shape_jacobian(X, orientation, cellname, stretch)
     weight, dx = reference_measure(X, quadrature_rule(cellname, degree, interior), cellname)
     return polish_density(F, D, p) * weight * dx
 

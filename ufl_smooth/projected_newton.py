@@ -42,10 +42,11 @@ class ProjectedHessian:
         F: the UFL shape Jacobian at X (f depends on F through |F|^2 and det F only).
         cellname, degree, interior: the energy's quadrature rule
             (``forms.shape_energy.quadrature_rule``).
+        stretch: the ideal box of F (``forms.shape_energy.shape_jacobian``), or None.
     """
 
     def __init__(self, X: dolfinx.fem.Function, hessian, F, cellname: str, degree: int,
-                 interior: bool):
+                 interior: bool, stretch=None):
         mesh = X.function_space.mesh
         rule = quadrature_rule(cellname, degree, interior)
         points = rule["quadrature_points"]
@@ -60,7 +61,8 @@ class ProjectedHessian:
         self.mesh = mesh
         shape = hessian.ufl_shape
         self.size = shape[0] * shape[1]  # the tensor as a (size x size) matrix
-        self.form = hessian_in_shape_jacobian(self.values, X, cellname, degree, interior)
+        self.form = hessian_in_shape_jacobian(self.values, X, cellname, degree, interior,
+                                              stretch)
         self.project = True  # False: the tensor as it is (the form is then the exact Hessian)
 
     def update(self) -> None:

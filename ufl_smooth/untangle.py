@@ -38,6 +38,7 @@ from ufl_smooth.forms.shape_energy import (
     polish_density_hessian,
     polish_energy,
     quadrature_rule,
+    reference_gradient,
     reference_measure,
     reference_volume,
     shape_jacobian,
@@ -123,6 +124,19 @@ HESSIANS = ("projected", "exact")
 # 9 x 9 tensors) the robust cube of 10,648 hexahedra 19.3 -> 66.6 s and 400 -> 1,169 MB. Not at
 # p = 1 (7 -> 30 steps on the dome), nor with LU (``bench_folded.py --corpus``: 1,418 -> 1,504).
 PROJECTED_FROM = 2.0
+# The polish's ideal cell (``improve``'s ``target``): "aspect", each quadrilateral's own box
+# diag(a, b), a and b its mean lengths along the two reference directions in the mesh the
+# polish starts from (``_Energy.stretch``), or "ideal", the unit square. The contract judges
+# quadrilaterals by the corner scaled Jacobian, which a rectangle of any aspect ratio scores 1;
+# against the unit square the polish made stretched cells rounder and skewed them (the
+# boundary layer of 1e4 cells: worst 0.99997 -> 0.078, the contract returned the input).
+# Against its own box a cell's corner w is 1 / (its scaled Jacobian) while its edges keep
+# their lengths. Measured: DECISIONS.md "The polish keeps each quadrilateral's aspect ratio".
+POLISH_TARGETS = ("aspect", "ideal")
+POLISH_TARGET = "aspect"
+# The cells the "aspect" target applies to; triangles keep the equilateral ideal (their
+# contract measure, the mean ratio, penalises aspect ratio), hexahedra the unit cube.
+ASPECT_CELLS = ("quadrilateral",)
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
 WORST_DIP = 5e-3
@@ -196,6 +210,31 @@ class _Energy:
         # det(W) for the ideal simplex, 1 for the unit square and cube
         ideal = IDEAL_SIMPLICES.get(self.cellname)
         self.det_w = 1.0 if ideal is None else float(np.linalg.det(ideal))
+        self._stretch = None
+
+    def stretch(self, X: dolfinx.fem.Function) -> dolfinx.fem.Function:
+        """The polish's ideal box of each cell (DG0 vector s, product 1), fixed at first call.
+
+        s_a is the mean over the energy's quadrature points of |d X / d xi_a|: on a Q1 cell
+        (the corners) the mean length of its two edges along xi_a. Only the ratios count (w
+        is invariant to a factor of W), so s is scaled to product 1: D is unchanged.
+        """
+        if self._stretch is None:
+            points = quadrature_rule(self.cellname, self.degree, self.interior)[
+                "quadrature_points"]
+            index_map = self.mesh.topology.index_map(self.mesh.topology.dim)
+            cells = np.arange(index_map.size_local + index_map.num_ghosts, dtype=np.int32)
+            dim = self.mesh.topology.dim
+            J = dolfinx.fem.Expression(reference_gradient(X), points).eval(
+                self.mesh, cells).reshape(len(cells), len(points), dim, dim)
+            lengths = np.linalg.norm(J, axis=2).mean(axis=1)  # (cells, reference direction)
+            lengths /= np.exp(np.log(lengths).mean(axis=1, keepdims=True))
+            self._stretch = dolfinx.fem.Function(
+                dolfinx.fem.functionspace(self.mesh, ("DG", 0, (dim,))))
+            dofs = self._stretch.function_space.dofmap.list[cells, 0]
+            self._stretch.x.array.reshape(-1, dim)[dofs] = lengths
+            self._stretch.x.scatter_forward()
+        return self._stretch
 
     def min_det(self, X: dolfinx.fem.Function, scale: np.ndarray | float = 1.0) -> float:
         """Global minimum of D / scale (D = det(F) orientation) over the checked points."""
@@ -841,6 +880,7 @@ def improve(
     petsc_options_prefix: str = "ufl_smooth_improve_",
     sliding=None,
     watch_worst: bool = False,
+    target: str | None = None,
 ) -> EnergyResult:
     """Polish the worst cells of a valid mesh: minimise sum of w^p (X updated in place).
 
@@ -879,6 +919,8 @@ def improve(
             energy's worst cell (w), not the shape measure the robust default judges the polish
             by. One dip is not enough: on gmsh's t11 quads the stages go 0.468, 0.462, 0.473,
             0.501, 0.532.
+        target: the ideal quadrilateral, ``aspect`` (each cell's own box, so that only skew
+            is removed) or ``ideal`` (the unit square); None: ``POLISH_TARGET``.
 
     Returns:
         The record of the run: ``solves`` is the number of SNES solves (stages and their
@@ -887,7 +929,7 @@ def improve(
     """
     return _improve(_MeshSystem(X, bcs, orientation), p=p, max_it=max_it, rtol=rtol,
                     linear_solver=linear_solver, prefix=petsc_options_prefix, sliding=sliding,
-                    watch_worst=watch_worst)
+                    watch_worst=watch_worst, energy=polish_stage(target))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -900,17 +942,35 @@ class StageEnergy:
             projected Newton matrix under CG, see ``PROJECTED_FROM``), or None (exact Hessian).
         name: the caller's name, for errors.
         quadrature: the record's ``quadrature`` (None: the polish's rule).
+        stretch: ``(X, part) -> DG0 vector or None``: the ideal box of F in both
+            (``forms.shape_energy.shape_jacobian``); None: no box.
     """
 
     energy: Callable
     density_hessian: Callable | None = None
     name: str = "improve"
     quadrature: str | None = None
+    stretch: Callable | None = None
 
 
-POLISH = StageEnergy(
-    energy=lambda x, s, q: polish_energy(x, s.o, q, s.cellname, s.degree, s.interior),
-    density_hessian=lambda x, s, q: polish_density_hessian(x, s.o, q, s.cellname))
+def polish_stage(target: str | None = None) -> StageEnergy:
+    """The polish's sum of w^p against ``target`` (None: ``POLISH_TARGET`` when it is used)."""
+    if target is not None and target not in POLISH_TARGETS:
+        raise ValueError(f"unknown polish target {target!r}; choose one of {POLISH_TARGETS}")
+
+    def stretch(x, s):
+        aspect = (target or POLISH_TARGET) == "aspect" and s.cellname in ASPECT_CELLS
+        return s.stretch(x) if aspect else None
+
+    return StageEnergy(
+        energy=lambda x, s, q: polish_energy(x, s.o, q, s.cellname, s.degree, s.interior,
+                                             stretch(x, s)),
+        density_hessian=lambda x, s, q: polish_density_hessian(x, s.o, q, s.cellname,
+                                                               stretch(x, s)),
+        stretch=stretch)
+
+
+POLISH = polish_stage()
 
 
 def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, prefix: str,
@@ -950,10 +1010,13 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     projections = []
     projected = all(s.degree >= 2 and s.mesh.topology.dim == 2 for s in setup.parts)
     if solver_name == "cg-gamg" and energy.density_hessian is not None and projected:
+        boxes = [energy.stretch(x, s) if energy.stretch else None
+                 for x, s in zip(setup.positions, setup.parts, strict=True)]
         projections = [ProjectedHessian(x, energy.density_hessian(x, s, q),
-                                        shape_jacobian(x, s.o, s.cellname)[0], s.cellname,
-                                        s.degree, s.interior)
-                       for x, s, q in zip(setup.positions, setup.parts, stage_p, strict=True)]
+                                        shape_jacobian(x, s.o, s.cellname, box)[0],
+                                        s.cellname, s.degree, s.interior, box)
+                       for x, s, q, box in zip(setup.positions, setup.parts, stage_p, boxes,
+                                               strict=True)]
         hessians = [projection.form for projection in projections]
     try:
         snes = system.start(residuals, hessians, prefix)
