@@ -61,15 +61,13 @@ def family_line(row: dict) -> str:
     stages = ", ".join(f"{s['stage']} {s['time_s']:.1f} s/{s['iterations']}"
                        for s in row["stages"])
     return (f"{row['family']:15s} {row['target']:6s} {row['time_s']:7.1f} s "
-            f"{row['ratio_to_floor']:6.1f}x  worst {row['worst_before']:.4f} -> "
-            f"{row['worst_after']:.4f}  min angle {after.get('min_angle_deg', float('nan')):.1f}"
+            f"{row['ratio_to_floor']:6.1f}x  worst {row['worst_before']:.6f} -> "
+            f"{row['worst_after']:.6f}  min angle {after.get('min_angle_deg', float('nan')):.1f}"
             f"  NSF {row['nsf_ratio']:.3f}  input returned {row['returned_input']}  [{stages}]")
 
 
 def corpus_rows() -> list[dict]:
     """The quick corpus's meshes with quadrilaterals, both targets, ``bench_quality.measure``."""
-    from bench_quality import bench_mesh
-
     from ufl_smooth import corpus
 
     comm = MPI.COMM_WORLD
@@ -120,7 +118,7 @@ def corpus_line(row: dict) -> str:
     """One corpus row: worst shape, minimum angle, NSF ratio, time."""
     if row.get("status", "ok") != "ok":
         return f"{row['mesh']:28s} {row['target']:6s} {row['status']}"
-    return (f"{row['mesh']:28s} {row['target']:6s} worst {row['worst_shape']:.4f} "
+    return (f"{row['mesh']:28s} {row['target']:6s} worst {row['worst_shape']:.6f} "
             f"angle {row.get('min_angle_deg', float('nan')):5.1f} "
             f"NSF {row.get('nsf_relative', float('nan')):.3f} time {row['time_s']:.2f} s")
 
