@@ -26,26 +26,33 @@ from mpi4py import MPI
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 
 UNTANGLE = sys.modules["ufl_smooth.untangle"]
-TARGETS = ("ideal", "aspect")
+# "ideal", or "aspect:R1:R2": the boxes with the side ratios ramped by (R1, R2)
+# (``untangle.ASPECT_RAMP``)
+TARGETS = ("ideal", "aspect:1.5:3")
 
 
 def _with_target(target: str, run):
-    """``run()`` with the polish's default target set to ``target``."""
-    saved = UNTANGLE.POLISH_TARGET
-    UNTANGLE.POLISH_TARGET = target
+    """``run()`` with the polish's default target set to ``target`` (see ``TARGETS``)."""
+    names = ("POLISH_TARGET", "ASPECT_RAMP")
+    saved = [getattr(UNTANGLE, name) for name in names]
+    kind, *aspect = target.split(":")
+    UNTANGLE.POLISH_TARGET = kind
+    if aspect:
+        UNTANGLE.ASPECT_RAMP = tuple(map(float, aspect))
     try:
         return run()
     finally:
-        UNTANGLE.POLISH_TARGET = saved
+        for name, value in zip(names, saved, strict=True):
+            setattr(UNTANGLE, name, value)
 
 
-def families(names: list[str], cells: float) -> list[dict]:
-    """Every family with both targets (alternating order), the rows of ``one_family``."""
+def families(names: list[str], cells: float, targets: list[str]) -> list[dict]:
+    """Every family with every target (alternating order), the rows of ``one_family``."""
     from bench_scaling import one_family
 
     rows = []
     for k, name in enumerate(names):
-        for target in TARGETS if k % 2 == 0 else TARGETS[::-1]:
+        for target in targets if k % 2 == 0 else targets[::-1]:
             row = _with_target(target, lambda name=name: one_family(name, cells, "robust"))
             row["target"] = target
             row["returned_input"] = row["quality_after"] == row["quality_before"]
@@ -60,13 +67,13 @@ def family_line(row: dict) -> str:
     after = row["quality_after"]
     stages = ", ".join(f"{s['stage']} {s['time_s']:.1f} s/{s['iterations']}"
                        for s in row["stages"])
-    return (f"{row['family']:15s} {row['target']:6s} {row['time_s']:7.1f} s "
+    return (f"{row['family']:15s} {row['target']:18s} {row['time_s']:7.1f} s "
             f"{row['ratio_to_floor']:6.1f}x  worst {row['worst_before']:.6f} -> "
             f"{row['worst_after']:.6f}  min angle {after.get('min_angle_deg', float('nan')):.1f}"
             f"  NSF {row['nsf_ratio']:.3f}  input returned {row['returned_input']}  [{stages}]")
 
 
-def corpus_rows() -> list[dict]:
+def corpus_rows(targets: list[str]) -> list[dict]:
     """The quick corpus's meshes with quadrilaterals, both targets, ``bench_quality.measure``."""
     from ufl_smooth import corpus
 
@@ -82,7 +89,7 @@ def corpus_rows() -> list[dict]:
         for record in records:
             if not any(t.startswith("quad") for t in record.cell_types):
                 continue
-            for target in TARGETS:
+            for target in targets:
                 start = time.perf_counter()
                 found = _with_target(target, lambda record=record: _default_rows(record))
                 for row in found:
@@ -117,8 +124,8 @@ def _default_rows(record) -> list[dict]:
 def corpus_line(row: dict) -> str:
     """One corpus row: worst shape, minimum angle, NSF ratio, time."""
     if row.get("status", "ok") != "ok":
-        return f"{row['mesh']:28s} {row['target']:6s} {row['status']}"
-    return (f"{row['mesh']:28s} {row['target']:6s} worst {row['worst_shape']:.6f} "
+        return f"{row['mesh']:28s} {row['target']:18s} {row['status']}"
+    return (f"{row['mesh']:28s} {row['target']:18s} worst {row['worst_shape']:.6f} "
             f"angle {row.get('min_angle_deg', float('nan')):5.1f} "
             f"NSF {row.get('nsf_relative', float('nan')):.3f} time {row['time_s']:.2f} s")
 
@@ -129,9 +136,11 @@ def main() -> None:
     parser.add_argument("--names", nargs="+", default=["boundary-layer", "engine", "dome",
                                                        "holes"])
     parser.add_argument("--cells", type=float, default=1e4)
+    parser.add_argument("--targets", nargs="+", default=list(TARGETS))
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args()
-    rows = families(args.names, args.cells) if args.mode == "families" else corpus_rows()
+    rows = (families(args.names, args.cells, args.targets) if args.mode == "families"
+            else corpus_rows(args.targets))
     if args.json and MPI.COMM_WORLD.rank == 0:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(rows, indent=1, default=str))

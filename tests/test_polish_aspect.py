@@ -17,18 +17,20 @@ from ufl_smooth.coordinates import mesh_with_coordinates
 from ufl_smooth.meshes import create_mesh, structured_quads
 from ufl_smooth.projected_newton import ProjectedHessian
 from ufl_smooth.quality import count_inverted
-from ufl_smooth.untangle import _Energy, improve, polish_stage
+from ufl_smooth.untangle import ASPECT_RAMP, _Energy, _ramp, improve, polish_stage
 
 
-def graded_grid(nx=7, ny=9, wall=0.01, shear=0.0, degree=1, scale=1.0, comm=MPI.COMM_WORLD):
-    """A boundary-layer grid of the unit square: rows growing geometrically from ``wall``.
+def graded_grid(nx=7, ny=9, wall=0.01, shear=0.0, degree=1, scale=1.0, height=1.0,
+                comm=MPI.COMM_WORLD):
+    """A boundary-layer grid of [0, 1] x [0, height]: rows growing geometrically from ``wall``.
 
     Every cell is a rectangle (a parallelogram of angle atan(1 / shear) with ``shear``), of
-    side ratio from 1 / (nx - 1) : wall (about 17 : 1 here) down to about 1 : 3.
+    side ratio from 1 / (nx - 1) : wall height (about 17 : 1 here) down to about 1 : 3; with
+    ``height`` 0.1 from 167 : 1 to 4 : 1 (all above ``ASPECT_RAMP``: every box kept).
     """
     growth = _growth(ny - 1, wall)
     rows = np.concatenate([[0.0], np.cumsum(wall * growth ** np.arange(ny - 1))])
-    rows /= rows[-1]
+    rows *= height / rows[-1]
     # degree 2: the mid-nodes halfway, so that every cell is an affine image of the square
     rows = np.interp(np.linspace(0, ny - 1, degree * (ny - 1) + 1), np.arange(ny), rows)
     columns = np.linspace(0.0, 1.0, degree * (nx - 1) + 1)
@@ -68,23 +70,45 @@ def assemble(form) -> float:
                                     op=MPI.SUM)
 
 
+def kept_ratio(r):
+    """The target side ratio of a cell of side ratio r: 1 up to r1, r from r2 on, log-linear
+    between (``untangle.ASPECT_RAMP``), written out for r >= 1."""
+    r1, r2 = ASPECT_RAMP
+    if r <= r1:
+        return 1.0
+    if r >= r2:
+        return r
+    return r2 ** (np.log(r / r1) / np.log(r2 / r1))
+
+
 @pytest.mark.mpi
-def test_the_box_is_the_cells_side_ratio_and_ignores_scale():
-    """On a grid of rectangles the box is (sqrt(a / b), sqrt(b / a)): product 1, ratio a / b;
-    scaling the mesh changes nothing."""
+@pytest.mark.parametrize("height", [1.0, 0.1])
+def test_the_box_is_the_cells_side_ratio_and_ignores_scale(height):
+    """On a grid of rectangles the box is (sqrt(t), 1 / sqrt(t)) with t the kept side ratio
+    of a / b: product 1; scaling the mesh changes nothing."""
     boxes = []
     for scale in (1.0, 7.0):
-        X, _, orientation = setup(graded_grid(scale=scale))
+        X, _, orientation = setup(graded_grid(scale=scale, height=height))
         boxes.append(box(X, orientation))
         mesh = X.function_space.mesh
         num_owned = mesh.topology.index_map(2).size_local
         corners = X.x.array.reshape(-1, 2)[X.function_space.dofmap.list[:num_owned]]
         a = np.linalg.norm(corners[:, 1] - corners[:, 0], axis=1)  # along xi_0
         b = np.linalg.norm(corners[:, 2] - corners[:, 0], axis=1)  # along xi_1
-        assert np.allclose(boxes[-1][:, 0] / boxes[-1][:, 1], a / b, rtol=1e-12)
+        t = [kept_ratio(r) if r >= 1 else 1 / kept_ratio(1 / r) for r in a / b]
+        assert np.allclose(boxes[-1][:, 0] / boxes[-1][:, 1], t, rtol=1e-12)
         assert np.allclose(boxes[-1].prod(axis=1), 1.0, rtol=1e-12)
         assert max_over_ranks(float((a / b).max(initial=0.0))) > 10.0  # stretched indeed
     assert np.allclose(boxes[0], boxes[1], rtol=1e-12)
+
+
+def test_the_kept_ratio_is_continuous_and_monotone():
+    """``_ramp`` in 2D: log s = +-log(t) / 2, t continuous and increasing in r."""
+    r = np.exp(np.linspace(0.0, np.log(10.0), 2001))
+    t = np.exp(2 * _ramp(np.log(r)[:, None] / 2)[:, 0])
+    assert np.allclose(t, [kept_ratio(v) for v in r], rtol=1e-12)
+    assert np.all(np.diff(t) >= 0) and np.abs(np.diff(np.log(t))).max() < 0.01
+    assert np.allclose(_ramp(-np.log(r)[:, None] / 2), -_ramp(np.log(r)[:, None] / 2))
 
 
 @pytest.mark.mpi
@@ -94,7 +118,7 @@ def test_w_is_one_over_the_scaled_jacobian_of_a_parallelogram(degree):
     factor, w = 1 / sin(theta) at every point, the contract's corner scaled Jacobian's
     inverse whatever the side ratio; the unit square's w also sees the side ratio."""
     shear = 0.4
-    X, _, orientation = setup(graded_grid(shear=shear, degree=degree))
+    X, _, orientation = setup(graded_grid(shear=shear, degree=degree, height=0.1))
     o = orientation_function(X.function_space.mesh, orientation)
     sin = 1.0 / np.hypot(1.0, shear)
     stretch = _Energy(X, orientation).stretch(X)
@@ -200,7 +224,8 @@ def test_a_graded_grid_of_rectangles_is_a_fixed_point(degree):
     """Against its own boxes every cell is ideal (w = 1, the least energy): the polish leaves
     the graded grid where it is. Against the unit square it moves the nodes and skews the
     cells (the worst corner scaled Jacobian falls from 1), which the contract rejects."""
-    X, bc, orientation = setup(graded_grid(degree=degree))
+    X, bc, orientation = setup(graded_grid(degree=degree, height=0.1))
+    assert np.all(box(X, orientation).max(axis=1) ** 2 >= ASPECT_RAMP[1])  # every box kept
     x0 = X.x.array.copy()
     record = improve(X, [bc], orientation, target="aspect")
     cells = X.function_space.mesh.topology.index_map(2).size_global

@@ -129,14 +129,21 @@ PROJECTED_FROM = 2.0
 # polish starts from (``_Energy.stretch``), or "ideal", the unit square. The contract judges
 # quadrilaterals by the corner scaled Jacobian, which a rectangle of any aspect ratio scores 1;
 # against the unit square the polish made stretched cells rounder and skewed them (the
-# boundary layer of 1e4 cells: worst 0.99997 -> 0.078, the contract returned the input).
-# Against its own box a cell's corner w is 1 / (its scaled Jacobian) while its edges keep
-# their lengths. Measured: DECISIONS.md "The polish keeps each quadrilateral's aspect ratio".
+# boundary layer of 1e4 cells: worst 0.99997 -> 0.078, the contract returned the input after
+# 87x the floor; against the boxes 24x). Against its own box a cell's corner w is
+# 1 / (its scaled Jacobian) while its edges keep their lengths. DECISIONS.md "The polish
+# keeps each quadrilateral's aspect ratio".
 POLISH_TARGETS = ("aspect", "ideal")
 POLISH_TARGET = "aspect"
 # The cells the "aspect" target applies to; triangles keep the equilateral ideal (their
-# contract measure, the mean ratio, penalises aspect ratio), hexahedra the unit cube.
+# contract measure, the mean ratio, penalises aspect ratio), hexahedra the unit cube (not
+# measured there).
 ASPECT_CELLS = ("quadrilateral",)
+# (r1, r2): a side ratio below r1 is not kept (the target is the square), one above r2 is,
+# log-linear between (``_ramp``). Every box kept, (1, 1), lost on unstructured quadrilaterals
+# whose near-square cells' ratios are noise (the quick corpus: TFI quads 0.850 -> 0.764, u-TFI
+# 0.650 -> 0.536, the ellipse 0.832 -> 0.725); (1.5, 3) none of these; (1.4, 2.5) u-TFI 0.528.
+ASPECT_RAMP = (1.5, 3.0)
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
 WORST_DIP = 5e-3
@@ -216,8 +223,11 @@ class _Energy:
         """The polish's ideal box of each cell (DG0 vector s, product 1), fixed at first call.
 
         s_a is the mean over the energy's quadrature points of |d X / d xi_a|: on a Q1 cell
-        (the corners) the mean length of its two edges along xi_a. Only the ratios count (w
-        is invariant to a factor of W), so s is scaled to product 1: D is unchanged.
+        (the corners) the mean length of its two edges along xi_a; its ratios are then
+        ramped (``ASPECT_RAMP``). Only the ratios count (w is invariant to a factor of W),
+        so s is scaled to product 1: D is unchanged. From X at the polish's start, not from
+        the integration mesh (the input): a folded or moved input's boxes are noise
+        (DECISIONS.md).
         """
         if self._stretch is None:
             points = quadrature_rule(self.cellname, self.degree, self.interior)[
@@ -227,8 +237,9 @@ class _Energy:
             dim = self.mesh.topology.dim
             J = dolfinx.fem.Expression(reference_gradient(X), points).eval(
                 self.mesh, cells).reshape(len(cells), len(points), dim, dim)
-            lengths = np.linalg.norm(J, axis=2).mean(axis=1)  # (cells, reference direction)
-            lengths /= np.exp(np.log(lengths).mean(axis=1, keepdims=True))
+            log_s = np.log(np.linalg.norm(J, axis=2).mean(axis=1))  # (cells, direction)
+            log_s = _ramp(log_s - log_s.mean(axis=1, keepdims=True))
+            lengths = np.exp(log_s - log_s.mean(axis=1, keepdims=True))
             self._stretch = dolfinx.fem.Function(
                 dolfinx.fem.functionspace(self.mesh, ("DG", 0, (dim,))))
             dofs = self._stretch.function_space.dofmap.list[cells, 0]
@@ -268,6 +279,21 @@ class _Energy:
         area = _assemble(oriented_area(X, self.o, self.cellname, self.degree), self.comm)
         volume = _assemble(reference_volume(X, self.cellname, self.degree), self.comm)
         return area / volume
+
+
+def _ramp(log_s: np.ndarray) -> np.ndarray:
+    """The box's log side ratios kept above ``ASPECT_RAMP``'s upper ratio, none below its lower.
+
+    In 2D r = exp(2 |log s_a|) is the side ratio; the target's is 1 up to r1, r above r2,
+    and log-linear in between (continuous).
+    """
+    low, high = (np.log(r) for r in ASPECT_RAMP)
+    x = 2.0 * np.abs(log_s)
+    if high <= low:
+        kept = np.where(x > low, x, 0.0)
+    else:
+        kept = np.where(x >= high, x, high * np.clip((x - low) / (high - low), 0.0, 1.0))
+    return np.sign(log_s) * kept / 2.0
 
 
 def _assemble(form, comm: MPI.Comm) -> float:
