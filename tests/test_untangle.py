@@ -247,9 +247,10 @@ def test_untangle_a_cell_with_a_flat_corner():
     assert result.quadrature == "interior"
     assert result.inverted_cells == 0 == count_inverted(X, orientation)
     assert worst_sj(X, orientation) > 0.5
-    # the boundary is the unit square's: the polish's minimiser is the uniform grid (the
-    # barrier's is not quite: its targets are the input's local cell sizes)
-    assert improve(X, [bc], orientation).inverted_cells == 0
+    # the boundary is the unit square's: the polish's minimiser against the unit square is the
+    # uniform grid (the barrier's is not quite: its targets are the input's local cell sizes;
+    # nor is the default box target's, whose boxes are the untangled cells' side ratios)
+    assert improve(X, [bc], orientation, target="ideal").inverted_cells == 0
     assert worst_sj(X, orientation) == pytest.approx(1.0, abs=1e-6)
 
 
@@ -324,10 +325,12 @@ def test_untangle_then_improve_order_two_swan():
 def test_improve_order_two(mesh_factory, expected_w):
     """Degree-2 cells: the worst pointwise w falls (measured 1.39 -> 1.16 on the annulus, whose
     boundary nodes lie on the circles); on the square the uniform grid is reached (w = 1 for
-    squares, 2 / sqrt(3) for right isosceles triangles against the equilateral ideal)."""
+    squares, 2 / sqrt(3) for right isosceles triangles against the equilateral ideal). Against
+    the unit square (``target="ideal"``): the default box target keeps the perturbed cells'
+    side ratios above 1.5, so its minimiser is not the uniform grid (``test_polish_aspect``)."""
     X, bc, orientation = setup(mesh_factory())
     x0, before = X.x.array.copy(), max_shape_measure(X, orientation)
-    result = improve(X, [bc], orientation)
+    result = improve(X, [bc], orientation, target="ideal")
     assert result.inverted_cells == 0 == count_inverted(X, orientation)
     after = max_shape_measure(X, orientation)
     assert after < before - 0.1
@@ -403,7 +406,10 @@ def polished_by(choice, mesh_factory, folded):
         assert untangled.converged and untangled.solves > 0
         assert untangled.inverted_cells == 0 == count_inverted(X, orientation)
         assert boundary_change(X, bc, x0) < 1e-12
-    polished = improve(X, [bc], orientation, linear_solver=choice)
+    # after untangling by another path the start differs (by 1e-4), so would the default box
+    # target's boxes, hence its energy: the unit square's energy is the same for both
+    polished = improve(X, [bc], orientation, linear_solver=choice,
+                       target="ideal" if folded else None)
     assert polished.inverted_cells == 0 == count_inverted(X, orientation)
     assert boundary_change(X, bc, x0) < 1e-12
     if folded:
