@@ -2,7 +2,8 @@
 
 Both are sums over cells of reference-cell integrals of a density of the *shape Jacobian*
 ``F = grad_xi X W^-1`` (W maps the reference cell onto the ideal one: the identity for the unit
-square, ``EQUILATERAL`` for triangles) and of ``D = det(F) * orientation``, where
+square, ``EQUILATERAL`` for triangles; in the polish a quadrilateral's own box diag(s), see
+:func:`shape_jacobian`) and of ``D = det(F) * orientation``, where
 ``orientation`` is the DG0 field of +-1 that makes D positive on a valid cell. As in
 ``forms/harmonic_map.py`` the unknown X lives on a fixed integration mesh that cancels out of
 every integrand (``grad_xi f = grad(f) J`` and ``d xi = dx / |det J|``).
