@@ -145,17 +145,23 @@ def test_unfold_by_averaging_is_one_jacobi_sweep(layer):
         field.destroy()
 
 
+@pytest.mark.parametrize("target", ["ideal", "aspect"])
 @pytest.mark.parametrize("folded", [False, True])
-def test_boundary_layer_beats_laplace2d(layer, folded):
-    """Valid, no worse than a clean input, and a worst cell above gmsh's Laplace2D's."""
+def test_boundary_layer_beats_laplace2d(layer, folded, target, monkeypatch):
+    """Valid, no worse than a clean input, and a worst cell above gmsh's Laplace2D's. Against
+    the unit square the repair (clean) and the second start (folded) are what get there;
+    against the boxes (the default) the clean layer ends by the back-off (0.834, the square
+    0.826) and the folded one by its first polish (0.862)."""
+    monkeypatch.setattr(sys.modules["ufl_smooth.untangle"], "POLISH_TARGET", target)
     record = layer[int(folded)]
     _, result = _smooth(record.path)
     assert result.converged and result.inverted_cells_after == 0, result.shortfalls
     before, after = (MeshQuality(**q) for q in (result.quality_before, result.quality_after))
     if not folded:
         assert not shortfalls(after, before)
+    if target == "ideal" and not folded:
         assert result.stages[-1]["stage"] == "put back the cells made worse"
-    else:
+    elif target == "ideal":
         assert any(s["stage"].startswith("second start") and s["kept"] for s in result.stages)
     assert after.worst_shape > _laplace2d_worst(record.path)
 

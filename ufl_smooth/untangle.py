@@ -144,6 +144,11 @@ ASPECT_CELLS = ("quadrilateral",)
 # whose near-square cells' ratios are noise (the quick corpus: TFI quads 0.850 -> 0.764, u-TFI
 # 0.650 -> 0.536, the ellipse 0.832 -> 0.725); (1.5, 3) none of these; (1.4, 2.5) u-TFI 0.528.
 ASPECT_RAMP = (1.5, 3.0)
+# The default target of a polish whose boundary nodes slide: there the side ratios along the
+# boundary are the input's spacing, which sliding is asked to even out; the box keeps it
+# (``test_sliding``'s bunched square: worst cell with sliding 0.930 against the square, 0.911
+# against the boxes, below the fixed boundary's 0.918 against the boxes).
+SLIDING_TARGET = "ideal"
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
 WORST_DIP = 5e-3
@@ -946,7 +951,8 @@ def improve(
             by. One dip is not enough: on gmsh's t11 quads the stages go 0.468, 0.462, 0.473,
             0.501, 0.532.
         target: the ideal quadrilateral, ``aspect`` (each cell's own box, so that only skew
-            is removed) or ``ideal`` (the unit square); None: ``POLISH_TARGET``.
+            is removed) or ``ideal`` (the unit square); None: ``POLISH_TARGET``, or with
+            ``sliding`` ``SLIDING_TARGET``.
 
     Returns:
         The record of the run: ``solves`` is the number of SNES solves (stages and their
@@ -955,7 +961,8 @@ def improve(
     """
     return _improve(_MeshSystem(X, bcs, orientation), p=p, max_it=max_it, rtol=rtol,
                     linear_solver=linear_solver, prefix=petsc_options_prefix, sliding=sliding,
-                    watch_worst=watch_worst, energy=polish_stage(target))
+                    watch_worst=watch_worst,
+                    energy=POLISH if target is None else polish_stage(target))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -997,6 +1004,7 @@ def polish_stage(target: str | None = None) -> StageEnergy:
 
 
 POLISH = polish_stage()
+POLISH_SLIDING = polish_stage(SLIDING_TARGET)
 
 
 def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, prefix: str,
@@ -1008,6 +1016,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     ``ufl_smooth.winslow``: one stage if ``p`` is 1), by the same continuation in p.
     """
     start = time.perf_counter()
+    if sliding is not None and energy is POLISH:
+        energy = POLISH_SLIDING
     solver_name, linear = _linear_solver(system.vector.getSize(), linear_solver)
     setup = system.setup
     if inverted := setup.count_inverted():
