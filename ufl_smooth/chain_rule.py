@@ -13,39 +13,25 @@ from M's transpose once (M is constant) and kept as one array beside B's values.
 import numpy as np
 from petsc4py import PETSc
 
-CHUNK_ROWS = 65_536  # rows aligned at a time: bounds the work arrays (int64 keys)
-
-
-def _row_keys(indptr, columns, lo: int, hi: int, width: int) -> np.ndarray:
-    """Keys (row - lo) * width + column of the nonzeros of rows lo..hi-1 of a CSR."""
-    rows = np.repeat(np.arange(hi - lo, dtype=np.int64), np.diff(indptr[lo:hi + 1]))
-    return rows * width + columns[indptr[lo]:indptr[hi]]
-
 
 def aligned_transpose(B: PETSc.Mat, M: PETSc.Mat) -> np.ndarray:
-    """M_ki at each of B's owned nonzeros (i, k), in B's CSR order (0 where M has none)."""
+    """M_ki at each of B's owned nonzeros (i, k), in B's CSR order (0 where M has none).
+
+    M's transpose is added into a zero copy of B's pattern that refuses new nonzeros, so
+    PETSc drops the entries outside it (a C loop; a numpy key search took 3 to 4 times as long
+    at 1e5 cells, same values).
+    """
     # rows: the node dofs, laid out as B's rows (a new Mat: without one petsc4py transposes M
     # in place)
     MT = M.transpose(PETSc.Mat())
+    W = B.duplicate(copy=False)
     try:
-        indptr_b, columns_b, _ = B.getValuesCSR()
-        indptr_t, columns_t, values_t = MT.getValuesCSR()
+        W.setOption(PETSc.Mat.Option.NEW_NONZERO_LOCATIONS, False)
+        W.axpy(1.0, MT, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        _, _, aligned = W.getValuesCSR()
     finally:
         MT.destroy()
-    width = B.getSize()[1]
-    aligned = np.zeros(len(columns_b))
-    for lo in range(0, len(indptr_b) - 1, CHUNK_ROWS):
-        hi = min(lo + CHUNK_ROWS, len(indptr_b) - 1)
-        keys_t = _row_keys(indptr_t, columns_t, lo, hi, width)
-        if not len(keys_t):
-            continue
-        order = np.argsort(keys_t, kind="stable")
-        keys_t = keys_t[order]
-        keys_b = _row_keys(indptr_b, columns_b, lo, hi, width)
-        at = np.minimum(np.searchsorted(keys_t, keys_b), len(keys_t) - 1)
-        found = keys_t[at] == keys_b
-        values = values_t[indptr_t[lo]:indptr_t[hi]][order]
-        aligned[indptr_b[lo]:indptr_b[hi]] = np.where(found, values[at], 0.0)
+        W.destroy()
     return aligned
 
 

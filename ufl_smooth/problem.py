@@ -81,11 +81,11 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
             dF_dT = dolfinx.fem.form(ufl.derivative(F, T, ufl.TrialFunction(target.space)))
             self._B = dolfinx.fem.petsc.assemble_matrix(dF_dT, bcs=bcs)
             self._B.assemble()
-            dolfinx.fem.petsc.assemble_matrix(self.K, self.J, bcs=bcs)  # its pattern, for the check
-            self.K.assemble()
             if multiplied_only(petsc_options or {}, self.K):
                 self._A = chain_rule_operator(self.K, self._B, target.M)
-            else:
+            else:  # K's pattern for chain_rule_matrix's check (J applied: K is assembled per step)
+                dolfinx.fem.petsc.assemble_matrix(self.K, self.J, bcs=bcs)
+                self.K.assemble()
                 self._A = chain_rule_matrix(self._B, target.M, self.K)
         step = {"mode": policy if policy in ("newton", "picard") else "newton", "pc": None}
         context = {"X": X, "T": T, "target": target, "bcs": bcs, "timings": self.timings}
