@@ -3,8 +3,12 @@
 Runs ``smooth(mesh, method="paper")`` on one grid family in several variants, in one process,
 beside the Poisson floor measured in the same process (before and after the variants):
 
-- ``lu``: the default: after the first slow Newton solve the PC switches to the lagged LU of
-  J if J has at most ``preconditioner.DIRECT_MAX_UNKNOWNS`` rows, else to the root metric;
+- ``auto``: the default: the root metric from the first Newton step where the target's
+  conductivity is anisotropic (``preconditioner.anisotropic_metric``), else as ``lu``;
+- ``lu``: after the first slow Newton solve the PC switches to the lagged LU of J if J has
+  at most ``preconditioner.DIRECT_MAX_UNKNOWNS`` rows, else to the root metric (the default
+  before the anisotropy rule);
+- ``root-lu``: the root metric from the first Newton step, then LU after a slow solve;
 - ``switch``: the root metric after the first slow Newton solve, never LU
   (``DIRECT_MAX_UNKNOWNS = 0``, so J is not stored either);
 - ``root``: the root metric from the first Newton step (option ``pc_picard_root_metric``),
@@ -30,9 +34,9 @@ import ufl_smooth
 from ufl_smooth import preconditioner
 
 # name: (PETSc options, METRIC_ROOTS, DIRECT_MAX_UNKNOWNS (None: the module's default))
-VARIANTS = {"lu": ({}, 2, None), "metric": ({}, 0, 0), "switch": ({}, 2, 0),
-            "root": ({"pc_picard_root_metric": True}, 2, 0),
-            "root-lu": ({"pc_picard_root_metric": True}, 2, None)}
+OFF, ON = {"pc_picard_root_metric": False}, {"pc_picard_root_metric": True}
+VARIANTS = {"auto": ({}, 2, None), "lu": (OFF, 2, None), "metric": (OFF, 0, 0),
+            "switch": (OFF, 2, 0), "root": (ON, 2, 0), "root-lu": (ON, 2, None)}
 
 
 def run(family: str, cells: float, names: list[str], extra: dict | None = None,

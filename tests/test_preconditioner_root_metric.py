@@ -17,7 +17,7 @@ from ufl_smooth.forms.harmonic_map import (
 )
 
 import ufl_smooth
-from ufl_smooth import preconditioner
+from ufl_smooth import gallery, preconditioner
 from ufl_smooth.meshes import create_mesh, structured_quads
 from ufl_smooth.preconditioner import root_metric_picard_form
 
@@ -152,13 +152,14 @@ def test_root_metric_is_k_in_3d_and_when_switched_off(monkeypatch):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize(("forced", "n"), [(True, 41), (False, 101)],
-                         ids=["root-from-start", "switch"])
+@pytest.mark.parametrize(("forced", "n"), [(True, 41), (False, 101), (None, 41)],
+                         ids=["root-from-start", "switch", "anisotropy-rule"])
 def test_newton_krylov_with_the_root_metric_reaches_lus_mesh(monkeypatch, forced, n):
     """Boundary layer, LU switch off: Newton converges with the root metric, to LU's mesh.
 
-    (Without ``pc_picard_root_metric`` the PC takes it after its first slow solve, which
-    the 1e4-cell grid has: 22 GMRES iterations for one digit.)
+    (With ``pc_picard_root_metric`` false the PC takes it after its first slow solve, which
+    the 1e4-cell grid has: 22 GMRES iterations for one digit; without the option the
+    anisotropy rule takes it from the first Newton step.)
     """
     mesh = stretched_annulus(n)
     lu = ufl_smooth.smooth(mesh, method="paper", linear_solver="lu", rtol=1e-10)
@@ -171,10 +172,47 @@ def test_newton_krylov_with_the_root_metric_reaches_lus_mesh(monkeypatch, forced
         return original(self, K)
 
     monkeypatch.setattr(preconditioner.PicardSquared, "_newton_picard", counted)
-    options = {"pc_picard_root_metric": True} if forced else {}
+    options = {} if forced is None else {"pc_picard_root_metric": forced}
     krylov = ufl_smooth.smooth(mesh, method="paper", linear_solver="krylov", rtol=1e-10,
                                petsc_options=options)
     assert lu.converged and krylov.converged and krylov.inverted_cells_after == 0
     assert used  # the switch, too, took the root metric on this grid
     difference = nodes_by_input_index(krylov.mesh) - nodes_by_input_index(lu.mesh)
     assert max_over_ranks(np.abs(difference).max()) < 1e-8
+
+
+@pytest.mark.mpi
+def test_anisotropic_metric_counts_the_cells_above_the_ratio(monkeypatch):
+    """The rule's count against numpy's eigenvalues of G = T^T T, gathered over all ranks."""
+    mesh = stretched_annulus(9)
+    smoothing, X, bc = smoothing_problem(mesh)
+    try:
+        owned = mesh.topology.index_map(2).size_local
+        T = smoothing.T.x.array.reshape(-1, 2, 2)[:owned]  # owned cells' dofs come first
+        eigenvalues = np.linalg.eigvalsh(np.einsum("cki,ckj->cij", T, T))
+        ratios = np.concatenate(mesh.comm.allgather(eigenvalues[:, 1] / eigenvalues[:, 0]))
+        G = target_metric(smoothing.T, "gram")
+        assert preconditioner.anisotropic_metric(G, mesh)  # a stretched boundary layer
+        # thresholds halfway (in log) between distinct ratios: no cell is near one
+        levels = np.unique(np.round(np.log(ratios), 6))
+        assert len(levels) > 4
+        for threshold in np.exp(0.5 * (levels[1:] + levels[:-1]))[::2]:
+            monkeypatch.setattr(preconditioner, "ROOT_METRIC_ANISOTROPY", threshold)
+            share = np.count_nonzero(ratios > threshold) / len(ratios)
+            for rule_share, expected in ((share - 0.01, True), (share + 0.01, False)):
+                monkeypatch.setattr(preconditioner, "ROOT_METRIC_SHARE", rule_share)
+                assert preconditioner.anisotropic_metric(G, mesh) == expected
+    finally:
+        smoothing.destroy()
+    assert not preconditioner.anisotropic_metric(ufl.Identity(3), mesh)  # no root in 3D
+
+
+@pytest.mark.mpi
+def test_the_nearly_uniform_squares_keep_k():
+    """The perturbed squares' target is nearly isotropic: no root metric from the first step."""
+    smoothing, X, bc = smoothing_problem(gallery.perturbed_square(17, amplitude=0.2))
+    try:
+        mesh = X.function_space.mesh
+        assert not preconditioner.anisotropic_metric(target_metric(smoothing.T, "gram"), mesh)
+    finally:
+        smoothing.destroy()

@@ -38,6 +38,7 @@ exact inner solves G^(1/2) beat it in the first steps). D is fitted to K_r as it
 
 import math
 
+import basix
 import dolfinx.fem.petsc
 import numpy as np
 import ufl
@@ -69,6 +70,17 @@ DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory gr
 # 282 in 10, G itself 441 in 16 (mostly at the cap), G^0 = I 19 steps at the cap.
 METRIC_ROOTS = 2
 
+# The root metric from the first Newton step where the target's conductivity A is anisotropic:
+# more than ROOT_METRIC_SHARE of the cells with an eigenvalue ratio of A above
+# ROOT_METRIC_ANISOTROPY. There K D^-1 K (anisotropy A^2) is far from J (A), and the root
+# metric saves more GMRES iterations than its extra assembly per Newton step costs; where A is
+# nearly isotropic the two agree and the assembly is wasted. Measured at 3e4 and 1e5 cells
+# (``benchmarks/bench_root_metric.py``, DECISIONS.md): the 90th percentile of the ratio is
+# 29 (dome), 6,900 (boundary layer), 9.1 (engine) where the root metric from the first step
+# was faster than the LU switch, 1.4 (holes) and 1.3 (perturbed) where it was slower.
+ROOT_METRIC_ANISOTROPY = 3.5
+ROOT_METRIC_SHARE = 0.1
+
 
 def root_metric_picard_form(X, G, degree: int):
     """The Picard matrix of Eq. 33 with the metric G replaced by G^(1/2^METRIC_ROOTS).
@@ -82,6 +94,25 @@ def root_metric_picard_form(X, G, degree: int):
         G = matrix_sqrt(G)
     F = residual(X, ufl.TestFunction(X.function_space), conductivity(G), degree)
     return dolfinx.fem.form(ufl.derivative(F, X))
+
+
+def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh) -> bool:
+    """Whether the conductivity of G is anisotropic enough for the root metric (all ranks).
+
+    G is evaluated at each owned cell's midpoint (the neighbour targets' G is constant per
+    cell); the eigenvalue ratio of A = sqrt(det G) G^-1 is that of G. False in 3D.
+    """
+    if G.ufl_shape != (2, 2):
+        return False
+    midpoint = basix.geometry(mesh.basix_cell()).mean(axis=0, keepdims=True)
+    cells = np.arange(mesh.topology.index_map(2).size_local, dtype=np.int32)
+    g = dolfinx.fem.Expression(G, midpoint).eval(mesh, cells).reshape(-1, 4)
+    trace, det = g[:, 0] + g[:, 3], g[:, 0] * g[:, 3] - g[:, 1] * g[:, 2]
+    gap = np.sqrt(np.maximum(trace**2 - 4 * det, 0.0))
+    # ratio > r  <=>  (tr + gap) > r (tr - gap), with tr - gap >= 0 the smaller eigenvalue x 2
+    anisotropic = trace + gap > ROOT_METRIC_ANISOTROPY * (trace - gap)
+    counts = mesh.comm.allreduce(np.array([np.count_nonzero(anisotropic), len(cells)]))
+    return counts[0] > ROOT_METRIC_SHARE * counts[1]
 
 
 class PicardSquared:
@@ -113,14 +144,18 @@ class PicardSquared:
         self._make_root_form = None
         self._root_bcs = None
         self._K_root = None
+        self._root_first_step = False
 
-    def use_root_metric(self, make_form, bcs: list) -> None:
+    def use_root_metric(self, make_form, bcs: list, first_step: bool = False) -> None:
         """Newton steps' K_s may come from the form ``make_form()`` returns, not from K.
 
         ``make_form`` (:func:`root_metric_picard_form` of the problem) is called when the
-        root metric is first needed; if it returns None, K is used throughout.
+        root metric is first needed; if it returns None, K is used throughout. With
+        ``first_step`` (:func:`anisotropic_metric`) the root metric is used from the first
+        Newton step unless option ``pc_picard_root_metric`` is false.
         """
         self._make_root_form, self._root_bcs = make_form, bcs
+        self._root_first_step = first_step
 
     def _has_root_metric(self) -> bool:
         return self._root_form is not None or self._make_root_form is not None
@@ -200,7 +235,8 @@ class PicardSquared:
                                                    INNER_DEFAULTS.items()
                                                    if not given.hasName(key)})
             self._work = K.createVecLeft()
-            if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric", False):
+            if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric",
+                                                            self._root_first_step):
                 self.root_metric = self._has_root_metric()  # from the first Newton step
         if self.direct and self.squared:
             self._set_up_direct(pc)

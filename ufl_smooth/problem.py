@@ -24,7 +24,11 @@ from ufl_smooth import forcing, preconditioner
 from ufl_smooth.chain_rule import chain_rule_operator
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
 from ufl_smooth.options import OptionsScope
-from ufl_smooth.preconditioner import PicardSquared, root_metric_picard_form
+from ufl_smooth.preconditioner import (
+    PicardSquared,
+    anisotropic_metric,
+    root_metric_picard_form,
+)
 from ufl_smooth.target import TargetMap, current_metric
 
 
@@ -107,7 +111,8 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
             step["pc"] = pc.getPythonContext()
             if chain:  # its Newton steps' Picard solves use a root of the metric
-                step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs)
+                step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs,
+                                           first_step=anisotropic_metric(G, mesh))
             self.solver.setJacobian(assemble_jacobian, self.A, self.K, kargs=jacobian)
 
     @property
