@@ -135,7 +135,10 @@ def dome(n: int):
 
 @pytest.mark.mpi
 def test_slow_krylov_switches_to_lagged_lu_and_reaches_lus_mesh(monkeypatch):
-    """On the graded dome K^-1 K^-1 is slow: the PC switches to the LU of J, same mesh as LU."""
+    """On the graded dome K^-1 K^-1 is slow: the PC switches to the LU of J, same mesh as LU.
+
+    (The root metric, which the anisotropy rule would take here from the first step, is off.)
+    """
     factorizations = []
     original = preconditioner.PicardSquared._set_up_direct
 
@@ -145,7 +148,8 @@ def test_slow_krylov_switches_to_lagged_lu_and_reaches_lus_mesh(monkeypatch):
 
     monkeypatch.setattr(preconditioner.PicardSquared, "_set_up_direct", counted)
     mesh = dome(101)
-    results = [ufl_smooth.smooth(mesh, method="paper", linear_solver=choice, rtol=1e-10)
+    results = [ufl_smooth.smooth(mesh, method="paper", linear_solver=choice, rtol=1e-10,
+                                 petsc_options={"pc_picard_root_metric": False})
                for choice in ("lu", "krylov")]
     assert all(r.converged for r in results)
     assert factorizations and factorizations[0]  # switched, and factored J first
