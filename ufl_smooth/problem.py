@@ -17,7 +17,9 @@ import time
 
 import dolfinx
 import dolfinx.fem.petsc
+import numpy as np
 import ufl
+from mpi4py import MPI
 from petsc4py import PETSc
 
 from ufl_smooth import forcing, preconditioner
@@ -91,7 +93,9 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
                 dolfinx.fem.petsc.assemble_matrix(self.K, self.J, bcs=bcs)
                 self.K.assemble()
                 self._A = chain_rule_matrix(self._B, target.M, self.K)
-        step = {"mode": policy if policy in ("newton", "picard") else "newton", "pc": None}
+        # B as assembled here, at X: the first Newton Jacobian at the same X reuses it
+        step = {"mode": policy if policy in ("newton", "picard") else "newton", "pc": None,
+                "B_at": X.x.array.copy() if chain else None}
         context = {"X": X, "T": T, "target": target, "bcs": bcs, "timings": self.timings}
         self.solver.setFunction(assemble_residual, self.b, kargs=context | {"F": self.F})
         jacobian = context | {"K_form": self.J, "dF_dT": dF_dT if chain else None, "B": self._B,
@@ -221,7 +225,7 @@ def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, 
     if dF_dT is None:
         return
     start = time.perf_counter()
-    if newton:
+    if newton and not _assembled_at(step, X):
         B.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(B, dF_dT, bcs=bcs)
         B.assemble()
@@ -235,6 +239,13 @@ def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, 
         A.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
         A.assemble()
     timings["chain_rule"] += time.perf_counter() - start
+
+
+def _assembled_at(step: dict, X: dolfinx.fem.Function) -> bool:
+    """Whether B was assembled at this X (only the first Newton Jacobian asks; all ranks)."""
+    at, step["B_at"] = step["B_at"], None
+    same = at is not None and np.array_equal(at, X.x.array)
+    return X.function_space.mesh.comm.allreduce(same, op=MPI.LAND)
 
 
 def choose_step(snes, iteration, policy, step, residual) -> None:
