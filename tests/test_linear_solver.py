@@ -231,6 +231,15 @@ def test_chain_rule_operator_is_the_stored_jacobian(build):
         stored, applied = J.getDiagonal(), operator.getDiagonal()
         assert max_over_ranks(np.abs(applied.array - stored.array).max()) < 1e-12 * (
             max_over_ranks(np.abs(stored.array).max()))
+        # the PC's stored copy for its LU (new, then refilled in place): J's own entries
+        built = operator.getPythonContext().stored()
+        for C in (built, operator.getPythonContext().stored(built)):
+            difference = C.copy()
+            difference.axpy(-1.0, J, PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+            assert difference.norm(PETSc.NormType.INFINITY) <= 1e-14 * J.norm(
+                PETSc.NormType.INFINITY)
+            difference.destroy()
+        built.destroy()
     finally:
         operator.destroy()
         smoothing.destroy()

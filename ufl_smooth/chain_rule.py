@@ -3,11 +3,13 @@
 B = dF/dT (rows: node dofs, columns: target entries) and M = dT/dX (the target map) are
 stored anyway; their product C = B M is the largest matrix of a run (41 nonzeros per row on
 Q1 against K's 18) and PETSc keeps the product's work structures beside it. Where J is only
-multiplied (GMRES with :class:`~ufl_smooth.preconditioner.PicardSquared`, which never
-factors it above ``DIRECT_MAX_UNKNOWNS``), :class:`ChainRuleOperator` applies
-J v = K v + B (M v) instead. The preconditioner's scaling needs diag(J) = diag(K) +
-diag(B M), with diag(B M)_i = sum_k B_ik M_ki: the M_ki at B's nonzero positions are taken
-from M's transpose once (M is constant) and kept as one array beside B's values.
+multiplied (GMRES with :class:`~ufl_smooth.preconditioner.PicardSquared`),
+:class:`ChainRuleOperator` applies J v = K v + B (M v) instead; the PC forms B M + K
+(:meth:`ChainRuleOperator.stored`) only at the Newton steps where it factors J (at most
+``DIRECT_MAX_UNKNOWNS`` rows, every ``LU_LAG`` steps after a slow solve). The
+preconditioner's scaling needs diag(J) = diag(K) + diag(B M), with diag(B M)_i =
+sum_k B_ik M_ki: the M_ki at B's nonzero positions are taken from M's transpose once (M is
+constant) and kept as one array beside B's values.
 """
 
 import numpy as np
@@ -42,6 +44,24 @@ def row_sums(indptr: np.ndarray, values: np.ndarray) -> np.ndarray:
     if len(starts):
         sums[indptr[:-1] < indptr[1:]] = np.add.reduceat(values, starts)
     return sums
+
+
+def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
+    """C = B M, the storage of the Jacobian J = C + K.
+
+    The target map M couples every cell's T to the cell's own nodes (explicit zeros where the
+    rule does not), so C's pattern contains K's and J is assembled in C without a union copy.
+    Checked here: C refuses new nonzeros, so adding K fails if the invariant is broken.
+    """
+    C = B.matMult(M)
+    C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+    try:  # (with 0.0 PETSc skips the addition; C's values are overwritten at every Jacobian)
+        C.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+    except PETSc.Error:
+        C.destroy()
+        raise RuntimeError("the target map's pattern does not cover the Picard matrix's "
+                           "(target.py's own-cell entries are missing)") from None
+    return C
 
 
 class ChainRuleOperator:
@@ -79,6 +99,14 @@ class ChainRuleOperator:
             indptr, _, values = self.B.getValuesCSR()  # a copy: multiplied in place
             values *= self._m_at_b
             d.array[:] += row_sums(indptr, values)
+
+    def stored(self, C: PETSc.Mat | None = None) -> PETSc.Mat:
+        """J = B M + K stored (for a factorisation): a new matrix, or into C's storage."""
+        if C is None:
+            return chain_rule_matrix(self.B, self.M, self.K)
+        self.B.matMult(self.M, result=C)
+        C.axpy(1.0, self.K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        return C
 
     def destroy(self, mat: PETSc.Mat) -> None:  # noqa: D102
         self._t.destroy()

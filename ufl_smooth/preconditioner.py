@@ -145,6 +145,7 @@ class PicardSquared:
         self._root_bcs = None
         self._K_root = None
         self._root_first_step = False
+        self._J_stored = None  # J = K + B M for the LU where J is only applied
 
     def use_root_metric(self, make_form, bcs: list, first_step: bool = False) -> None:
         """Newton steps' K_s may come from the form ``make_form()`` returns, not from K.
@@ -209,9 +210,12 @@ class PicardSquared:
             self._lu.getPC().setType("lu")
             self._lu.getPC().setFactorSolverType("mumps")
             self._lu.setFromOptions()
-            self._lu.setOperators(J)
             self._since_factor = LU_LAG
         refactor = self._since_factor >= LU_LAG
+        if refactor:  # an applied J (chain_rule.ChainRuleOperator) is stored for the LU
+            if J.getType() == PETSc.Mat.Type.PYTHON:
+                J = self._J_stored = J.getPythonContext().stored(self._J_stored)
+            self._lu.setOperators(J)
         self._lu.getPC().setReusePreconditioner(not refactor)
         self._lu.setUp()
         self._since_factor = 1 if refactor else self._since_factor + 1
@@ -295,7 +299,8 @@ class PicardSquared:
 
     def destroy(self, pc: PETSc.PC) -> None:
         """Free the inner solver and its matrix."""
-        for obj in [self._inner, self._lu, self._K_s, self._K_root, self._work, self._scale,
+        for obj in [self._inner, self._lu, self._K_s, self._K_root, self._J_stored, self._work,
+                    self._scale,
                     *(self._components or [])]:
             if obj is not None:
                 obj.destroy()

@@ -22,8 +22,8 @@ import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from ufl_smooth import forcing, preconditioner
-from ufl_smooth.chain_rule import chain_rule_operator
+from ufl_smooth import forcing
+from ufl_smooth.chain_rule import chain_rule_matrix, chain_rule_operator
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
 from ufl_smooth.options import OptionsScope
 from ufl_smooth.preconditioner import (
@@ -157,30 +157,11 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
 def multiplied_only(petsc_options: dict, K: PETSc.Mat) -> bool:
     """Whether J is only multiplied, so it need not be stored (:mod:`ufl_smooth.chain_rule`).
 
-    So it is with GMRES and PicardSquared on more unknowns than the PC would ever factor
-    (``preconditioner.DIRECT_MAX_UNKNOWNS``).
+    So it is with GMRES and PicardSquared, which builds a stored J itself when it factors one
+    (:meth:`~ufl_smooth.preconditioner.PicardSquared.next_solve`).
     """
     python_pc = str(petsc_options.get("pc_python_type", ""))
-    return (petsc_options.get("pc_type") == "python" and python_pc.endswith(".PicardSquared")
-            and K.getSize()[0] > preconditioner.DIRECT_MAX_UNKNOWNS)
-
-
-def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
-    """C = B M, the storage of the Jacobian J = C + K.
-
-    The target map M couples every cell's T to the cell's own nodes (explicit zeros where the
-    rule does not), so C's pattern contains K's and J is assembled in C without a union copy.
-    Checked here: C refuses new nonzeros, so adding K fails if the invariant is broken.
-    """
-    C = B.matMult(M)
-    C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-    try:  # (with 0.0 PETSc skips the addition; C's values are overwritten at every Jacobian)
-        C.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-    except PETSc.Error:
-        C.destroy()
-        raise RuntimeError("the target map's pattern does not cover the Picard matrix's "
-                           "(target.py's own-cell entries are missing)") from None
-    return C
+    return petsc_options.get("pc_type") == "python" and python_pc.endswith(".PicardSquared")
 
 
 def _assign(x: PETSc.Vec, X: dolfinx.fem.Function, T, target, timings) -> None:

@@ -275,7 +275,7 @@ def triplets(terms: PointTerms, beta: np.ndarray, tdofs: np.ndarray, global_dofs
 def own_cell_pattern(own: np.ndarray, tdofs: np.ndarray, global_dofs: np.ndarray, d: int = 2):
     """Explicit zeros coupling each cell's T to its own nodes.
 
-    Relied on by :func:`ufl_smooth.problem.chain_rule_matrix`: with them the pattern of
+    Relied on by :func:`ufl_smooth.chain_rule.chain_rule_matrix`: with them the pattern of
     (dF/dT) M contains the Picard matrix's, and the Jacobian is assembled in it.
     """
     nd = own.shape[1]
