@@ -34,6 +34,9 @@ G^(1/2) has conductivity A^(1/2), whose square has A's anisotropy (measured: 177
 441 GMRES iterations, 8 against 16 Newton steps, on the 3e4-cell boundary layer); G^(1/4),
 milder still, is easier for one AMG V-cycle and was better again (98 in 8 steps; with
 exact inner solves G^(1/2) beat it in the first steps). D is fitted to K_r as it was to K.
+Where the target's conductivity is anisotropic (:func:`anisotropic_metric`: graded and
+stretched grids) K_r is used from the first Newton step at any size; the LU switch below
+``DIRECT_MAX_UNKNOWNS`` still follows a slow solve.
 """
 
 import math
@@ -123,7 +126,7 @@ class PicardSquared:
     ``direct`` becomes True when a Newton solve was too slow (:meth:`next_solve`); Newton
     steps then use the lagged LU of J. Where J is too large for that, ``root_metric``
     becomes True instead: Newton steps then build K_s from the root metric
-    (:meth:`use_root_metric`).
+    (:meth:`use_root_metric`); on an anisotropic target it is True from the first step.
     """
 
     def __init__(self):

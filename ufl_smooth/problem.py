@@ -225,8 +225,9 @@ def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, 
 def _assembled_at(step: dict, X: dolfinx.fem.Function) -> bool:
     """Whether B was assembled at this X (only the first Newton Jacobian asks; all ranks)."""
     at, step["B_at"] = step["B_at"], None
-    same = at is not None and np.array_equal(at, X.x.array)
-    return X.function_space.mesh.comm.allreduce(same, op=MPI.LAND)
+    if at is None:  # (None on every rank alike)
+        return False
+    return X.function_space.mesh.comm.allreduce(np.array_equal(at, X.x.array), op=MPI.LAND)
 
 
 def choose_step(snes, iteration, policy, step, residual) -> None:
