@@ -269,3 +269,28 @@ def test_row_sums_of_a_csr_with_empty_rows():
     indptr = np.array([0, 0, 2, 2, 3, 3])
     assert np.array_equal(row_sums(indptr, np.array([1.0, 2.0, 4.0])), [0, 3, 0, 4, 0])
     assert np.array_equal(row_sums(np.array([0, 0]), np.zeros(0)), [0])
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("moved", [False, True], ids=["at-set-up", "moved"])
+def test_first_jacobian_reuses_b_only_where_it_was_assembled(moved):
+    """The first Newton Jacobian keeps the set-up's B = dF/dT only if X has not moved."""
+    import dolfinx.fem.petsc
+    from helpers import interior_perturbation
+
+    smoothing, X, bc = smoothing_problem(gallery.perturbed_square(9))
+    try:
+        x = X.x.petsc_vec.copy()
+        if moved:
+            x.array[:] += 0.01 * interior_perturbation(X, bc)[: len(x.array)]
+        smoothing.solver.computeJacobian(x, smoothing.A)
+        B = smoothing.solver.getJacobian()[2][2]["B"]
+        fresh = dolfinx.fem.petsc.assemble_matrix(smoothing.solver.getJacobian()[2][2]["dF_dT"],
+                                                  bcs=[bc])
+        fresh.assemble()
+        fresh.axpy(-1.0, B)
+        assert fresh.norm(PETSc.NormType.INFINITY) == 0.0  # B is the one at x
+        fresh.destroy()
+        x.destroy()
+    finally:
+        smoothing.destroy()
