@@ -294,3 +294,14 @@ def test_first_jacobian_reuses_b_only_where_it_was_assembled(moved):
         x.destroy()
     finally:
         smoothing.destroy()
+
+
+@pytest.mark.mpi
+def test_sliding_paper_stage_with_krylov_stores_j_and_reaches_lus_mesh():
+    """Sliding reduces J by a matrix product, so J is stored there: Krylov's mesh is LU's."""
+    mesh = gallery.perturbed_square(21, amplitude=0.2)
+    runs = [ufl_smooth.smooth(mesh, method="paper", sliding=True, linear_solver=choice,
+                              rtol=1e-10) for choice in ("krylov", "lu")]
+    assert all(r.converged for r in runs) and runs[0].linear_solver == "gmres-picard-squared"
+    krylov, lu = (nodes_by_input_index(r.mesh) for r in runs)
+    assert max_over_ranks(np.abs(krylov - lu).max()) < 1e-8

@@ -109,7 +109,8 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
             monitor(iteration, float(fnorm), nsf_history[-1], inverted)
 
     problem = SmoothingProblem(X, target_map, bcs, petsc_options_prefix=prefix,
-                               petsc_options=options.all, policy=policy)
+                               petsc_options=options.all, policy=policy,
+                               store_jacobian=sliding is not None)
     constrained = None
     try:
         problem.solver.setMonitor(record)

@@ -49,6 +49,8 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
             Picard steps, or a step policy such as
             :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step which
             Jacobian to use.
+        store_jacobian: store J even where it is only multiplied (sliding boundaries
+            reduce it by a matrix product, :mod:`ufl_smooth.sliding`).
 
     Attributes:
         A: the Jacobian operator (K + (dF/dT) M, or K when T does not depend on X).
@@ -66,6 +68,7 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         petsc_options_prefix: str,
         petsc_options: dict | None = None,
         policy=None,
+        store_jacobian: bool = False,
     ):
         mesh = X.function_space.mesh
         if target is None:
@@ -87,7 +90,7 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
             dF_dT = dolfinx.fem.form(ufl.derivative(F, T, ufl.TrialFunction(target.space)))
             self._B = dolfinx.fem.petsc.assemble_matrix(dF_dT, bcs=bcs)
             self._B.assemble()
-            if multiplied_only(petsc_options or {}, self.K):
+            if not store_jacobian and multiplied_only(petsc_options or {}, self.K):
                 self._A = chain_rule_operator(self.K, self._B, target.M)
             else:  # K's pattern for chain_rule_matrix's check (J applied: K is assembled per step)
                 dolfinx.fem.petsc.assemble_matrix(self.K, self.J, bcs=bcs)
