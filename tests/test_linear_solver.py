@@ -135,7 +135,10 @@ def dome(n: int):
 
 @pytest.mark.mpi
 def test_slow_krylov_switches_to_lagged_lu_and_reaches_lus_mesh(monkeypatch):
-    """On the graded dome K^-1 K^-1 is slow: the PC switches to the LU of J, same mesh as LU."""
+    """On the graded dome K^-1 K^-1 is slow: the PC switches to the LU of J, same mesh as LU.
+
+    (The root metric, which the anisotropy rule would take here from the first step, is off.)
+    """
     factorizations = []
     original = preconditioner.PicardSquared._set_up_direct
 
@@ -145,7 +148,8 @@ def test_slow_krylov_switches_to_lagged_lu_and_reaches_lus_mesh(monkeypatch):
 
     monkeypatch.setattr(preconditioner.PicardSquared, "_set_up_direct", counted)
     mesh = dome(101)
-    results = [ufl_smooth.smooth(mesh, method="paper", linear_solver=choice, rtol=1e-10)
+    results = [ufl_smooth.smooth(mesh, method="paper", linear_solver=choice, rtol=1e-10,
+                                 petsc_options={"pc_picard_root_metric": False})
                for choice in ("lu", "krylov")]
     assert all(r.converged for r in results)
     assert factorizations and factorizations[0]  # switched, and factored J first
@@ -227,6 +231,15 @@ def test_chain_rule_operator_is_the_stored_jacobian(build):
         stored, applied = J.getDiagonal(), operator.getDiagonal()
         assert max_over_ranks(np.abs(applied.array - stored.array).max()) < 1e-12 * (
             max_over_ranks(np.abs(stored.array).max()))
+        # the PC's stored copy for its LU (new, then refilled in place): J's own entries
+        built = operator.getPythonContext().stored()
+        for C in (built, operator.getPythonContext().stored(built)):
+            difference = C.copy()
+            difference.axpy(-1.0, J, PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+            assert difference.norm(PETSc.NormType.INFINITY) <= 1e-14 * J.norm(
+                PETSc.NormType.INFINITY)
+            difference.destroy()
+        built.destroy()
     finally:
         operator.destroy()
         smoothing.destroy()
@@ -256,3 +269,39 @@ def test_row_sums_of_a_csr_with_empty_rows():
     indptr = np.array([0, 0, 2, 2, 3, 3])
     assert np.array_equal(row_sums(indptr, np.array([1.0, 2.0, 4.0])), [0, 3, 0, 4, 0])
     assert np.array_equal(row_sums(np.array([0, 0]), np.zeros(0)), [0])
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("moved", [False, True], ids=["at-set-up", "moved"])
+def test_first_jacobian_reuses_b_only_where_it_was_assembled(moved):
+    """The first Newton Jacobian keeps the set-up's B = dF/dT only if X has not moved."""
+    import dolfinx.fem.petsc
+    from helpers import interior_perturbation
+
+    smoothing, X, bc = smoothing_problem(gallery.perturbed_square(9))
+    try:
+        x = X.x.petsc_vec.copy()
+        if moved:
+            x.array[:] += 0.01 * interior_perturbation(X, bc)[: len(x.array)]
+        smoothing.solver.computeJacobian(x, smoothing.A)
+        B = smoothing.solver.getJacobian()[2][2]["B"]
+        fresh = dolfinx.fem.petsc.assemble_matrix(smoothing.solver.getJacobian()[2][2]["dF_dT"],
+                                                  bcs=[bc])
+        fresh.assemble()
+        fresh.axpy(-1.0, B)
+        assert fresh.norm(PETSc.NormType.INFINITY) == 0.0  # B is the one at x
+        fresh.destroy()
+        x.destroy()
+    finally:
+        smoothing.destroy()
+
+
+@pytest.mark.mpi
+def test_sliding_paper_stage_with_krylov_stores_j_and_reaches_lus_mesh():
+    """Sliding reduces J by a matrix product, so J is stored there: Krylov's mesh is LU's."""
+    mesh = gallery.perturbed_square(21, amplitude=0.2)
+    runs = [ufl_smooth.smooth(mesh, method="paper", sliding=True, linear_solver=choice,
+                              rtol=1e-10) for choice in ("krylov", "lu")]
+    assert all(r.converged for r in runs) and runs[0].linear_solver == "gmres-picard-squared"
+    krylov, lu = (nodes_by_input_index(r.mesh) for r in runs)
+    assert max_over_ranks(np.abs(krylov - lu).max()) < 1e-8

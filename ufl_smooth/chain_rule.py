@@ -3,49 +3,37 @@
 B = dF/dT (rows: node dofs, columns: target entries) and M = dT/dX (the target map) are
 stored anyway; their product C = B M is the largest matrix of a run (41 nonzeros per row on
 Q1 against K's 18) and PETSc keeps the product's work structures beside it. Where J is only
-multiplied (GMRES with :class:`~ufl_smooth.preconditioner.PicardSquared`, which never
-factors it above ``DIRECT_MAX_UNKNOWNS``), :class:`ChainRuleOperator` applies
-J v = K v + B (M v) instead. The preconditioner's scaling needs diag(J) = diag(K) +
-diag(B M), with diag(B M)_i = sum_k B_ik M_ki: the M_ki at B's nonzero positions are taken
-from M's transpose once (M is constant) and kept as one array beside B's values.
+multiplied (GMRES with :class:`~ufl_smooth.preconditioner.PicardSquared`),
+:class:`ChainRuleOperator` applies J v = K v + B (M v) instead; the PC forms B M + K
+(:meth:`ChainRuleOperator.stored`) only at the Newton steps where it factors J (at most
+``DIRECT_MAX_UNKNOWNS`` rows, every ``LU_LAG`` steps after a slow solve). The
+preconditioner's scaling needs diag(J) = diag(K) + diag(B M), with diag(B M)_i =
+sum_k B_ik M_ki: the M_ki at B's nonzero positions are taken from M's transpose once (M is
+constant) and kept as one array beside B's values.
 """
 
 import numpy as np
 from petsc4py import PETSc
 
-CHUNK_ROWS = 65_536  # rows aligned at a time: bounds the work arrays (int64 keys)
-
-
-def _row_keys(indptr, columns, lo: int, hi: int, width: int) -> np.ndarray:
-    """Keys (row - lo) * width + column of the nonzeros of rows lo..hi-1 of a CSR."""
-    rows = np.repeat(np.arange(hi - lo, dtype=np.int64), np.diff(indptr[lo:hi + 1]))
-    return rows * width + columns[indptr[lo]:indptr[hi]]
-
 
 def aligned_transpose(B: PETSc.Mat, M: PETSc.Mat) -> np.ndarray:
-    """M_ki at each of B's owned nonzeros (i, k), in B's CSR order (0 where M has none)."""
+    """M_ki at each of B's owned nonzeros (i, k), in B's CSR order (0 where M has none).
+
+    M's transpose is added into a zero copy of B's pattern that refuses new nonzeros, so
+    PETSc drops the entries outside it (a C loop; a numpy key search took 3 to 4 times as long
+    at 1e5 cells, same values).
+    """
     # rows: the node dofs, laid out as B's rows (a new Mat: without one petsc4py transposes M
     # in place)
     MT = M.transpose(PETSc.Mat())
+    W = B.duplicate(copy=False)
     try:
-        indptr_b, columns_b, _ = B.getValuesCSR()
-        indptr_t, columns_t, values_t = MT.getValuesCSR()
+        W.setOption(PETSc.Mat.Option.NEW_NONZERO_LOCATIONS, False)
+        W.axpy(1.0, MT, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        _, _, aligned = W.getValuesCSR()
     finally:
         MT.destroy()
-    width = B.getSize()[1]
-    aligned = np.zeros(len(columns_b))
-    for lo in range(0, len(indptr_b) - 1, CHUNK_ROWS):
-        hi = min(lo + CHUNK_ROWS, len(indptr_b) - 1)
-        keys_t = _row_keys(indptr_t, columns_t, lo, hi, width)
-        if not len(keys_t):
-            continue
-        order = np.argsort(keys_t, kind="stable")
-        keys_t = keys_t[order]
-        keys_b = _row_keys(indptr_b, columns_b, lo, hi, width)
-        at = np.minimum(np.searchsorted(keys_t, keys_b), len(keys_t) - 1)
-        found = keys_t[at] == keys_b
-        values = values_t[indptr_t[lo]:indptr_t[hi]][order]
-        aligned[indptr_b[lo]:indptr_b[hi]] = np.where(found, values[at], 0.0)
+        W.destroy()
     return aligned
 
 
@@ -56,6 +44,24 @@ def row_sums(indptr: np.ndarray, values: np.ndarray) -> np.ndarray:
     if len(starts):
         sums[indptr[:-1] < indptr[1:]] = np.add.reduceat(values, starts)
     return sums
+
+
+def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
+    """C = B M, the storage of the Jacobian J = C + K.
+
+    The target map M couples every cell's T to the cell's own nodes (explicit zeros where the
+    rule does not), so C's pattern contains K's and J is assembled in C without a union copy.
+    Checked here: C refuses new nonzeros, so adding K fails if the invariant is broken.
+    """
+    C = B.matMult(M)
+    C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+    try:  # (with 0.0 PETSc skips the addition; C's values are overwritten at every Jacobian)
+        C.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+    except PETSc.Error:
+        C.destroy()
+        raise RuntimeError("the target map's pattern does not cover the Picard matrix's "
+                           "(target.py's own-cell entries are missing)") from None
+    return C
 
 
 class ChainRuleOperator:
@@ -93,6 +99,14 @@ class ChainRuleOperator:
             indptr, _, values = self.B.getValuesCSR()  # a copy: multiplied in place
             values *= self._m_at_b
             d.array[:] += row_sums(indptr, values)
+
+    def stored(self, C: PETSc.Mat | None = None) -> PETSc.Mat:
+        """J = B M + K stored (for a factorisation): a new matrix, or into C's storage."""
+        if C is None:
+            return chain_rule_matrix(self.B, self.M, self.K)
+        self.B.matMult(self.M, result=C)
+        C.axpy(1.0, self.K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+        return C
 
     def destroy(self, mat: PETSc.Mat) -> None:  # noqa: D102
         self._t.destroy()

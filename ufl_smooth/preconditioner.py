@@ -34,10 +34,14 @@ G^(1/2) has conductivity A^(1/2), whose square has A's anisotropy (measured: 177
 441 GMRES iterations, 8 against 16 Newton steps, on the 3e4-cell boundary layer); G^(1/4),
 milder still, is easier for one AMG V-cycle and was better again (98 in 8 steps; with
 exact inner solves G^(1/2) beat it in the first steps). D is fitted to K_r as it was to K.
+Where the target's conductivity is anisotropic (:func:`anisotropic_metric`: graded and
+stretched grids) K_r is used from the first Newton step at any size; the LU switch below
+``DIRECT_MAX_UNKNOWNS`` still follows a slow solve.
 """
 
 import math
 
+import basix
 import dolfinx.fem.petsc
 import numpy as np
 import ufl
@@ -69,6 +73,17 @@ DIRECT_MAX_UNKNOWNS = 250_000  # measured up to 2e5 (1e5 Q1 cells); LU memory gr
 # 282 in 10, G itself 441 in 16 (mostly at the cap), G^0 = I 19 steps at the cap.
 METRIC_ROOTS = 2
 
+# The root metric from the first Newton step where the target's conductivity A is anisotropic:
+# more than ROOT_METRIC_SHARE of the cells with an eigenvalue ratio of A above
+# ROOT_METRIC_ANISOTROPY. There K D^-1 K (anisotropy A^2) is far from J (A), and the root
+# metric saves more GMRES iterations than its extra assembly per Newton step costs; where A is
+# nearly isotropic the two agree and the assembly is wasted. Measured at 3e4 and 1e5 cells
+# (``benchmarks/bench_root_metric.py``, DECISIONS.md): the 90th percentile of the ratio is
+# 29 (dome), 6,900 (boundary layer), 9.1 (engine) where the root metric from the first step
+# was faster than the LU switch, 1.4 (holes) and 1.3 (perturbed) where it was slower.
+ROOT_METRIC_ANISOTROPY = 3.5
+ROOT_METRIC_SHARE = 0.1
+
 
 def root_metric_picard_form(X, G, degree: int):
     """The Picard matrix of Eq. 33 with the metric G replaced by G^(1/2^METRIC_ROOTS).
@@ -84,6 +99,25 @@ def root_metric_picard_form(X, G, degree: int):
     return dolfinx.fem.form(ufl.derivative(F, X))
 
 
+def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh) -> bool:
+    """Whether the conductivity of G is anisotropic enough for the root metric (all ranks).
+
+    G is evaluated at each owned cell's midpoint (the neighbour targets' G is constant per
+    cell); the eigenvalue ratio of A = sqrt(det G) G^-1 is that of G. False in 3D.
+    """
+    if G.ufl_shape != (2, 2):
+        return False
+    midpoint = basix.geometry(mesh.basix_cell()).mean(axis=0, keepdims=True)
+    cells = np.arange(mesh.topology.index_map(2).size_local, dtype=np.int32)
+    g = dolfinx.fem.Expression(G, midpoint).eval(mesh, cells).reshape(-1, 4)
+    trace, det = g[:, 0] + g[:, 3], g[:, 0] * g[:, 3] - g[:, 1] * g[:, 2]
+    gap = np.sqrt(np.maximum(trace**2 - 4 * det, 0.0))
+    # ratio > r  <=>  (tr + gap) > r (tr - gap), with tr - gap >= 0 the smaller eigenvalue x 2
+    anisotropic = trace + gap > ROOT_METRIC_ANISOTROPY * (trace - gap)
+    counts = mesh.comm.allreduce(np.array([np.count_nonzero(anisotropic), len(cells)]))
+    return counts[0] > ROOT_METRIC_SHARE * counts[1]
+
+
 class PicardSquared:
     """PETSc python PC: ``K_s^-1 D K_s^-1`` per coordinate component (``K_s^-1`` unsquared).
 
@@ -92,7 +126,7 @@ class PicardSquared:
     ``direct`` becomes True when a Newton solve was too slow (:meth:`next_solve`); Newton
     steps then use the lagged LU of J. Where J is too large for that, ``root_metric``
     becomes True instead: Newton steps then build K_s from the root metric
-    (:meth:`use_root_metric`).
+    (:meth:`use_root_metric`); on an anisotropic target it is True from the first step.
     """
 
     def __init__(self):
@@ -113,14 +147,19 @@ class PicardSquared:
         self._make_root_form = None
         self._root_bcs = None
         self._K_root = None
+        self._root_first_step = False
+        self._J_stored = None  # J = K + B M for the LU where J is only applied
 
-    def use_root_metric(self, make_form, bcs: list) -> None:
+    def use_root_metric(self, make_form, bcs: list, first_step: bool = False) -> None:
         """Newton steps' K_s may come from the form ``make_form()`` returns, not from K.
 
         ``make_form`` (:func:`root_metric_picard_form` of the problem) is called when the
-        root metric is first needed; if it returns None, K is used throughout.
+        root metric is first needed; if it returns None, K is used throughout. With
+        ``first_step`` (:func:`anisotropic_metric`) the root metric is used from the first
+        Newton step unless option ``pc_picard_root_metric`` is false.
         """
         self._make_root_form, self._root_bcs = make_form, bcs
+        self._root_first_step = first_step
 
     def _has_root_metric(self) -> bool:
         return self._root_form is not None or self._make_root_form is not None
@@ -174,9 +213,12 @@ class PicardSquared:
             self._lu.getPC().setType("lu")
             self._lu.getPC().setFactorSolverType("mumps")
             self._lu.setFromOptions()
-            self._lu.setOperators(J)
             self._since_factor = LU_LAG
         refactor = self._since_factor >= LU_LAG
+        if refactor:  # an applied J (chain_rule.ChainRuleOperator) is stored for the LU
+            if J.getType() == PETSc.Mat.Type.PYTHON:
+                J = self._J_stored = J.getPythonContext().stored(self._J_stored)
+            self._lu.setOperators(J)
         self._lu.getPC().setReusePreconditioner(not refactor)
         self._lu.setUp()
         self._since_factor = 1 if refactor else self._since_factor + 1
@@ -200,7 +242,8 @@ class PicardSquared:
                                                    INNER_DEFAULTS.items()
                                                    if not given.hasName(key)})
             self._work = K.createVecLeft()
-            if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric", False):
+            if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric",
+                                                            self._root_first_step):
                 self.root_metric = self._has_root_metric()  # from the first Newton step
         if self.direct and self.squared:
             self._set_up_direct(pc)
@@ -259,7 +302,8 @@ class PicardSquared:
 
     def destroy(self, pc: PETSc.PC) -> None:
         """Free the inner solver and its matrix."""
-        for obj in [self._inner, self._lu, self._K_s, self._K_root, self._work, self._scale,
+        for obj in [self._inner, self._lu, self._K_s, self._K_root, self._J_stored, self._work,
+                    self._scale,
                     *(self._components or [])]:
             if obj is not None:
                 obj.destroy()

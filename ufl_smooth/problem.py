@@ -17,14 +17,20 @@ import time
 
 import dolfinx
 import dolfinx.fem.petsc
+import numpy as np
 import ufl
+from mpi4py import MPI
 from petsc4py import PETSc
 
-from ufl_smooth import forcing, preconditioner
-from ufl_smooth.chain_rule import chain_rule_operator
+from ufl_smooth import forcing
+from ufl_smooth.chain_rule import chain_rule_matrix, chain_rule_operator
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
 from ufl_smooth.options import OptionsScope
-from ufl_smooth.preconditioner import PicardSquared, root_metric_picard_form
+from ufl_smooth.preconditioner import (
+    PicardSquared,
+    anisotropic_metric,
+    root_metric_picard_form,
+)
 from ufl_smooth.target import TargetMap, current_metric
 
 
@@ -43,6 +49,8 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
             Picard steps, or a step policy such as
             :class:`~ufl_smooth.strategy.PicardNewtonSwitch`, asked before every step which
             Jacobian to use.
+        store_jacobian: store J even where it is only multiplied (sliding boundaries
+            reduce it by a matrix product, :mod:`ufl_smooth.sliding`).
 
     Attributes:
         A: the Jacobian operator (K + (dF/dT) M, or K when T does not depend on X).
@@ -60,6 +68,7 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         petsc_options_prefix: str,
         petsc_options: dict | None = None,
         policy=None,
+        store_jacobian: bool = False,
     ):
         mesh = X.function_space.mesh
         if target is None:
@@ -81,13 +90,15 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
             dF_dT = dolfinx.fem.form(ufl.derivative(F, T, ufl.TrialFunction(target.space)))
             self._B = dolfinx.fem.petsc.assemble_matrix(dF_dT, bcs=bcs)
             self._B.assemble()
-            dolfinx.fem.petsc.assemble_matrix(self.K, self.J, bcs=bcs)  # its pattern, for the check
-            self.K.assemble()
-            if multiplied_only(petsc_options or {}, self.K):
+            if not store_jacobian and multiplied_only(petsc_options or {}, self.K):
                 self._A = chain_rule_operator(self.K, self._B, target.M)
-            else:
+            else:  # K's pattern for chain_rule_matrix's check (J applied: K is assembled per step)
+                dolfinx.fem.petsc.assemble_matrix(self.K, self.J, bcs=bcs)
+                self.K.assemble()
                 self._A = chain_rule_matrix(self._B, target.M, self.K)
-        step = {"mode": policy if policy in ("newton", "picard") else "newton", "pc": None}
+        # B as assembled here, at X: the first Newton Jacobian at the same X reuses it
+        step = {"mode": policy if policy in ("newton", "picard") else "newton", "pc": None,
+                "B_at": X.x.array.copy() if chain else None}
         context = {"X": X, "T": T, "target": target, "bcs": bcs, "timings": self.timings}
         self.solver.setFunction(assemble_residual, self.b, kargs=context | {"F": self.F})
         jacobian = context | {"K_form": self.J, "dF_dT": dF_dT if chain else None, "B": self._B,
@@ -107,7 +118,8 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
             step["pc"] = pc.getPythonContext()
             if chain:  # its Newton steps' Picard solves use a root of the metric
-                step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs)
+                step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs,
+                                           first_step=anisotropic_metric(G, mesh))
             self.solver.setJacobian(assemble_jacobian, self.A, self.K, kargs=jacobian)
 
     @property
@@ -148,30 +160,11 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
 def multiplied_only(petsc_options: dict, K: PETSc.Mat) -> bool:
     """Whether J is only multiplied, so it need not be stored (:mod:`ufl_smooth.chain_rule`).
 
-    So it is with GMRES and PicardSquared on more unknowns than the PC would ever factor
-    (``preconditioner.DIRECT_MAX_UNKNOWNS``).
+    So it is with GMRES and PicardSquared, which builds a stored J itself when it factors one
+    (:meth:`~ufl_smooth.preconditioner.PicardSquared.next_solve`).
     """
     python_pc = str(petsc_options.get("pc_python_type", ""))
-    return (petsc_options.get("pc_type") == "python" and python_pc.endswith(".PicardSquared")
-            and K.getSize()[0] > preconditioner.DIRECT_MAX_UNKNOWNS)
-
-
-def chain_rule_matrix(B: PETSc.Mat, M: PETSc.Mat, K: PETSc.Mat) -> PETSc.Mat:
-    """C = B M, the storage of the Jacobian J = C + K.
-
-    The target map M couples every cell's T to the cell's own nodes (explicit zeros where the
-    rule does not), so C's pattern contains K's and J is assembled in C without a union copy.
-    Checked here: C refuses new nonzeros, so adding K fails if the invariant is broken.
-    """
-    C = B.matMult(M)
-    C.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
-    try:  # (with 0.0 PETSc skips the addition; C's values are overwritten at every Jacobian)
-        C.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
-    except PETSc.Error:
-        C.destroy()
-        raise RuntimeError("the target map's pattern does not cover the Picard matrix's "
-                           "(target.py's own-cell entries are missing)") from None
-    return C
+    return petsc_options.get("pc_type") == "python" and python_pc.endswith(".PicardSquared")
 
 
 def _assign(x: PETSc.Vec, X: dolfinx.fem.Function, T, target, timings) -> None:
@@ -216,7 +209,7 @@ def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, 
     if dF_dT is None:
         return
     start = time.perf_counter()
-    if newton:
+    if newton and not _assembled_at(step, X):
         B.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(B, dF_dT, bcs=bcs)
         B.assemble()
@@ -230,6 +223,14 @@ def assemble_jacobian(snes, x, A, P, X, T, target, bcs, timings, K_form, dF_dT, 
         A.axpy(1.0, K, PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
         A.assemble()
     timings["chain_rule"] += time.perf_counter() - start
+
+
+def _assembled_at(step: dict, X: dolfinx.fem.Function) -> bool:
+    """Whether B was assembled at this X (only the first Newton Jacobian asks; all ranks)."""
+    at, step["B_at"] = step["B_at"], None
+    if at is None:  # (None on every rank alike)
+        return False
+    return X.function_space.mesh.comm.allreduce(np.array_equal(at, X.x.array), op=MPI.LAND)
 
 
 def choose_step(snes, iteration, policy, step, residual) -> None:
