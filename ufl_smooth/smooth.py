@@ -27,6 +27,7 @@ import dolfinx
 import numpy as np
 from mpi4py import MPI
 
+from ufl_smooth import local_polish
 from ufl_smooth.contract import RTOL, MeshQuality, QualityMeter, improved, shortfalls
 from ufl_smooth.coordinates import (
     boundary_condition,
@@ -279,8 +280,10 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             if not contract or not shortfalls(figures, before):
                 return run, stages, figures
             continue
-        record = improve_stage(X, polish_bcs, orientation, p=POLISH_P, rtol=POLISH_RTOL,
-                               petsc_options_prefix=f"{prefix}improve_", **polish_options)
+        record = local_polish.polish(improve_stage, X, polish_bcs, orientation,
+                                     before_worst=before.worst_shape, p=POLISH_P,
+                                     rtol=POLISH_RTOL, petsc_options_prefix=f"{prefix}improve_",
+                                     **polish_options)
         figures = meter()
         # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315);
         # from the input, the back-off below keeps what it can.
@@ -289,7 +292,8 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         if undone:
             X.x.array[:], figures = start_x, start_figures
         stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone,
-                             exponents=record.exponents, **slid))
+                             exponents=record.exponents, **slid,
+                             **local_polish.region_of(record)))
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
     if sliding is None:  # one cell type or a mixed field
