@@ -26,12 +26,13 @@ LOCAL_FROM_CELLS = 20_000
 
 
 def poor_region(X: dolfinx.fem.Function, orientation: np.ndarray, threshold: float,
-                rings: int = RINGS) -> np.ndarray:
+                rings: int | None = None) -> np.ndarray:
     """Local cells (owned and ghost) with a shape below ``threshold``, and ``rings`` rings.
 
     A ring is every cell sharing a node with the region; the marks are summed over the ranks
     sharing a node, so every rank holds the same region on its ghost cells as their owners.
     """
+    rings = RINGS if rings is None else rings
     V = X.function_space
     mesh, bs = V.mesh, V.dofmap.bs
     owned = mesh.topology.index_map(mesh.topology.dim).size_local
