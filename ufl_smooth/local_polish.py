@@ -141,7 +141,7 @@ def polish(improve_stage, X, bcs: list, orientation, *, before_worst: float | No
     cells = poor_region(X, orientation, threshold)
     owned = mesh.topology.index_map(mesh.topology.dim).size_local
     size = mesh.comm.allreduce(int(np.count_nonzero(cells < owned)), op=MPI.SUM)
-    if size > MOST_OF_THE_MESH * num_cells:
+    if size == 0 or size > MOST_OF_THE_MESH * num_cells:  # none: every cell is ideal
         return improve_stage(X, bcs, orientation, **options)
     return polish_region(improve_stage, X, bcs, orientation, cells, **options)
 
