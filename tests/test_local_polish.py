@@ -122,8 +122,7 @@ def test_serial_equals_parallel(cell, order):
 @pytest.mark.mpi
 @pytest.mark.parametrize(("cell", "order"), CASES)
 def test_the_robust_default_with_the_local_polish_keeps_the_contract(cell, order, monkeypatch):
-    """Forced local (any size), ``smooth`` is valid and no worse, and polishes a region."""
-    monkeypatch.setattr(local_polish, "LOCAL_FROM_CELLS", 0)
+    """With ``polish="local"``, ``smooth`` is valid and no worse, and polishes a region."""
     monkeypatch.setattr(local_polish, "MOST_OF_THE_MESH", 1.0)
     monkeypatch.setattr(local_polish, "RINGS", 1)
     mesh = (gallery.half_annulus(21, 9, order=order) if cell == "quadrilateral"
@@ -133,7 +132,7 @@ def test_the_robust_default_with_the_local_polish_keeps_the_contract(cell, order
     before = QualityMeter(X, orientation)()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ufl_smooth.SmoothingWarning)
-        result = ufl_smooth.smooth(mesh)
+        result = ufl_smooth.smooth(mesh, polish="local")
     after = QualityMeter(result.coordinates, orientation)()
     assert after.inverted_cells == 0 and not shortfalls(after, before)
     polish = [s for s in result.stages if s["stage"] == "polish from the result"]
@@ -141,8 +140,8 @@ def test_the_robust_default_with_the_local_polish_keeps_the_contract(cell, order
 
 
 @pytest.mark.mpi
-def test_small_meshes_and_large_regions_are_polished_globally(monkeypatch):
-    """Below LOCAL_FROM_CELLS, or with a region of most of the mesh, the polish is global."""
+def test_the_global_polish_unless_asked_and_where_the_region_is_most_of_the_mesh(monkeypatch):
+    """``local=False``, or a region of most of the mesh, or none (ideal cells): global."""
     X, orientation = perturbed("quadrilateral", 1)
     calls = []
 
@@ -151,15 +150,19 @@ def test_small_meshes_and_large_regions_are_polished_globally(monkeypatch):
         return improve(X_, bcs, orientation_, **options)
 
     bcs = [boundary_condition(X)]
-    local_polish.polish(fake_polish, X, bcs, orientation, **OPTIONS)
-    monkeypatch.setattr(local_polish, "LOCAL_FROM_CELLS", 0)
-    monkeypatch.setattr(local_polish, "MOST_OF_THE_MESH", 0.0)
-    local_polish.polish(fake_polish, X, bcs, orientation, **OPTIONS)
+    local_polish.polish(fake_polish, X, bcs, orientation, local=False, **OPTIONS)
     monkeypatch.setattr(local_polish, "MOST_OF_THE_MESH", 1.0)
     local_polish.polish(fake_polish, X, bcs, orientation, **OPTIONS)  # X is ideal now
     Y, orientation = perturbed("quadrilateral", 1)
     local_polish.polish(fake_polish, Y, [boundary_condition(Y)], orientation, **OPTIONS)
-    assert calls[2] is X and calls[3] is not Y
+    monkeypatch.setattr(local_polish, "MOST_OF_THE_MESH", 0.0)
+    local_polish.polish(fake_polish, Y, [boundary_condition(Y)], orientation, **OPTIONS)
+    assert calls[0] is X and calls[1] is X and calls[2] is not Y and calls[3] is Y
+
+
+def test_an_unknown_polish_is_refused():
+    with pytest.raises(ValueError, match="unknown polish"):
+        ufl_smooth.smooth(gallery.uniform_square(3), polish="nowhere")
 
 
 @pytest.mark.mpi

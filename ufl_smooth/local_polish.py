@@ -21,8 +21,8 @@ POOR_FRACTION = 0.25
 RINGS = 3
 # A region of more than this fraction of the cells is polished globally (no gain to expect).
 MOST_OF_THE_MESH = 0.5
-# Meshes of fewer cells are polished globally (the corpus table stays as it is).
-LOCAL_FROM_CELLS = 20_000
+# smooth(polish=...): the whole mesh (the default) or the region around the poor cells.
+POLISHES = ("global", "local")
 
 
 def poor_region(X: dolfinx.fem.Function, orientation: np.ndarray, threshold: float,
@@ -118,21 +118,20 @@ def polish_region(polish, X: dolfinx.fem.Function, bcs: list, orientation: np.nd
     return record
 
 
-def polish(improve_stage, X, bcs: list, orientation, *, before_worst: float | None = None,
-           **options):
+def polish(improve_stage, X, bcs: list, orientation, *, local: bool = True,
+           before_worst: float | None = None, **options):
     """The robust default's polish: of the region around the poor cells, or of the mesh.
 
-    Local on a single cell type mesh (X a Function, no sliding boundary) of at least
-    ``LOCAL_FROM_CELLS`` cells whose region is at most ``MOST_OF_THE_MESH`` of it; the
-    threshold is tied to X's worst cell, and is at least the input's worst ``before_worst``
-    (a cell below it must move for the contract). Otherwise ``improve_stage`` on the mesh.
+    Local (with ``local``) on a single cell type mesh (X a Function, no sliding boundary)
+    whose region is at most ``MOST_OF_THE_MESH`` of it; the threshold is tied to X's worst
+    cell, and is at least the input's worst ``before_worst`` (a cell below it must move for
+    the contract). Otherwise ``improve_stage`` on the whole mesh.
     """
-    if not isinstance(X, dolfinx.fem.Function) or options.get("sliding") is not None:
+    if (not local or not isinstance(X, dolfinx.fem.Function)
+            or options.get("sliding") is not None):
         return improve_stage(X, bcs, orientation, **options)
     mesh = X.function_space.mesh
     num_cells = mesh.topology.index_map(mesh.topology.dim).size_global
-    if num_cells < LOCAL_FROM_CELLS:
-        return improve_stage(X, bcs, orientation, **options)
     shapes = worst_shapes(X, orientation)
     worst = mesh.comm.allreduce(shapes.min(initial=np.inf), op=MPI.MIN)
     threshold = worst + POOR_FRACTION * (1.0 - worst)

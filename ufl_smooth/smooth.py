@@ -230,7 +230,7 @@ def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> d
 def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,
             harmonic: dict | None, prefix: str,
             energies: tuple = (ROBUST_UNTANGLE, ROBUST_POLISH),
-            sliding: SlidingBoundary | None = None,
+            sliding: SlidingBoundary | None = None, polish: str = "global",
             ) -> tuple[HarmonicRun | None, list, MeshQuality]:
     """Stages 1-4 of the robust method (module docstring); X holds the result.
 
@@ -238,8 +238,9 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     (``ufl_smooth.mixed_energy``'s and ``mixed_harmonic``'s for a mixed mesh, whose X is a
     ``MixedField``); ``harmonic=None`` skips the paper's stage.
     With ``sliding``, the polish and the back-off move the boundary nodes along the boundary
-    (the untangling and the paper's stage hold them). Returns the paper's run (``None`` if
-    untangling failed or it was skipped), the stages and X's figures.
+    (the untangling and the paper's stage hold them). ``polish="local"``: the polish of a
+    region around the poor cells only (:mod:`ufl_smooth.local_polish`). Returns the paper's
+    run (``None`` if untangling failed or it was skipped), the stages and X's figures.
     """
     untangle_stage, improve_stage, *paper = energies  # a third: the paper's stage's solver
     paper_stage = paper[0] if paper else solve_harmonic
@@ -281,6 +282,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                 return run, stages, figures
             continue
         record = local_polish.polish(improve_stage, X, polish_bcs, orientation,
+                                     local=polish == "local",
                                      before_worst=before.worst_shape, p=POLISH_P,
                                      rtol=POLISH_RTOL, petsc_options_prefix=f"{prefix}improve_",
                                      **polish_options)
@@ -454,6 +456,7 @@ def smooth(
     monitor: Callable[[int, float, float, int], None] | None = None,
     strict: bool = False,
     boundary: str | None = None,
+    polish: str = "global",
 ) -> SmoothResult:
     """Smooth and untangle a 2D or 3D mesh: Hansen et al.'s method with a robust quality layer.
 
@@ -498,6 +501,10 @@ def smooth(
         strict: raise :class:`SmoothingError` when the run fails; otherwise a
             :class:`SmoothingWarning` is warned and the result says ``converged=False``.
         boundary: the old name of ``ghost`` (deprecated).
+        polish: ``global`` (the robust default's polish moves every node) or ``local`` (only
+            a region around the poor cells, :mod:`ufl_smooth.local_polish`: faster on large
+            grids, but a lower worst cell where the global polish gains by moving the whole
+            mesh; one cell type, no sliding boundary, else global).
     """
     start = time.perf_counter()
     if _is_mixed(mesh):  # triangles and quadrilaterals: ufl_smooth.mixed_smooth
@@ -519,6 +526,9 @@ def smooth(
     mesh = planar_mesh(mesh)
     check_mesh(mesh)
     check_arguments(method, solver, rtol, max_it)
+    if polish not in local_polish.POLISHES:
+        raise ValueError(f"unknown polish {polish!r}; choose from "
+                         f"{', '.join(local_polish.POLISHES)}")
     check_sliding(sliding, facet_tags, mesh.topology.dim)
     sliding = bool(sliding) if isinstance(sliding, bool | np.bool_) else tuple(sliding)
     ghost = resolve_ghost(ghost)
@@ -548,7 +558,8 @@ def smooth(
         stages, after = [], meter()
     else:
         run, stages, after = _robust(X, bcs, orientation, meter, before, x_input, contract,
-                                     harmonic, petsc_options_prefix, sliding=slide)
+                                     harmonic, petsc_options_prefix, sliding=slide,
+                                     polish=polish)
     result = finish_run(
         SmoothResult, X, x_input, run, stages, before, after, contract=contract, method=method,
         strict=strict, start=start, comm=mesh.comm, target=str(target), ghost=ghost,
