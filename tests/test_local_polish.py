@@ -170,7 +170,8 @@ def test_a_rank_without_region_cells_takes_part():
     """A region of rank 0's poor cells only: no rank hangs, only its interior moves."""
     X, orientation = perturbed("triangle", 2)
     cells = poor_cells(X, orientation)
-    cells = cells if MPI.COMM_WORLD.rank == 0 else cells[:0]
+    owned = X.function_space.mesh.topology.index_map(2).size_local
+    cells = cells[cells < owned] if MPI.COMM_WORLD.rank == 0 else cells[:0]  # no ghost cells
     x0, inside = X.x.array.copy(), interior(X, orientation, cells)
     record = local_polish.polish_region(improve, X, [boundary_condition(X)], orientation,
                                         cells, **OPTIONS)

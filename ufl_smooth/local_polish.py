@@ -13,6 +13,7 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.coordinates import boundary_dofs, coordinate_function
+from ufl_smooth.parallel import any_rank
 from ufl_smooth.quality import worst_shapes
 
 # A cell is poor if its shape is below worst + POOR_FRACTION (1 - worst), worst the mesh's
@@ -59,7 +60,10 @@ class Region:
 
     ``X_sub`` lives on the submesh's coordinate element; a sub cell's dofs are its parent
     cell's in the same order (the submesh keeps each cell's node order), so ``parent_dofs``
-    maps every local entry of ``X_sub.x.array`` to its entry of ``X.x.array``.
+    maps every local entry of ``X_sub.x.array`` to its entry of ``X.x.array``. ``cells``
+    are local cells; a ghost cell only where its owner passes it too (dolfinx refuses an
+    owner change), as :func:`poor_region` gives them. A rank without region cells takes its
+    first cell (alone in the submesh, all its nodes are on the submesh's boundary: held).
     """
 
     def __init__(self, X: dolfinx.fem.Function, orientation: np.ndarray, cells: np.ndarray):
@@ -67,6 +71,8 @@ class Region:
         mesh, bs = V.mesh, V.dofmap.bs
         tdim = mesh.topology.dim
         self.X = X
+        if len(cells) == 0:  # the energies need a cell on every rank: one, all its nodes held
+            cells = np.zeros(1, dtype=np.int32)
         self.submesh, cell_map, _, _ = dolfinx.mesh.create_submesh(mesh, tdim, cells)
         self.X_sub = coordinate_function(self.submesh)
         V_sub = self.X_sub.function_space
@@ -140,7 +146,8 @@ def polish(improve_stage, X, bcs: list, orientation, *, local: bool = True,
     cells = poor_region(X, orientation, threshold)
     owned = mesh.topology.index_map(mesh.topology.dim).size_local
     size = mesh.comm.allreduce(int(np.count_nonzero(cells < owned)), op=MPI.SUM)
-    if size == 0 or size > MOST_OF_THE_MESH * num_cells:  # none: every cell is ideal
+    no_cells = any_rank(mesh.comm, owned == 0)  # a rank with no cell to stand in (Region)
+    if no_cells or size == 0 or size > MOST_OF_THE_MESH * num_cells:  # none: all ideal
         return improve_stage(X, bcs, orientation, **options)
     return polish_region(improve_stage, X, bcs, orientation, cells, **options)
 

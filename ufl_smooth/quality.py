@@ -65,7 +65,7 @@ def jacobian_determinants(X: dolfinx.fem.Function) -> np.ndarray:
     d = nodes.shape[2]
     # J[c, a, p, i] = sum_j dphi_j/dxi_a(p) x[c, j, i]: one batched product (a tensordot
     # was 6x slower here, its BLAS threads fighting over the cores)
-    J = (tables.reshape(-1, tables.shape[2]) @ nodes).reshape(len(nodes), d, tables.shape[1], d)
+    J = (tables.reshape(-1, tables.shape[2]) @ nodes).reshape(len(nodes), d, -1, d)
     if d == 2:
         return J[:, 0, :, 0] * J[:, 1, :, 1] - J[:, 1, :, 0] * J[:, 0, :, 1]
     return determinants(J.transpose(0, 2, 3, 1))  # (cells, points, i, a)
