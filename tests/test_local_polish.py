@@ -49,11 +49,13 @@ def energy(X, orientation, p: float = 16.0) -> float:
 
 
 def interior(X, orientation, cells) -> np.ndarray:
-    """Which local entries of X are the region's and not on its boundary."""
+    """Which local entries of X are the region's and not on its boundary (on any rank)."""
     region = local_polish.Region(X, orientation, cells)
-    inside = np.zeros(len(X.x.array), dtype=bool)
-    inside[region.parent_dofs[~region.held([boundary_condition(X)])]] = True
-    return inside
+    marks = dolfinx.fem.Function(X.function_space)
+    marks.x.array[region.parent_dofs[~region.held([boundary_condition(X)])]] = 1.0
+    marks.x.scatter_reverse(dolfinx.la.InsertMode.add)
+    marks.x.scatter_forward()
+    return marks.x.array > 0
 
 
 @pytest.mark.mpi
