@@ -152,7 +152,9 @@ def test_the_global_polish_unless_asked_and_where_the_region_is_most_of_the_mesh
         return improve(X_, bcs, orientation_, **options)
 
     bcs = [boundary_condition(X)]
-    local_polish.polish(fake_polish, X, bcs, orientation, local=False, **OPTIONS)
+    # the unit square's polish makes every cell of X ideal (the boxes keep side ratios)
+    local_polish.polish(fake_polish, X, bcs, orientation, local=False, target="ideal",
+                        **OPTIONS)
     monkeypatch.setattr(local_polish, "MOST_OF_THE_MESH", 1.0)
     local_polish.polish(fake_polish, X, bcs, orientation, **OPTIONS)  # X is ideal now
     Y, orientation = perturbed("quadrilateral", 1)
