@@ -282,7 +282,7 @@ def test_triangles_keep_the_equilateral_target():
     for target in ("aspect", "ideal"):
         X, bc, orientation = setup(gallery.perturbed_square(9, "triangle", amplitude=0.4))
         improve(X, [bc], orientation, target=target)
-        nodes.append(X.x.array.copy())
+        nodes.append(nodes_by_input_index(mesh_with_coordinates(X)))  # local order may differ
     assert np.array_equal(nodes[0], nodes[1])
 
 
