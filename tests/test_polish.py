@@ -90,3 +90,18 @@ def test_the_polish_runs_where_a_cell_is_not_ideal():
     result = ufl_smooth.smooth(gallery.annulus(6, cell="triangle"))
     polish = {s["stage"]: s for s in result.stages}["polish from the result"]
     assert "skipped" not in polish and polish["iterations"] > 0
+
+
+@pytest.mark.mpi
+def test_the_continuation_ends_where_the_worst_cell_stays_put():
+    """The swan's worst cell is held by its boundary: two still stages end the polish."""
+    import ufl_smooth
+    from ufl_smooth.untangle import WORST_STILL
+
+    result = ufl_smooth.smooth(gallery.swan(21))
+    paper = next(s for s in result.stages if s["stage"] == "paper")
+    polish = next(s for s in result.stages if s["stage"] == "polish from the result")
+    worst = [stage["worst"] for stage in polish["exponents"]]
+    assert result.converged and len(worst) == 2  # p = 1, 2 of 1, 2, 4, 8, 16
+    assert all(abs(w - paper["worst_shape"]) <= WORST_STILL * paper["worst_shape"]
+               for w in worst)

@@ -152,6 +152,10 @@ SLIDING_TARGET = "ideal"
 # A stage's dip in the worst shape that counts for ``watch_worst`` (the order-2 channel's
 # stages dip by 0.05 % before they rise by 18 %).
 WORST_DIP = 5e-3
+# Two stages in a row that leave the worst shape where it was (to this fraction) end
+# ``watch_worst``'s continuation too: the worst cell is held by the boundary (the swans'
+# corner cells stay at 0.331, 0.326, 0.324 through all five stages, 19-38 Newton steps).
+WORST_STILL = 1e-6
 
 
 @dataclasses.dataclass
@@ -949,7 +953,8 @@ def improve(
             than ``WORST_DIP`` of the stage before's: the higher exponents then serve the
             energy's worst cell (w), not the shape measure the robust default judges the polish
             by. One dip is not enough: on gmsh's t11 quads the stages go 0.468, 0.462, 0.473,
-            0.501, 0.532.
+            0.501, 0.532. Also after two stages in a row that leave it within
+            ``WORST_STILL`` of where it was (a worst cell the boundary holds).
         target: the ideal quadrilateral, ``aspect`` (each cell's own box, so that only skew
             is removed) or ``ideal`` (the unit square); None: ``POLISH_TARGET``, or with
             ``sliding`` ``SLIDING_TARGET``.
@@ -1061,7 +1066,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
             _project_before_assembly(snes, system, projections)
         snes.setConvergenceTest(track.converged)
         constrained = sliding.attach(snes) if sliding is not None else None
-        previous_worst, dips = None, 0
+        previous_worst, dips, still = None, 0, 0
+        start_worst = setup.worst_shape() if watch_worst else None
         for q in _exponents(p):
             for c in stage_p:
                 c.value = q
@@ -1075,9 +1081,11 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
                 worst = record.exponents[-1]["worst"] = setup.worst_shape()
                 dips = dips + 1 if previous_worst is not None and (
                     worst < previous_worst - WORST_DIP * abs(previous_worst)) else 0
-                if dips == 2:
+                still = still + 1 if abs(worst - start_worst) <= WORST_STILL * abs(
+                    start_worst) else 0
+                if dips == 2 or still == 2:
                     break
-                previous_worst = worst
+                previous_worst = start_worst = worst
         record.converged = record.reasons[-1] > 0
     finally:
         if constrained is not None:
