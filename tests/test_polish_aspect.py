@@ -7,8 +7,14 @@ import pytest
 import ufl
 from helpers import interior_perturbation, max_over_ranks, nodes_by_input_index
 from mpi4py import MPI
-from petsc4py import PETSc
-from test_untangle import boundary_change, orders, orientation_function, setup, worst_sj
+from test_untangle import (
+    boundary_change,
+    energy_taylor_remainders,
+    orders,
+    orientation_function,
+    setup,
+    worst_sj,
+)
 from test_untangle_projected import dense
 from ufl_smooth.forms import shape_energy
 
@@ -154,41 +160,7 @@ def _perturbed_parts(case, p):
 def test_taylor_hessian_and_gradient_against_the_box(case):
     """UFL's residual and Hessian of the aspect energy are its derivatives: h^2 remainders."""
     X, bc, _, _, E = _perturbed_parts(case, 8.0)
-    V = X.function_space
-    R = ufl.derivative(E, X, ufl.TestFunction(V))
-    H = ufl.derivative(R, X, ufl.TrialFunction(V))
-    E_form, R_form, H_form = (dolfinx.fem.form(f) for f in (E, R, H))
-
-    def energy():
-        return MPI.COMM_WORLD.allreduce(dolfinx.fem.assemble_scalar(E_form), op=MPI.SUM)
-
-    def residual():
-        b = dolfinx.fem.petsc.assemble_vector(R_form)
-        b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
-        return b
-
-    x0 = X.x.array.copy()
-    dX = interior_perturbation(X, bc) * 0.05 * max_over_ranks(float(np.abs(x0).max()))
-    R0, E0 = residual(), energy()
-    A = dolfinx.fem.petsc.assemble_matrix(H_form)
-    A.assemble()
-    d, Hd = R0.duplicate(), R0.duplicate()
-    d.array_w[:] = dX[: len(d.array_r)]
-    A.mult(d, Hd)
-    slope = R0.dot(d)
-    first, second = [], []
-    for h in [1e-3 / 2**k for k in range(5)]:
-        X.x.array[:] = x0 + h * dX
-        Rh = residual()
-        Rh.axpy(-1.0, R0)
-        Rh.axpy(-h, Hd)
-        second.append(Rh.norm())
-        first.append(abs(energy() - E0 - h * slope))
-        Rh.destroy()
-    X.x.array[:] = x0
-    for obj in (R0, A, d, Hd):
-        obj.destroy()
-    first, second = np.array(first), np.array(second)
+    first, second = energy_taylor_remainders(X, bc, E)
     assert np.all(orders(second) >= 1.9), (second, orders(second))
     assert np.all(orders(first) >= 1.9), (first, orders(first))
 

@@ -121,8 +121,13 @@ def energy_form(kind, X, o):
 def taylor_remainders(mesh, kind):
     """|R(X + h dX) - R(X) - h H dX| and |E(X + h dX) - E(X) - h R.dX| for h = 1e-3 / 2^k."""
     X, bc, orientation = setup(mesh)
-    V = X.function_space
-    E = energy_form(kind, X, orientation_function(mesh, orientation))
+    return energy_taylor_remainders(X, bc, energy_form(kind, X, orientation_function(
+        mesh, orientation)))
+
+
+def energy_taylor_remainders(X, bc, E):
+    """:func:`taylor_remainders` of the energy form E of X, along an interior direction."""
+    mesh, V = X.function_space.mesh, X.function_space
     R = ufl.derivative(E, X, ufl.TestFunction(V))
     H = ufl.derivative(R, X, ufl.TrialFunction(V))
     E_form, R_form, H_form = dolfinx.fem.form(E), dolfinx.fem.form(R), dolfinx.fem.form(H)
