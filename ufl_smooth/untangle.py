@@ -1066,9 +1066,9 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
             _project_before_assembly(snes, system, projections)
         snes.setConvergenceTest(track.converged)
         constrained = sliding.attach(snes) if sliding is not None else None
-        previous_worst, dips, still = None, 0, 0
-        start_worst = setup.worst_shape() if watch_worst else None
-        for q in _exponents(p):
+        dips, still = 0, 0
+        worst_before = setup.worst_shape() if watch_worst else None
+        for stage, q in enumerate(_exponents(p)):
             for c in stage_p:
                 c.value = q
             for projection in projections:
@@ -1079,13 +1079,12 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
             record.exponents.append({"p": q, "iterations": record.iterations - iterations})
             if watch_worst:  # the stage's best iterate is in the parts now
                 worst = record.exponents[-1]["worst"] = setup.worst_shape()
-                dips = dips + 1 if previous_worst is not None and (
-                    worst < previous_worst - WORST_DIP * abs(previous_worst)) else 0
-                still = still + 1 if abs(worst - start_worst) <= WORST_STILL * abs(
-                    start_worst) else 0
+                change = worst - worst_before
+                dips = dips + 1 if stage and change < -WORST_DIP * abs(worst_before) else 0
+                still = still + 1 if abs(change) <= WORST_STILL * abs(worst_before) else 0
                 if dips == 2 or still == 2:
                     break
-                previous_worst = start_worst = worst
+                worst_before = worst
         record.converged = record.reasons[-1] > 0
     finally:
         if constrained is not None:
