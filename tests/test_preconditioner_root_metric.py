@@ -216,3 +216,32 @@ def test_the_nearly_uniform_squares_keep_k():
         assert not preconditioner.anisotropic_metric(target_metric(smoothing.T, "gram"), mesh)
     finally:
         smoothing.destroy()
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(("mesh", "inner"), [
+    (lambda: stretched_annulus(21), "cholesky"),  # anisotropic target
+    (lambda: gallery.perturbed_square(15, order=2), "cholesky"),  # degree 2
+    (lambda: gallery.perturbed_square(21), "gamg"),  # nearly isotropic, degree 1
+], ids=["anisotropic", "degree-2", "isotropic"])
+def test_inner_solves_factor_k_where_one_v_cycle_is_weak(monkeypatch, mesh, inner):
+    """The inner solver by ``direct_inner_solves``; Newton-Krylov reaches LU's mesh with it."""
+    mesh = mesh()
+    inner_pcs = []
+    original = preconditioner.PicardSquared.setUp
+
+    def spied(self, pc):
+        original(self, pc)
+        inner_pcs.append(self._inner.getPC().getType())
+
+    lu = ufl_smooth.smooth(mesh, method="paper", linear_solver="lu", rtol=1e-10)
+    monkeypatch.setattr(preconditioner, "DIRECT_MAX_UNKNOWNS", 0)  # no LU of J
+    monkeypatch.setattr(preconditioner.PicardSquared, "setUp", spied)
+    krylov = ufl_smooth.smooth(mesh, method="paper", linear_solver="krylov", rtol=1e-10)
+    assert lu.converged and krylov.converged and krylov.inverted_cells_after == 0
+    assert inner_pcs and set(inner_pcs) == {inner}
+    difference = nodes_by_input_index(krylov.mesh) - nodes_by_input_index(lu.mesh)
+    assert max_over_ranks(np.abs(difference).max()) < 1e-8
+    # the cap on the nodes: one V-cycle again
+    monkeypatch.setattr(preconditioner, "INNER_DIRECT_MAX_NODES", 0)
+    assert not preconditioner.direct_inner_solves(True, mesh)

@@ -37,6 +37,11 @@ exact inner solves G^(1/2) beat it in the first steps). D is fitted to K_r as it
 Where the target's conductivity is anisotropic (:func:`anisotropic_metric`: graded and
 stretched grids) K_r is used from the first Newton step at any size; the LU switch below
 ``DIRECT_MAX_UNKNOWNS`` still follows a slow solve.
+
+There, and on meshes of degree 2, one V-cycle is a poor K_s^-1 (:func:`direct_inner_solves`):
+the inner solves are then a sparse Cholesky factorisation of the scalar K_s, refactored at
+every set-up. Its fill is that of a scalar 2D Laplacian, far below J's (whose rows couple two
+rings of cells), and the GMRES iterations per Newton step stop growing with the mesh.
 """
 
 import math
@@ -58,6 +63,16 @@ INNER_DEFAULTS = {
     "mg_levels_pc_type": "sor",
     "mg_levels_ksp_max_it": 2,
 }
+
+# The inner solves where one V-cycle is too weak (:func:`direct_inner_solves`). Measured on the
+# paper's method, one process each (``benchmarks/bench_inner_direct.py``, DECISIONS.md "Exact
+# inner solves"): dome 3e5 cells 73.2 -> 45.0 s (GMRES per Newton step 13-38 -> 3-10), Q2 dome
+# 1e4 22.5 -> 8.6 s (LU of J after a slow solve; one V-cycle and no LU: 86.5 s in 37 steps),
+# boundary layer 3e5 132 -> 111 s; the nearly isotropic perturbed squares lose (3e5: 29.5 ->
+# 45.5 s, 8 Newton steps against 5) and keep the V-cycle.
+INNER_DIRECT = {"ksp_type": "preonly", "pc_type": "cholesky", "pc_factor_mat_solver_type": "mumps"}
+# Above this many nodes the factors would outgrow memory: the V-cycle again.
+INNER_DIRECT_MAX_NODES = 1_100_000  # measured up to 1e6 (Q1) and 4e5 (Q2) nodes
 
 
 # The switch to the lagged LU of J (module docstring), measured on 1e4 and 1e5 cells: the
@@ -118,6 +133,13 @@ def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh) -> bool:
     return counts[0] > ROOT_METRIC_SHARE * counts[1]
 
 
+def direct_inner_solves(anisotropic: bool, mesh: dolfinx.mesh.Mesh) -> bool:
+    """Whether the inner solves factor K_s (``INNER_DIRECT``): 2D, anisotropic or degree 2."""
+    nodes = mesh.geometry.index_map().size_global
+    return (mesh.topology.dim == 2 and nodes <= INNER_DIRECT_MAX_NODES
+            and (anisotropic or mesh.geometry.cmaps[0].degree >= 2))
+
+
 class PicardSquared:
     """PETSc python PC: ``K_s^-1 D K_s^-1`` per coordinate component (``K_s^-1`` unsquared).
 
@@ -127,12 +149,14 @@ class PicardSquared:
     steps then use the lagged LU of J. Where J is too large for that, ``root_metric``
     becomes True instead: Newton steps then build K_s from the root metric
     (:meth:`use_root_metric`); on an anisotropic target it is True from the first step.
+    ``direct_inner``: the inner solves' defaults are ``INNER_DIRECT``, not one V-cycle.
     """
 
     def __init__(self):
         self.squared = True
         self.direct = False
         self.root_metric = False  # K_s from the root metric in Newton steps
+        self.direct_inner = False
         self._components = None
         self._K_s = None
         self._inner = None
@@ -238,8 +262,8 @@ class PicardSquared:
             prefix = f"{pc.getOptionsPrefix() or ''}picard_"
             self._inner.setOptionsPrefix(prefix)
             given = PETSc.Options(prefix)
-            self._defaults = OptionsScope(prefix, {key: value for key, value in
-                                                   INNER_DEFAULTS.items()
+            defaults = INNER_DIRECT if self.direct_inner else INNER_DEFAULTS
+            self._defaults = OptionsScope(prefix, {key: value for key, value in defaults.items()
                                                    if not given.hasName(key)})
             self._work = K.createVecLeft()
             if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric",

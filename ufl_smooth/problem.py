@@ -29,6 +29,7 @@ from ufl_smooth.options import OptionsScope
 from ufl_smooth.preconditioner import (
     PicardSquared,
     anisotropic_metric,
+    direct_inner_solves,
     root_metric_picard_form,
 )
 from ufl_smooth.target import TargetMap, current_metric
@@ -118,8 +119,10 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
             step["pc"] = pc.getPythonContext()
             if chain:  # its Newton steps' Picard solves use a root of the metric
+                anisotropic = anisotropic_metric(G, mesh)
                 step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs,
-                                           first_step=anisotropic_metric(G, mesh))
+                                           first_step=anisotropic)
+                step["pc"].direct_inner = direct_inner_solves(anisotropic, mesh)
             self.solver.setJacobian(assemble_jacobian, self.A, self.K, kargs=jacobian)
 
     @property
