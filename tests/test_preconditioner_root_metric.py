@@ -242,6 +242,9 @@ def test_inner_solves_factor_k_where_one_v_cycle_is_weak(monkeypatch, mesh, inne
     assert inner_pcs and set(inner_pcs) == {inner}
     difference = nodes_by_input_index(krylov.mesh) - nodes_by_input_index(lu.mesh)
     assert max_over_ranks(np.abs(difference).max()) < 1e-8
-    # the cap on the nodes: one V-cycle again
+    # an isotropic metric: factored on degree 2 only; above the cap on the nodes never
+    isotropic = (1.0 + ufl.SpatialCoordinate(mesh)[0] ** 2) * ufl.Identity(2)
+    degree_2 = mesh.geometry.cmaps[0].degree == 2
+    assert preconditioner.direct_inner_solves(isotropic, mesh) == degree_2
     monkeypatch.setattr(preconditioner, "INNER_DIRECT_MAX_NODES", 0)
-    assert not preconditioner.direct_inner_solves(True, mesh)
+    assert not preconditioner.direct_inner_solves(isotropic, mesh)

@@ -71,6 +71,11 @@ INNER_DEFAULTS = {
 # boundary layer 3e5 132 -> 111 s; the nearly isotropic perturbed squares lose (3e5: 29.5 ->
 # 45.5 s, 8 Newton steps against 5) and keep the V-cycle.
 INNER_DIRECT = {"ksp_type": "preonly", "pc_type": "cholesky", "pc_factor_mat_solver_type": "mumps"}
+# Factored where more than ROOT_METRIC_SHARE of the cells have an eigenvalue ratio of A above
+# this (or on degree 2): the dome (30 % of cells above 10, 22 % above 15 at 1e4 cells) and the
+# boundary layer (62 %, 58 %) gain; the engine (7 % above 10, none above 15), whose V-cycles
+# need 3-19 GMRES iterations per Newton step, loses (1e5 cells: 19.9 -> 24.3 s factored).
+INNER_DIRECT_ANISOTROPY = 15.0
 # Above this many nodes the factors would outgrow memory: the V-cycle again.
 INNER_DIRECT_MAX_NODES = 1_100_000  # measured up to 1e6 (Q1) and 4e5 (Q2) nodes
 
@@ -114,12 +119,15 @@ def root_metric_picard_form(X, G, degree: int):
     return dolfinx.fem.form(ufl.derivative(F, X))
 
 
-def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh) -> bool:
+def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh, ratio: float | None = None) -> bool:
     """Whether the conductivity of G is anisotropic enough for the root metric (all ranks).
 
-    G is evaluated at each owned cell's midpoint (the neighbour targets' G is constant per
-    cell); the eigenvalue ratio of A = sqrt(det G) G^-1 is that of G. False in 3D.
+    That is: more than ``ROOT_METRIC_SHARE`` of the cells with an eigenvalue ratio above
+    ``ratio`` (None: ``ROOT_METRIC_ANISOTROPY``). G is evaluated at each owned cell's midpoint
+    (the neighbour targets' G is constant per cell); the eigenvalue ratio of
+    A = sqrt(det G) G^-1 is that of G. False in 3D.
     """
+    ratio = ROOT_METRIC_ANISOTROPY if ratio is None else ratio
     if G.ufl_shape != (2, 2):
         return False
     midpoint = basix.geometry(mesh.basix_cell()).mean(axis=0, keepdims=True)
@@ -128,16 +136,21 @@ def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh) -> bool:
     trace, det = g[:, 0] + g[:, 3], g[:, 0] * g[:, 3] - g[:, 1] * g[:, 2]
     gap = np.sqrt(np.maximum(trace**2 - 4 * det, 0.0))
     # ratio > r  <=>  (tr + gap) > r (tr - gap), with tr - gap >= 0 the smaller eigenvalue x 2
-    anisotropic = trace + gap > ROOT_METRIC_ANISOTROPY * (trace - gap)
+    anisotropic = trace + gap > ratio * (trace - gap)
     counts = mesh.comm.allreduce(np.array([np.count_nonzero(anisotropic), len(cells)]))
     return counts[0] > ROOT_METRIC_SHARE * counts[1]
 
 
-def direct_inner_solves(anisotropic: bool, mesh: dolfinx.mesh.Mesh) -> bool:
-    """Whether the inner solves factor K_s (``INNER_DIRECT``): 2D, anisotropic or degree 2."""
+def direct_inner_solves(G, mesh: dolfinx.mesh.Mesh) -> bool:
+    """Whether the inner solves factor K_s (``INNER_DIRECT``; all ranks).
+
+    In 2D up to ``INNER_DIRECT_MAX_NODES`` nodes, on meshes of degree 2 and where the target
+    metric G is strongly anisotropic (:func:`anisotropic_metric` at ``INNER_DIRECT_ANISOTROPY``).
+    """
     nodes = mesh.geometry.index_map().size_global
     return (mesh.topology.dim == 2 and nodes <= INNER_DIRECT_MAX_NODES
-            and (anisotropic or mesh.geometry.cmaps[0].degree >= 2))
+            and (mesh.geometry.cmaps[0].degree >= 2
+                 or anisotropic_metric(G, mesh, INNER_DIRECT_ANISOTROPY)))
 
 
 class PicardSquared:

@@ -122,7 +122,7 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
                 anisotropic = anisotropic_metric(G, mesh)
                 step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs,
                                            first_step=anisotropic)
-                step["pc"].direct_inner = direct_inner_solves(anisotropic, mesh)
+                step["pc"].direct_inner = direct_inner_solves(G, mesh)
             self.solver.setJacobian(assemble_jacobian, self.A, self.K, kargs=jacobian)
 
     @property
