@@ -56,6 +56,20 @@ def test_smooth_file_keeps_structure(swan_msh):
         assert data["cell_type"] == "quadrilateral" and data["degree"] == 1
 
 
+@pytest.mark.mpi
+def test_local_polish_option_reaches_smooth(swan_msh):
+    """``--polish local``: the report's polish stage covers a region, not the whole swan."""
+    out = swan_msh.with_name(f"local{MPI.COMM_WORLD.size}.msh")
+    report = swan_msh.with_name(f"local{MPI.COMM_WORLD.size}.json")
+    assert main([str(swan_msh), "-o", str(out), "--polish", "local", "--report", str(report),
+                 "-q"]) == 0
+    if MPI.COMM_WORLD.rank == 0:
+        data = json.loads(report.read_text())
+        assert data["converged"] and data["inverted_cells_after"] == 0
+        polish = [stage for stage in data["stages"] if stage["stage"].startswith("polish")]
+        assert polish and 0 < polish[0]["region_cells"] < data["cells"]
+
+
 @pytest.mark.serial
 def test_parallel_command_matches_serial(swan_msh):
     """The command's parallel read, solve and write give the serial file, to round-off.

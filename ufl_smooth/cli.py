@@ -75,6 +75,7 @@ def _groups(text: str) -> tuple[int, ...]:
 def smooth_parser() -> argparse.ArgumentParser:
     """Options of ``ufl-smooth INPUT -o OUTPUT``."""
     import ufl_smooth
+    from ufl_smooth.local_polish import POLISHES
     from ufl_smooth.options import LINEAR_SOLVERS, SOLVERS
     from ufl_smooth.smooth import METHODS
     from ufl_smooth.target import GHOST_RULES, TARGETS
@@ -97,6 +98,9 @@ def smooth_parser() -> argparse.ArgumentParser:
                         help="robust: untangle, the paper's method, polish, no worse than the "
                         "input; paper: the paper's method alone")
     parser.add_argument("--target", choices=TARGETS, default="auto")
+    parser.add_argument("--polish", choices=POLISHES, default="global",
+                        help="robust method: global polishes every node; local only a region "
+                        "around the poor cells (faster on large grids, a lower worst cell)")
     parser.add_argument("--ghost", choices=GHOST_RULES, default="continuous",
                         help="ghost centre rule of boundary cells")
     parser.add_argument("--boundary", dest="ghost", choices=(*GHOST_RULES, "orthogonal"),
@@ -221,7 +225,7 @@ def run_smooth(argv: list[str]) -> int:
             solver=args.solver, linear_solver=args.linear_solver, rtol=args.rtol,
             max_it=args.max_it, monitor=None if args.quiet else _progress,
             sliding=args.sliding_groups or args.sliding,
-            facet_tags=source.facet_tags,
+            facet_tags=source.facet_tags, polish=args.polish,
         )
     if args.report is not None:
         on_rank_zero(MPI.COMM_WORLD, lambda: _write_json(args.report, result.report()))
