@@ -13,7 +13,7 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.coordinates import boundary_dofs, coordinate_function
-from ufl_smooth.parallel import any_rank
+from ufl_smooth.parallel import any_rank, mark_shared
 from ufl_smooth.quality import worst_shapes
 
 # A cell is poor if its shape is below worst + POOR_FRACTION (1 - worst), worst the mesh's
@@ -39,14 +39,11 @@ def poor_region(X: dolfinx.fem.Function, orientation: np.ndarray, threshold: flo
     owned = mesh.topology.index_map(mesh.topology.dim).size_local
     nodes = V.dofmap.list  # all local cells, owned then ghost
     marks = dolfinx.fem.Function(V)
-    node_marks = marks.x.array.reshape(-1, bs)
     region = np.zeros(len(nodes), dtype=bool)
     region[:owned] = worst_shapes(X, orientation) < threshold
     for _ in range(rings):
-        node_marks[nodes[:owned][region[:owned]].ravel(), 0] = 1.0
-        marks.x.scatter_reverse(dolfinx.la.InsertMode.add)  # marked on any rank
-        marks.x.scatter_forward()
-        region = np.any(node_marks[nodes, 0] > 0, axis=1)
+        marked = mark_shared(marks, bs * nodes[:owned][region[:owned]].ravel())
+        region = np.any(marked.reshape(-1, bs)[nodes, 0], axis=1)
     if rings == 0:  # the ghosts' marks come from their owners
         cell_marks = dolfinx.fem.Function(dolfinx.fem.functionspace(mesh, ("DG", 0)))
         cell_marks.x.array[:owned] = region[:owned]

@@ -39,7 +39,7 @@ from ufl_smooth.coordinates import (
 )
 from ufl_smooth.harmonic import HarmonicRun, solve_harmonic
 from ufl_smooth.options import SOLVERS
-from ufl_smooth.parallel import any_rank, raise_if_any
+from ufl_smooth.parallel import any_rank, mark_shared, raise_if_any
 from ufl_smooth.quality import (
     collapsed_cells,
     corner_angles,
@@ -362,10 +362,7 @@ def put_back_worse_cells(X: dolfinx.fem.Function, x_input: np.ndarray, orientati
                  | np.any(corner_angles(X) < angle, axis=1))
         if not any_rank(mesh.comm, bool(worse.any())):
             break
-        marks.x.array[cell_dofs[worse].ravel()] = 1.0
-        marks.x.scatter_reverse(dolfinx.la.InsertMode.add)  # a node worse on any rank
-        marks.x.scatter_forward()
-        back = marks.x.array > 0
+        back = mark_shared(marks, cell_dofs[worse].ravel())  # a node worse on any rank
         X.x.array[back] = x_input[back]
     else:
         marks.x.array[:], X.x.array[:] = 1.0, x_input
