@@ -15,6 +15,11 @@ beside the Poisson floor measured in the same process (before and after the vari
   never LU;
 - ``metric``: K^-1 D K^-1 throughout, never LU (``METRIC_ROOTS = 0``).
 
+A variant may carry its own PETSc options, ``label=variant:key=value,key=value``, e.g. the
+inner V-cycle of session 10 against the one before (DECISIONS.md "Newton-Krylov above the LU
+limit"): ``--variants new=root: old=root:picard_pc_gamg_aggressive_coarsening=1,\
+picard_mg_levels_ksp_max_it=2``.
+
 Prints Newton steps, GMRES iterations per step, seconds and the ratio to the floor, and
 writes JSON.
 
@@ -23,6 +28,7 @@ writes JSON.
 
 import argparse
 import json
+import os
 import time
 
 import mpi4py.MPI  # noqa: F401  (before dolfinx)
@@ -39,6 +45,15 @@ VARIANTS = {"auto": ({}, 2, None), "lu": (OFF, 2, None), "metric": (OFF, 0, 0),
             "switch": (OFF, 2, 0), "root": (ON, 2, 0), "root-lu": (ON, 2, None)}
 
 
+def parse_variant(spec: str) -> tuple[str, str, dict]:
+    """(label, variant, its own PETSc options) of ``variant`` or ``label=variant:k=v,k=v``."""
+    if "=" not in spec.split(":", 1)[0]:
+        return spec, spec, {}
+    label, rest = spec.split("=", 1)
+    name, _, pairs = rest.partition(":")
+    return label, name, dict(pair.split("=", 1) for pair in pairs.split(",") if pair)
+
+
 def run(family: str, cells: float, names: list[str], extra: dict | None = None,
         repeat: int = 1) -> dict:
     """One smoothing run per variant (``repeat`` times, interleaved) on the same mesh."""
@@ -48,9 +63,9 @@ def run(family: str, cells: float, names: list[str], extra: dict | None = None,
     floors = [poisson_floor(mesh)]
     rows = []
     for _ in range(repeat):
-        for name in names:
+        for label, name, own in map(parse_variant, names):
             options, roots, direct = VARIANTS[name]
-            options = options | (extra or {})
+            options = options | (extra or {}) | own
             preconditioner.METRIC_ROOTS = roots
             preconditioner.DIRECT_MAX_UNKNOWNS = default_direct if direct is None else direct
             start = time.perf_counter()
@@ -58,16 +73,18 @@ def run(family: str, cells: float, names: list[str], extra: dict | None = None,
                 result = ufl_smooth.smooth(mesh, method="paper", petsc_options=options)
             seconds = MPI.COMM_WORLD.allreduce(time.perf_counter() - start, op=MPI.MAX)
             rows.append({"family": family, "cells": mesh.topology.index_map(2).size_global,
-                         "variant": name, "newton_steps": result.iterations,
+                         "variant": name, "label": label,
+                         "newton_steps": result.iterations,
                          "converged": bool(result.converged),
                          "gmres": [i for s in log.solves for i in s["iterations"]],
                          "seconds": seconds, "phases_s": result.timings,
                          "residual_history": result.residual_history,
                          "worst_after": result.quality_after["worst_shape"],
-                         "options": options, "ranks": MPI.COMM_WORLD.size})
+                         "options": options, "ranks": MPI.COMM_WORLD.size,
+                         "loadavg": os.getloadavg()})
             if MPI.COMM_WORLD.rank == 0:
                 row = rows[-1]
-                print(f"{family} {row['cells']} {name}: {row['newton_steps']} steps, "
+                print(f"{family} {row['cells']} {label}: {row['newton_steps']} steps, "
                       f"converged {row['converged']}, GMRES {row['gmres']} "
                       f"(total {sum(row['gmres'])}), {row['seconds']:.1f} s "
                       f"= {row['seconds'] / floors[0]:.1f}x the floor "
@@ -86,13 +103,16 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("family")
     parser.add_argument("cells", type=float)
-    parser.add_argument("--variants", default="lu,switch,root")
+    parser.add_argument("--variants", nargs="+", default=["lu,switch,root"],
+                        help="comma-separated names, or label=variant:key=value,... items")
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--options", nargs="*", default=[], help="PETSc key=value pairs")
     parser.add_argument("--out")
     args = parser.parse_args()
     extra = dict(pair.split("=", 1) for pair in args.options)
-    record = run(args.family, args.cells, args.variants.split(","), extra, args.repeat)
+    names = [name for item in args.variants
+             for name in (item.split(",") if "=" not in item else [item])]
+    record = run(args.family, args.cells, names, extra, args.repeat)
     if args.out and MPI.COMM_WORLD.rank == 0:
         with open(args.out, "w") as f:
             json.dump(record, f, indent=1)

@@ -216,3 +216,70 @@ def test_the_nearly_uniform_squares_keep_k():
         assert not preconditioner.anisotropic_metric(target_metric(smoothing.T, "gram"), mesh)
     finally:
         smoothing.destroy()
+
+
+def _gmres_with_inner(smoothing, X, bc, root: bool, given: dict):
+    """(GMRES iterations (200 without convergence), J dx = b's error against LU, rows of
+    GAMG's first coarse level, SOR sweeps, options left) of PicardSquared with (``root``) or
+    without the root metric from the first Newton step."""
+    J, K = smoothing.A, smoothing.K
+    mesh = X.function_space.mesh
+    G = target_metric(smoothing.T, "gram")
+    form = root_metric_picard_form(X, G, quadrature_degree(mesh.basix_cell().name, 1))
+    prefix = "test_root_inner_"
+    database = PETSc.Options(prefix)
+    for key, value in given.items():
+        database[key] = value
+    context = preconditioner.PicardSquared()
+    context.use_root_metric(lambda: form, [bc], first_step=root)
+    ksp = PETSc.KSP().create(mesh.comm)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setType("gmres")
+    ksp.setPCSide(PETSc.PC.Side.RIGHT)
+    ksp.setGMRESRestart(200)
+    ksp.setTolerances(rtol=1e-8, max_it=200)
+    ksp.getPC().setType("python")
+    ksp.getPC().setPythonContext(context)
+    ksp.setOperators(J, K)
+    b = J.createVecLeft()
+    b.setRandom(PETSc.Random().create(mesh.comm))
+    dx, dx_lu = b.duplicate(), b.duplicate()
+    try:
+        ksp.solve(b, dx)
+        lu = mumps_lu(J)
+        lu.solve(b, dx_lu)
+        lu.destroy()
+        dx.axpy(-1.0, dx_lu)
+        gamg = context._inner.getPC()
+        levels = gamg.getMGLevels()
+        sweeps = gamg.getMGSmoother(levels - 1).getTolerances()[3]
+        first_coarse = gamg.getMGSmoother(levels - 2).getOperators()[0].getSize()[0]
+        return (ksp.getIterationNumber(), dx.norm() / dx_lu.norm(), first_coarse, sweeps,
+                sorted(key for key in PETSc.Options().getAll() if key.startswith(prefix)
+                       and key[len(prefix):] not in given))
+    finally:
+        ksp.destroy()
+        for key in given:
+            del database[key]
+
+
+@pytest.mark.mpi
+def test_root_metric_inner_v_cycle_is_stronger_and_yields_to_user_options():
+    """With the root metric from the first step the inner V-cycle coarsens without PETSc's
+    aggressive first level and smooths three times (ROOT_METRIC_INNER); without it, or with
+    the user's ``picard_`` options, it keeps INNER_DEFAULTS; no option is left behind. On
+    this stretched annulus the stronger V-cycle reaches LU's solution in fewer GMRES
+    iterations (measured: 123, the old one not in 200 serially, 161 on 2 ranks)."""
+    smoothing, X, bc = newton_operators(stretched_annulus(161))
+    old = {"picard_pc_gamg_aggressive_coarsening": 1, "picard_mg_levels_ksp_max_it": 2}
+    try:
+        root = _gmres_with_inner(smoothing, X, bc, True, {})
+        root_old = _gmres_with_inner(smoothing, X, bc, True, old)
+        plain = _gmres_with_inner(smoothing, X, bc, False, {})
+    finally:
+        smoothing.destroy()
+    assert root[0] < root_old[0] and root[1] <= 1e-6, (root, root_old)
+    assert root[4] == root_old[4] == plain[4] == []
+    assert (root[3], root_old[3], plain[3]) == (3, 2, 2)
+    assert root[2] > 1.5 * root_old[2]  # aggressive coarsening: a far smaller first level
+    assert root_old[2] == plain[2]

@@ -14,7 +14,8 @@ switch below: 15 to 42 GMRES iterations per Newton step, 8 steps, against 30 per
 and no convergence in 50 steps with D = I).
 
 Used as a PETSc python PC on the pair (J, K); the inner solver has the options prefix
-``<pc prefix>picard_`` (default: one GAMG V-cycle with SOR smoothing).
+``<pc prefix>picard_`` (default: one GAMG V-cycle with SOR smoothing, ``INNER_DEFAULTS``,
+with ``ROOT_METRIC_INNER`` where the root metric is used from the first Newton step).
 
 Where the metric varies strongly (graded and stretched grids) J is far from K D K with a
 constant D and GMRES needs many iterations per digit (dome 316^2: 46 to 197 per Newton step,
@@ -58,6 +59,18 @@ INNER_DEFAULTS = {
     "mg_levels_pc_type": "sor",
     "mg_levels_ksp_max_it": 2,
 }
+
+# With the root metric from the first Newton step (anisotropic targets) the V-cycle has
+# standard, not PETSc's aggressive, coarsening on the first level and three SOR sweeps per
+# level: on these graded grids above the LU limit the V-cycle's quality, not K D^-1 K's
+# distance from J, limits GMRES, and it worsens with the size. Measured with no LU
+# (``benchmarks/bench_root_metric.py``, DECISIONS.md "Newton-Krylov above the LU limit"),
+# against the defaults above: dome 3e5 cells 156 -> 44 GMRES iterations, 82 -> 43 s; boundary
+# layer 3e5 270 -> 133, 136 -> 109 s; dome 1e6 5 Newton steps, 56 iterations, 5.8x the
+# Poisson floor (before: 16 steps, 10 of them at the cap, 36x). One sweep instead of two gave
+# that 1e6 behaviour at 1e5. On the perturbed squares (no root metric) it was no faster at
+# 1e5 and 1e6, so they keep the defaults above.
+ROOT_METRIC_INNER = {"pc_gamg_aggressive_coarsening": 0, "mg_levels_ksp_max_it": 3}
 
 
 # The switch to the lagged LU of J (module docstring), measured on 1e4 and 1e5 cells: the
@@ -238,13 +251,14 @@ class PicardSquared:
             prefix = f"{pc.getOptionsPrefix() or ''}picard_"
             self._inner.setOptionsPrefix(prefix)
             given = PETSc.Options(prefix)
-            self._defaults = OptionsScope(prefix, {key: value for key, value in
-                                                   INNER_DEFAULTS.items()
-                                                   if not given.hasName(key)})
             self._work = K.createVecLeft()
             if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric",
                                                             self._root_first_step):
                 self.root_metric = self._has_root_metric()  # from the first Newton step
+            defaults = INNER_DEFAULTS | (ROOT_METRIC_INNER if self.root_metric else {})
+            self._defaults = OptionsScope(prefix, {key: value for key, value in
+                                                   defaults.items()
+                                                   if not given.hasName(key)})
         if self.direct and self.squared:
             self._set_up_direct(pc)
             return
