@@ -69,7 +69,9 @@ INNER_DEFAULTS = {
 # layer 3e5 270 -> 133, 136 -> 109 s; dome 1e6 5 Newton steps, 56 iterations, 5.8x the
 # Poisson floor (before: 16 steps, 10 of them at the cap, 36x). One sweep instead of two gave
 # that 1e6 behaviour at 1e5. On the perturbed squares (no root metric) it was no faster at
-# 1e5 and 1e6, so they keep the defaults above.
+# 1e5 and 1e6, so they keep the defaults above. The engine (mildly anisotropic: 90th
+# percentile ratio 9) loses: 9 -> 13 Newton steps, 21 -> 26 s at 1e5, 77 -> 112 s at 3e5
+# (its inexact Newton path is sensitive to the solves; the iterations per step barely drop).
 ROOT_METRIC_INNER = {"pc_gamg_aggressive_coarsening": 0, "mg_levels_ksp_max_it": 3}
 
 
