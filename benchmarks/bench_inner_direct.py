@@ -3,9 +3,10 @@
 Runs ``smooth(mesh, method="paper")`` on one grid family (``families.py``) in each variant, in
 one process, beside the vector Poisson floor measured there before and after the variants:
 
-- ``auto``: the default (``preconditioner.direct_inner_solves``: K_s factored in 2D where the
-  target is anisotropic or the mesh of degree 2, one GAMG V-cycle elsewhere);
-- ``v-cycle``: one V-cycle everywhere (``INNER_DIRECT_MAX_NODES = 0``), the default before;
+- ``auto``: the default (``preconditioner.inner_defaults``: K_s factored in 2D where the
+  target is strongly anisotropic or the mesh of degree 2, one GAMG V-cycle elsewhere);
+- ``v-cycle``: one V-cycle everywhere (``INNER_DIRECT_MAX_NODES = 0``; the stronger
+  ``ANISOTROPIC_V_CYCLE`` on strongly anisotropic targets, as above that size);
 - ``factored``: K_s factored everywhere (``INNER_DIRECT_MAX_NODES`` unlimited, on any target);
 - ``*-no-lu``: the same without the lagged LU of J (``DIRECT_MAX_UNKNOWNS = 0``), the regime
   above 250,000 unknowns.
@@ -33,7 +34,7 @@ from ufl_smooth import preconditioner, problem
 # name: INNER_DIRECT_MAX_NODES (None: the module's)
 VARIANTS = {"auto": None, "v-cycle": 0, "factored": 10**12}
 DEFAULTS = (preconditioner.INNER_DIRECT_MAX_NODES, preconditioner.DIRECT_MAX_UNKNOWNS,
-            problem.direct_inner_solves)
+            problem.inner_defaults)
 
 
 def configure(name: str) -> None:
@@ -43,8 +44,8 @@ def configure(name: str) -> None:
     nodes = VARIANTS[base]
     preconditioner.INNER_DIRECT_MAX_NODES = inner_max if nodes is None else nodes
     preconditioner.DIRECT_MAX_UNKNOWNS = 0 if name.endswith("-no-lu") else direct_max
-    # "factored": on any 2D target, not only an anisotropic one or degree 2
-    problem.direct_inner_solves = ((lambda G, mesh: mesh.topology.dim == 2)
+    # "factored": on any target, not only a strongly anisotropic one or degree 2
+    problem.inner_defaults = ((lambda G, mesh: preconditioner.INNER_DIRECT)
                                    if base == "factored" else rule)
 
 

@@ -14,7 +14,8 @@ switch below: 15 to 42 GMRES iterations per Newton step, 8 steps, against 30 per
 and no convergence in 50 steps with D = I).
 
 Used as a PETSc python PC on the pair (J, K); the inner solver has the options prefix
-``<pc prefix>picard_`` (default: one GAMG V-cycle with SOR smoothing).
+``<pc prefix>picard_`` (default: one GAMG V-cycle with SOR smoothing, ``INNER_DEFAULTS``; a
+factorisation or a stronger V-cycle where :func:`inner_defaults` says).
 
 Where the metric varies strongly (graded and stretched grids) J is far from K D K with a
 constant D and GMRES needs many iterations per digit (dome 316^2: 46 to 197 per Newton step,
@@ -38,7 +39,7 @@ Where the target's conductivity is anisotropic (:func:`anisotropic_metric`: grad
 stretched grids) K_r is used from the first Newton step at any size; the LU switch below
 ``DIRECT_MAX_UNKNOWNS`` still follows a slow solve.
 
-There, and on meshes of degree 2, one V-cycle is a poor K_s^-1 (:func:`direct_inner_solves`):
+There, and on meshes of degree 2, one V-cycle is a poor K_s^-1 (:func:`inner_defaults`):
 the inner solves are then a sparse Cholesky factorisation of the scalar K_s, refactored at
 every set-up. Its fill is that of a scalar 2D Laplacian, far below J's (whose rows couple two
 rings of cells), and the GMRES iterations per Newton step stop growing with the mesh.
@@ -64,8 +65,8 @@ INNER_DEFAULTS = {
     "mg_levels_ksp_max_it": 2,
 }
 
-# The inner solves where one V-cycle is too weak (:func:`direct_inner_solves`). Measured on the
-# paper's method, one process each (``benchmarks/bench_inner_direct.py``, DECISIONS.md "Exact
+# The inner solves where one V-cycle is too weak (:func:`inner_defaults`). Measured on the
+# paper's method, one process each (``benchmarks/bench_inner_direct.py``, DECISIONS.md "Factored
 # inner solves"): dome 3e5 cells 73.2 -> 45.0 s (GMRES per Newton step 13-38 -> 3-10), Q2 dome
 # 1e4 22.5 -> 8.6 s (LU of J after a slow solve; one V-cycle and no LU: 86.5 s in 37 steps),
 # boundary layer 3e5 132 -> 111 s; the nearly isotropic perturbed squares lose (3e5: 29.5 ->
@@ -78,6 +79,22 @@ INNER_DIRECT = {"ksp_type": "preonly", "pc_type": "cholesky", "pc_factor_mat_sol
 INNER_DIRECT_ANISOTROPY = 15.0
 # Above this many nodes the factors would outgrow memory: the V-cycle again.
 INNER_DIRECT_MAX_NODES = 1_100_000  # measured up to 1e6 (Q1) and 4e5 (Q2) nodes
+# Where the target is strongly anisotropic but K_s is too large to factor, the V-cycle has
+# standard, not PETSc's aggressive, coarsening on the first level and three SOR sweeps per
+# level (first measured with the root metric from the first Newton step, on anisotropic
+# targets): on these graded grids above the LU limit the V-cycle's quality, not K D^-1 K's
+# distance from J, limits GMRES, and it worsens with the size. Measured with no LU
+# (``benchmarks/bench_root_metric.py``, DECISIONS.md "Newton-Krylov above the LU limit"),
+# against the defaults above: dome 3e5 cells 156 -> 44 GMRES iterations, 82 -> 43 s; boundary
+# layer 3e5 270 -> 133, 136 -> 109 s; dome 1e6 5 Newton steps, 56 iterations, 5.8x the
+# Poisson floor (before: 16 steps, 10 of them at the cap, 36x). One sweep instead of two gave
+# that 1e6 behaviour at 1e5. On the perturbed squares (no root metric) it was no faster at
+# 1e5 and 1e6, so they keep the defaults above. The engine (mildly anisotropic: 90th
+# percentile ratio 9) loses: 9 -> 13 Newton steps, 21 -> 26 s at 1e5, 77 -> 112 s at 3e5
+# (its inexact Newton path is sensitive to the solves; the iterations per step barely drop):
+# hence only above INNER_DIRECT_ANISOTROPY. Below INNER_DIRECT_MAX_NODES the factored solves
+# are used there instead (:func:`inner_defaults`).
+ANISOTROPIC_V_CYCLE = {"pc_gamg_aggressive_coarsening": 0, "mg_levels_ksp_max_it": 3}
 
 
 # The switch to the lagged LU of J (module docstring), measured on 1e4 and 1e5 cells: the
@@ -141,16 +158,19 @@ def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh, ratio: float | None = None) -
     return counts[0] > ROOT_METRIC_SHARE * counts[1]
 
 
-def direct_inner_solves(G, mesh: dolfinx.mesh.Mesh) -> bool:
-    """Whether the inner solves factor K_s (``INNER_DIRECT``; all ranks).
+def inner_defaults(G, mesh: dolfinx.mesh.Mesh) -> dict:
+    """The inner solves' default options for target metric G (all ranks).
 
-    In 2D up to ``INNER_DIRECT_MAX_NODES`` nodes, on meshes of degree 2 and where the target
-    metric G is strongly anisotropic (:func:`anisotropic_metric` at ``INNER_DIRECT_ANISOTROPY``).
+    Factored (``INNER_DIRECT``) in 2D up to ``INNER_DIRECT_MAX_NODES`` nodes, on meshes of
+    degree 2 and where G is strongly anisotropic (:func:`anisotropic_metric` at
+    ``INNER_DIRECT_ANISOTROPY``); a strongly anisotropic G above that size gets the stronger
+    V-cycle ``ANISOTROPIC_V_CYCLE``; elsewhere ``INNER_DEFAULTS``.
     """
-    nodes = mesh.geometry.index_map().size_global
-    return (mesh.topology.dim == 2 and nodes <= INNER_DIRECT_MAX_NODES
-            and (mesh.geometry.cmaps[0].degree >= 2
-                 or anisotropic_metric(G, mesh, INNER_DIRECT_ANISOTROPY)))
+    strong = anisotropic_metric(G, mesh, INNER_DIRECT_ANISOTROPY)  # False in 3D
+    small = mesh.geometry.index_map().size_global <= INNER_DIRECT_MAX_NODES
+    if mesh.topology.dim == 2 and small and (strong or mesh.geometry.cmaps[0].degree >= 2):
+        return INNER_DIRECT
+    return INNER_DEFAULTS | (ANISOTROPIC_V_CYCLE if strong else {})
 
 
 class PicardSquared:
@@ -162,14 +182,14 @@ class PicardSquared:
     steps then use the lagged LU of J. Where J is too large for that, ``root_metric``
     becomes True instead: Newton steps then build K_s from the root metric
     (:meth:`use_root_metric`); on an anisotropic target it is True from the first step.
-    ``direct_inner``: the inner solves' defaults are ``INNER_DIRECT``, not one V-cycle.
+    ``inner_defaults``: the inner solver's default options (:func:`inner_defaults`).
     """
 
     def __init__(self):
         self.squared = True
         self.direct = False
         self.root_metric = False  # K_s from the root metric in Newton steps
-        self.direct_inner = False
+        self.inner_defaults = INNER_DEFAULTS
         self._components = None
         self._K_s = None
         self._inner = None
@@ -275,13 +295,13 @@ class PicardSquared:
             prefix = f"{pc.getOptionsPrefix() or ''}picard_"
             self._inner.setOptionsPrefix(prefix)
             given = PETSc.Options(prefix)
-            defaults = INNER_DIRECT if self.direct_inner else INNER_DEFAULTS
-            self._defaults = OptionsScope(prefix, {key: value for key, value in defaults.items()
-                                                   if not given.hasName(key)})
             self._work = K.createVecLeft()
             if PETSc.Options(pc.getOptionsPrefix()).getBool("pc_picard_root_metric",
                                                             self._root_first_step):
                 self.root_metric = self._has_root_metric()  # from the first Newton step
+            self._defaults = OptionsScope(prefix, {key: value for key, value in
+                                                   self.inner_defaults.items()
+                                                   if not given.hasName(key)})
         if self.direct and self.squared:
             self._set_up_direct(pc)
             return

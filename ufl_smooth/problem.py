@@ -29,7 +29,7 @@ from ufl_smooth.options import OptionsScope
 from ufl_smooth.preconditioner import (
     PicardSquared,
     anisotropic_metric,
-    direct_inner_solves,
+    inner_defaults,
     root_metric_picard_form,
 )
 from ufl_smooth.target import TargetMap, current_metric
@@ -122,7 +122,7 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
                 anisotropic = anisotropic_metric(G, mesh)
                 step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs,
                                            first_step=anisotropic)
-                step["pc"].direct_inner = direct_inner_solves(G, mesh)
+                step["pc"].inner_defaults = inner_defaults(G, mesh)
             self.solver.setJacobian(assemble_jacobian, self.A, self.K, kargs=jacobian)
 
     @property
