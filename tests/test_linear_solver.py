@@ -137,10 +137,8 @@ def dome(n: int):
 def test_slow_krylov_switches_to_lagged_lu_and_reaches_lus_mesh(monkeypatch):
     """On the graded dome K^-1 K^-1 is slow: the PC switches to the LU of J, same mesh as LU.
 
-    (The root metric and the factored inner solves, which the anisotropy rule would take here
-    from the first step, are off: one V-cycle per inner solve.)
+    (The root metric, which the anisotropy rule would take here from the first step, is off.)
     """
-    monkeypatch.setattr(preconditioner, "INNER_DIRECT_MAX_NODES", 0)
     factorizations = []
     original = preconditioner.PicardSquared._set_up_direct
 

@@ -220,26 +220,29 @@ def test_the_nearly_uniform_squares_keep_k():
 
 @pytest.mark.mpi
 @pytest.mark.parametrize(("mesh", "inner"), [
-    (lambda: stretched_annulus(21), "cholesky"),  # anisotropic target
-    (lambda: gallery.perturbed_square(15, order=2), "cholesky"),  # degree 2
-    (lambda: gallery.perturbed_square(21), "gamg"),  # nearly isotropic, degree 1
+    (lambda: stretched_annulus(21), ("gamg", 3)),  # strongly anisotropic: the stronger V-cycle
+    (lambda: gallery.perturbed_square(15, order=2), ("cholesky", None)),  # degree 2: factored
+    (lambda: gallery.perturbed_square(21), ("gamg", 2)),  # nearly isotropic, degree 1
 ], ids=["anisotropic", "degree-2", "isotropic"])
-def test_inner_solves_factor_k_where_one_v_cycle_is_weak(monkeypatch, mesh, inner):
-    """The inner solver by ``direct_inner_solves``; Newton-Krylov reaches LU's mesh with it."""
+def test_inner_solves_by_the_rule_reach_lus_mesh(monkeypatch, mesh, inner):
+    """The inner solver by ``inner_defaults``; Newton-Krylov reaches LU's mesh with it."""
     mesh = mesh()
-    inner_pcs = []
+    inner_solvers = []
     original = preconditioner.PicardSquared.setUp
 
     def spied(self, pc):
         original(self, pc)
-        inner_pcs.append(self._inner.getPC().getType())
+        inner = self._inner.getPC()
+        sweeps = (inner.getMGSmoother(inner.getMGLevels() - 1).getTolerances()[3]
+                  if inner.getType() == "gamg" else None)
+        inner_solvers.append((inner.getType(), sweeps))
 
     lu = ufl_smooth.smooth(mesh, method="paper", linear_solver="lu", rtol=1e-10)
     monkeypatch.setattr(preconditioner, "DIRECT_MAX_UNKNOWNS", 0)  # no LU of J
     monkeypatch.setattr(preconditioner.PicardSquared, "setUp", spied)
     krylov = ufl_smooth.smooth(mesh, method="paper", linear_solver="krylov", rtol=1e-10)
     assert lu.converged and krylov.converged and krylov.inverted_cells_after == 0
-    assert inner_pcs and set(inner_pcs) == {inner}
+    assert inner_solvers and set(inner_solvers) == {inner}
     difference = nodes_by_input_index(krylov.mesh) - nodes_by_input_index(lu.mesh)
     assert max_over_ranks(np.abs(difference).max()) < 1e-8
     # an isotropic metric: factored on degree 2 only; above the cap on the nodes never
@@ -249,6 +252,7 @@ def test_inner_solves_factor_k_where_one_v_cycle_is_weak(monkeypatch, mesh, inne
     assert (preconditioner.inner_defaults(isotropic, mesh) == factored) == degree_2
     monkeypatch.setattr(preconditioner, "INNER_DIRECT_MAX_NODES", 0)
     assert preconditioner.inner_defaults(isotropic, mesh) == preconditioner.INNER_DEFAULTS
+
 
 def _gmres_with_inner(smoothing, X, bc, root: bool, given: dict):
     """(GMRES iterations (200 without convergence), J dx = b's error against LU, rows of
@@ -264,7 +268,7 @@ def _gmres_with_inner(smoothing, X, bc, root: bool, given: dict):
         database[key] = value
     context = preconditioner.PicardSquared()
     context.use_root_metric(lambda: form, [bc], first_step=root)
-    if root:  # as inner_defaults gives it above INNER_DIRECT_MAX_NODES
+    if root:  # as inner_defaults gives it on a strongly anisotropic target
         context.inner_defaults = preconditioner.INNER_DEFAULTS | preconditioner.ANISOTROPIC_V_CYCLE
     ksp = PETSc.KSP().create(mesh.comm)
     ksp.setOptionsPrefix(prefix)

@@ -40,9 +40,9 @@ stretched grids) K_r is used from the first Newton step at any size; the LU swit
 ``DIRECT_MAX_UNKNOWNS`` still follows a slow solve.
 
 There, and on meshes of degree 2, one V-cycle is a poor K_s^-1 (:func:`inner_defaults`):
-the inner solves are then a sparse Cholesky factorisation of the scalar K_s, refactored at
-every set-up. Its fill is that of a scalar 2D Laplacian, far below J's (whose rows couple two
-rings of cells), and the GMRES iterations per Newton step stop growing with the mesh.
+on degree 2 the inner solves are a sparse Cholesky factorisation of the scalar K_s, refactored
+at every set-up (its fill is that of a scalar 2D Laplacian, far below J's, whose rows couple
+two rings of cells); on strongly anisotropic targets the V-cycle is a stronger one.
 """
 
 import math
@@ -65,36 +65,29 @@ INNER_DEFAULTS = {
     "mg_levels_ksp_max_it": 2,
 }
 
-# The inner solves where one V-cycle is too weak (:func:`inner_defaults`). Measured on the
-# paper's method, one process each (``benchmarks/bench_inner_direct.py``, DECISIONS.md "Factored
-# inner solves"): dome 3e5 cells 73.2 -> 45.0 s (GMRES per Newton step 13-38 -> 3-10), Q2 dome
-# 1e4 22.5 -> 8.6 s (LU of J after a slow solve; one V-cycle and no LU: 86.5 s in 37 steps),
-# boundary layer 3e5 132 -> 111 s; the nearly isotropic perturbed squares lose (3e5: 29.5 ->
-# 45.5 s, 8 Newton steps against 5) and keep the V-cycle.
+# The inner solves on meshes of degree 2 (:func:`inner_defaults`), where one V-cycle is a poor
+# K_s^-1. Measured on the paper's method, one process each (``benchmarks/bench_inner_direct.py``,
+# DECISIONS.md "Factored inner solves"): Q2 dome 1e4 cells 22.5 -> 8.6 s (one V-cycle: the LU
+# of J after a slow solve; without that LU 86.5 s in 37 Newton steps; the stronger V-cycle
+# below 11.0 s against 6.7 s), 1e5 129.8 s in 8 Newton steps.
 INNER_DIRECT = {"ksp_type": "preonly", "pc_type": "cholesky", "pc_factor_mat_solver_type": "mumps"}
-# Factored where more than ROOT_METRIC_SHARE of the cells have an eigenvalue ratio of A above
-# this (or on degree 2): the dome (30 % of cells above 10, 22 % above 15 at 1e4 cells) and the
-# boundary layer (62 %, 58 %) gain; the engine (7 % above 10, none above 15), whose V-cycles
-# need 3-19 GMRES iterations per Newton step, loses (1e5 cells: 19.9 -> 24.3 s factored).
-INNER_DIRECT_ANISOTROPY = 15.0
-# Above this many nodes the factors would outgrow memory: the V-cycle again.
+# Above this many nodes the factors would outgrow memory: a V-cycle again.
 INNER_DIRECT_MAX_NODES = 1_100_000  # measured up to 1e6 (Q1) and 4e5 (Q2) nodes
-# Where the target is strongly anisotropic but K_s is too large to factor, the V-cycle has
-# standard, not PETSc's aggressive, coarsening on the first level and three SOR sweeps per
-# level (first measured with the root metric from the first Newton step, on anisotropic
-# targets): on these graded grids above the LU limit the V-cycle's quality, not K D^-1 K's
-# distance from J, limits GMRES, and it worsens with the size. Measured with no LU
-# (``benchmarks/bench_root_metric.py``, DECISIONS.md "Newton-Krylov above the LU limit"),
-# against the defaults above: dome 3e5 cells 156 -> 44 GMRES iterations, 82 -> 43 s; boundary
-# layer 3e5 270 -> 133, 136 -> 109 s; dome 1e6 5 Newton steps, 56 iterations, 5.8x the
-# Poisson floor (before: 16 steps, 10 of them at the cap, 36x). One sweep instead of two gave
-# that 1e6 behaviour at 1e5. On the perturbed squares (no root metric) it was no faster at
-# 1e5 and 1e6, so they keep the defaults above. The engine (mildly anisotropic: 90th
-# percentile ratio 9) loses: 9 -> 13 Newton steps, 21 -> 26 s at 1e5, 77 -> 112 s at 3e5
-# (its inexact Newton path is sensitive to the solves; the iterations per step barely drop):
-# hence only above INNER_DIRECT_ANISOTROPY. Below INNER_DIRECT_MAX_NODES the factored solves
-# are used there instead (:func:`inner_defaults`).
+# Where the target is strongly anisotropic the V-cycle has standard, not PETSc's aggressive,
+# coarsening on the first level and three SOR sweeps per level: on graded grids the V-cycle's
+# quality, not K D^-1 K's distance from J, limits GMRES, and it worsens with the size
+# (``benchmarks/bench_root_metric.py``, DECISIONS.md "Newton-Krylov above the LU limit"; the
+# LU of J off): dome 3e5 cells 156 -> 44 GMRES iterations, 82 -> 43 s; boundary layer 3e5
+# 270 -> 133, 136 -> 109 s; dome 1e6 5 Newton steps, 56 iterations (before: 16 steps, 10 of
+# them at the cap). On the perturbed squares it was no faster; the engine (mildly anisotropic)
+# loses: 9 -> 13 Newton steps, 21 -> 26 s at 1e5, 77 -> 112 s at 3e5. On these Q1 grids it
+# also beat factoring K_s in one quiet process: dome 3e5 30.5 s against 39.7 s, boundary
+# layer 3e5 71.3 s against 72.1 s, with less memory and no limit on the size.
 ANISOTROPIC_V_CYCLE = {"pc_gamg_aggressive_coarsening": 0, "mg_levels_ksp_max_it": 3}
+# Strongly anisotropic: more than ROOT_METRIC_SHARE of the cells with an eigenvalue ratio of A
+# above this. At 1e4 cells: the dome 22 % of its cells, the boundary layer 58 %, the engine
+# none (7 % above 10), the perturbed squares none.
+STRONG_ANISOTROPY = 15.0
 
 
 # The switch to the lagged LU of J (module docstring), measured on 1e4 and 1e5 cells: the
@@ -161,15 +154,15 @@ def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh, ratio: float | None = None) -
 def inner_defaults(G, mesh: dolfinx.mesh.Mesh) -> dict:
     """The inner solves' default options for target metric G (all ranks).
 
-    Factored (``INNER_DIRECT``) in 2D up to ``INNER_DIRECT_MAX_NODES`` nodes, on meshes of
-    degree 2 and where G is strongly anisotropic (:func:`anisotropic_metric` at
-    ``INNER_DIRECT_ANISOTROPY``); a strongly anisotropic G above that size gets the stronger
-    V-cycle ``ANISOTROPIC_V_CYCLE``; elsewhere ``INNER_DEFAULTS``.
+    Factored (``INNER_DIRECT``) on 2D meshes of degree 2 up to ``INNER_DIRECT_MAX_NODES``
+    nodes; else the stronger V-cycle ``ANISOTROPIC_V_CYCLE`` where G is strongly anisotropic
+    (:func:`anisotropic_metric` at ``STRONG_ANISOTROPY``); else ``INNER_DEFAULTS``.
     """
-    strong = anisotropic_metric(G, mesh, INNER_DIRECT_ANISOTROPY)  # False in 3D
-    small = mesh.geometry.index_map().size_global <= INNER_DIRECT_MAX_NODES
-    if mesh.topology.dim == 2 and small and (strong or mesh.geometry.cmaps[0].degree >= 2):
+    nodes = mesh.geometry.index_map().size_global
+    if (mesh.topology.dim == 2 and mesh.geometry.cmaps[0].degree >= 2
+            and nodes <= INNER_DIRECT_MAX_NODES):
         return INNER_DIRECT
+    strong = anisotropic_metric(G, mesh, STRONG_ANISOTROPY)  # False in 3D
     return INNER_DEFAULTS | (ANISOTROPIC_V_CYCLE if strong else {})
 
 
