@@ -3,11 +3,10 @@
 Runs ``smooth(mesh, method="paper")`` on one grid family (``families.py``) in each variant, in
 one process, beside the vector Poisson floor measured there before and after the variants:
 
-- ``auto``: the default (``preconditioner.inner_defaults``: K_s factored in 2D where the
-  target is strongly anisotropic or the mesh of degree 2, one GAMG V-cycle elsewhere);
-- ``v-cycle``: one V-cycle everywhere (``INNER_DIRECT_MAX_NODES = 0``; the stronger
-  ``ANISOTROPIC_V_CYCLE`` on strongly anisotropic targets, as above that size);
-- ``factored``: K_s factored everywhere (``INNER_DIRECT_MAX_NODES`` unlimited, on any target);
+- ``auto``: the default (``preconditioner.inner_defaults``: K_s factored on 2D meshes of
+  degree 2, the stronger V-cycle on strongly anisotropic targets, one V-cycle elsewhere);
+- ``v-cycle``: no factorisation (``INNER_DIRECT_MAX_NODES = 0``);
+- ``factored``: K_s factored everywhere (on any target and degree, at any size);
 - ``*-no-lu``: the same without the lagged LU of J (``DIRECT_MAX_UNKNOWNS = 0``), the regime
   above 250,000 unknowns.
 
