@@ -119,9 +119,8 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         if pc.getType() == "python" and isinstance(pc.getPythonContext(), PicardSquared):
             step["pc"] = pc.getPythonContext()
             if chain:  # its Newton steps' Picard solves use a root of the metric
-                anisotropic = anisotropic_metric(G, mesh)
                 step["pc"].use_root_metric(lambda: root_metric_picard_form(X, G, degree), bcs,
-                                           first_step=anisotropic)
+                                           first_step=anisotropic_metric(G, mesh))
                 step["pc"].inner_defaults = inner_defaults(G, mesh)
             self.solver.setJacobian(assemble_jacobian, self.A, self.K, kargs=jacobian)
 
