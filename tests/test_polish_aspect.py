@@ -249,13 +249,18 @@ def test_serial_and_parallel_agree_against_the_box():
 
 @pytest.mark.mpi
 def test_triangles_keep_the_equilateral_target():
-    """The box applies to quadrilaterals only: on triangles both targets give the same nodes."""
+    """The box applies to quadrilaterals only: on triangles both targets give the same nodes.
+
+    Bit for bit serially; in parallel to round-off, since two runs with the same target differ
+    there too (MUMPS's parallel sums: 2.8e-17 seen between two runs of "ideal").
+    """
     nodes = []
     for target in ("aspect", "ideal"):
         X, bc, orientation = setup(gallery.perturbed_square(9, "triangle", amplitude=0.4))
         improve(X, [bc], orientation, target=target)
         nodes.append(nodes_by_input_index(mesh_with_coordinates(X)))  # local order may differ
-    assert np.array_equal(nodes[0], nodes[1])
+    round_off = 0.0 if MPI.COMM_WORLD.size == 1 else 1e-14
+    assert np.abs(nodes[0] - nodes[1]).max() <= round_off
 
 
 def test_an_unknown_target_is_refused():
