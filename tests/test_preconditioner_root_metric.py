@@ -279,8 +279,9 @@ def _gmres_with_inner(smoothing, X, bc, root: bool, given: dict):
     ksp.getPC().setType("python")
     ksp.getPC().setPythonContext(context)
     ksp.setOperators(J, K)
+    random = PETSc.Random().create(mesh.comm)
     b = J.createVecLeft()
-    b.setRandom(PETSc.Random().create(mesh.comm))
+    b.setRandom(random)
     dx, dx_lu = b.duplicate(), b.duplicate()
     try:
         ksp.solve(b, dx)
@@ -296,7 +297,8 @@ def _gmres_with_inner(smoothing, X, bc, root: bool, given: dict):
                 sorted(key for key in PETSc.Options().getAll() if key.startswith(prefix)
                        and key[len(prefix):] not in given))
     finally:
-        ksp.destroy()
+        for obj in (ksp, random, b, dx, dx_lu):
+            obj.destroy()
         for key in given:
             del database[key]
 
@@ -305,9 +307,9 @@ def _gmres_with_inner(smoothing, X, bc, root: bool, given: dict):
 def test_root_metric_inner_v_cycle_is_stronger_and_yields_to_user_options():
     """The stronger V-cycle coarsens without PETSc's aggressive first level and smooths three
     times (ANISOTROPIC_V_CYCLE); the user's ``picard_`` options win; INNER_DEFAULTS has two
-    sweeps; no option is left behind. On
-    this stretched annulus the stronger V-cycle reaches LU's solution in fewer GMRES
-    iterations (measured: 123, the old one not in 200 serially, 161 on 2 ranks)."""
+    sweeps; no option is left behind. On this stretched annulus the stronger V-cycle reaches
+    LU's solution in fewer GMRES iterations (measured: 123, the old one not in 200 serially,
+    161 on 2 ranks)."""
     smoothing, X, bc = newton_operators(stretched_annulus(161))
     old = {"picard_pc_gamg_aggressive_coarsening": 1, "picard_mg_levels_ksp_max_it": 2}
     try:
