@@ -33,7 +33,7 @@ from ufl_smooth.coordinates import boundary_condition, coordinate_function
 from ufl_smooth.harmonic import solve_harmonic
 from ufl_smooth.io import read_mesh
 from ufl_smooth.orientation import mesh_orientation
-from ufl_smooth.quality import SmoothnessFunctional
+from ufl_smooth.quality import SmoothnessFunctional, worst_shapes
 
 LIMIT = 15
 ROBUST_UNTANGLE = sys.modules["ufl_smooth.smooth"].ROBUST_UNTANGLE  # the robust default's
@@ -64,6 +64,14 @@ def corpus_meshes(quick: bool):
         yield name, read_mesh(corpus.build(name, folder, **size).path).mesh
 
 
+def _percentile_shape(X, q: float) -> float:
+    """The q-th percentile of the cells' shapes (beyond the worst: what a polish lifts)."""
+    parts = X if isinstance(X, list) else [X]  # a mixed mesh's parts, one per cell type
+    mine = [worst_shapes(part, mesh_orientation(part)) for part in parts]
+    shapes = np.concatenate(sum(MPI.COMM_WORLD.allgather(mine), []))
+    return float(np.percentile(shapes, q))
+
+
 def measure(name: str, mesh) -> dict:
     """One robust run: solves per stage (the paper's stage counts its Jacobians)."""
     with warnings.catch_warnings():
@@ -81,9 +89,11 @@ def measure(name: str, mesh) -> dict:
             "inverted_after": result.inverted_cells_after,
             "worst_before": before["worst_shape"], "worst_after": after["worst_shape"],
             "min_angle_after": after["min_angle_deg"],
+            "shape_p01_after": _percentile_shape(result.coordinates, 1.0),
             "nsf_ratio": after["nsf"] / before["nsf"] if before["nsf"] else None,
             "solves": stages, "total_solves": sum(stages.values()),
             "stage_worst": {s["stage"]: s["worst_shape"] for s in result.stages},
+            "skipped": {s["stage"]: s["skipped"] for s in result.stages if "skipped" in s},
             "polish_exponents": {s["stage"]: s["exponents"] for s in result.stages
                                  if "exponents" in s},
             "time_s": result.wall_time_s}
@@ -152,7 +162,8 @@ def main() -> None:
             mark = "<=" if row["total_solves"] <= LIMIT else ">"
             print(f"{name:30s} {row['converged']!s:5s} inverted {row['inverted_before']:3d} -> "
                   f"{row['inverted_after']}  worst {row['worst_before']:.4f} -> "
-                  f"{row['worst_after']:.4f}, angle {row['min_angle_after']:.2f}, NSF x "
+                  f"{row['worst_after']:.4f} (1%: {row['shape_p01_after']:.4f}), angle "
+                  f"{row['min_angle_after']:.2f}, NSF x "
                   f"{row['nsf_ratio']:.4f}; solves: {parts}; total {row['total_solves']} "
                   f"({mark} {LIMIT})  {row['time_s']:.2f} s", flush=True)
             for stage, exponents in row["polish_exponents"].items():

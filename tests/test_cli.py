@@ -17,13 +17,22 @@ from ufl_smooth.io import gmsh_session, read_mesh, write_new_msh
 EXE = pathlib.Path(sys.executable).parent / "ufl-smooth"
 
 
-@pytest.fixture(scope="module")
-def swan_msh(tmp_path_factory):
+def _gallery_msh(tmp_path_factory, name: str, mesh) -> pathlib.Path:
     folder = MPI.COMM_WORLD.bcast(str(tmp_path_factory.mktemp("cli")) if MPI.COMM_WORLD.rank == 0
                                   else None)
-    path = pathlib.Path(folder) / "swan.msh"
-    write_new_msh(gallery.swan(21), path)
+    path = pathlib.Path(folder) / f"{name}.msh"
+    write_new_msh(mesh, path)
     return path
+
+
+@pytest.fixture(scope="module")
+def swan_msh(tmp_path_factory):
+    return _gallery_msh(tmp_path_factory, "swan", gallery.swan(21))
+
+
+@pytest.fixture(scope="module")
+def horseshoe_msh(tmp_path_factory):
+    return _gallery_msh(tmp_path_factory, "horseshoe", gallery.horseshoe())
 
 
 def _read(path):
@@ -57,11 +66,11 @@ def test_smooth_file_keeps_structure(swan_msh):
 
 
 @pytest.mark.mpi
-def test_local_polish_option_reaches_smooth(swan_msh):
-    """``--polish local``: the report's polish stage covers a region, not the whole swan."""
-    out = swan_msh.with_name(f"local{MPI.COMM_WORLD.size}.msh")
-    report = swan_msh.with_name(f"local{MPI.COMM_WORLD.size}.json")
-    assert main([str(swan_msh), "-o", str(out), "--polish", "local", "--report", str(report),
+def test_local_polish_option_reaches_smooth(horseshoe_msh):
+    """``--polish local``: the report's polish stage covers a region, not the whole grid."""
+    out = horseshoe_msh.with_name(f"local{MPI.COMM_WORLD.size}.msh")
+    report = horseshoe_msh.with_name(f"local{MPI.COMM_WORLD.size}.json")
+    assert main([str(horseshoe_msh), "-o", str(out), "--polish", "local", "--report", str(report),
                  "-q"]) == 0
     if MPI.COMM_WORLD.rank == 0:
         data = json.loads(report.read_text())

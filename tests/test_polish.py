@@ -93,15 +93,34 @@ def test_the_polish_runs_where_a_cell_is_not_ideal():
 
 
 @pytest.mark.mpi
-def test_the_continuation_ends_where_the_worst_cell_stays_put():
-    """The swan's worst cell is held by its boundary: two still stages end the polish."""
+def test_the_polish_is_skipped_where_the_boundary_holds_the_worst_cell():
+    """After the paper's stage the swan's worst cell and smallest angle are at a corner whose
+    node and both neighbours are on the boundary: the polish cannot lift them, so it does not
+    run, and the result is the paper's stage's."""
     import ufl_smooth
-    from ufl_smooth.untangle import WORST_STILL
 
     result = ufl_smooth.smooth(gallery.swan(21))
-    paper = next(s for s in result.stages if s["stage"] == "paper")
-    polish = next(s for s in result.stages if s["stage"] == "polish from the result")
-    worst = [stage["worst"] for stage in polish["exponents"]]
-    assert result.converged and len(worst) == 2  # p = 1, 2 of 1, 2, 4, 8, 16
-    assert all(abs(w - paper["worst_shape"]) <= WORST_STILL * paper["worst_shape"]
-               for w in worst)
+    stages = {s["stage"]: s for s in result.stages}
+    paper, polish = stages["paper"], stages["polish from the result"]
+    assert result.converged and polish["iterations"] == 0
+    assert polish["skipped"] == "worst cell held by the boundary"
+    assert result.quality_after == {k: paper[k] for k in result.quality_after}
+
+
+@pytest.mark.mpi
+def test_the_continuation_ends_where_the_worst_cell_stays_put():
+    """Polished all the same, the swan's held worst cell ends the continuation in p after
+    two still stages (of 1, 2, 4, 8, 16)."""
+    import ufl_smooth
+    from ufl_smooth.coordinates import boundary_condition
+    from ufl_smooth.orientation import mesh_orientation
+    from ufl_smooth.untangle import WORST_STILL, improve
+
+    result = ufl_smooth.smooth(gallery.swan(21))
+    X = result.coordinates
+    before = result.quality_after["worst_shape"]
+    record = improve(X, [boundary_condition(X)], mesh_orientation(X), p=16.0, rtol=1e-3,
+                     watch_worst=True)
+    worst = [stage["worst"] for stage in record.exponents]
+    assert len(worst) == 2 and record.iterations > 0
+    assert all(abs(w - before) <= WORST_STILL * before for w in worst)

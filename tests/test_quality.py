@@ -5,14 +5,17 @@ import pytest
 from mpi4py import MPI
 
 from ufl_smooth import gallery
-from ufl_smooth.coordinates import coordinate_function
+from ufl_smooth.coordinates import boundary_condition, coordinate_function
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import (
     SmoothnessFunctional,
+    corner_angles,
     count_inverted,
+    held_bounds,
     jacobian_determinants,
     mean_ratios,
     scaled_jacobians,
+    worst_shapes,
 )
 
 pytestmark = pytest.mark.mpi
@@ -59,6 +62,32 @@ def test_inverted_cells_of_the_swan():
     assert np.array_equal(folded_corner, np.any(det[:, :4] <= 0, axis=1))
     total = count_inverted(X, orientation)
     assert total >= MPI.COMM_WORLD.allreduce(int(folded_corner.sum())) > 0
+
+
+def _least(values: np.ndarray) -> float:
+    return MPI.COMM_WORLD.allreduce(values.min(initial=np.inf), op=MPI.MIN)
+
+
+@pytest.mark.parametrize("mesh", [lambda: gallery.swan(11),
+                                  lambda: gallery.perturbed_square(8, "triangle", seed=2)],
+                         ids=["swan", "triangles"])
+def test_held_bounds_stay_wherever_the_free_nodes_go(mesh):
+    """The bounds of ``held_bounds`` depend on the held nodes only, and no placement of the
+    other nodes gives a worst shape or smallest angle above them."""
+    X = coordinate_function(mesh())
+    orientation = mesh_orientation(X)
+    held = np.zeros(len(X.x.array), dtype=bool)
+    held[boundary_condition(X).dof_indices()[0]] = True
+    free = ~np.repeat(held.reshape(-1, 2).all(axis=1), 2)
+    bounds = held_bounds(X, ~free[::2], orientation)
+    assert 0 < bounds[0] <= 1 and 0 < bounds[1] < 180
+    x0, rng = X.x.array.copy(), np.random.default_rng(MPI.COMM_WORLD.rank)
+    for scale in (1e-3, 1e-2, 1e-1):
+        X.x.array[free] = x0[free] + scale * rng.uniform(-1, 1, free.sum())
+        X.x.scatter_forward()  # the owners' moves, the same on every rank
+        assert held_bounds(X, ~free[::2], orientation) == bounds
+        assert _least(worst_shapes(X, orientation)) <= bounds[0]
+        assert _least(corner_angles(X)) <= bounds[1]
 
 
 def test_uniform_grids_score_one():

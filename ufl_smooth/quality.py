@@ -137,9 +137,15 @@ def scaled_jacobians(X: dolfinx.fem.Function, orientation: np.ndarray | float = 
     cross(a, b) / (|a| |b|); triangles are scaled by 2/sqrt(3) so that the equilateral
     triangle scores 1. Negative values mark inverted corners.
     """
-    cell = X.function_space.mesh.basix_cell()
     if X.function_space.mesh.topology.dim == 3:
         return scaled_jacobians_3d(X, orientation)
+    return corner_scaled_jacobians(X, orientation).min(axis=1)
+
+
+def corner_scaled_jacobians(X: dolfinx.fem.Function,
+                            orientation: np.ndarray | float = 1.0) -> np.ndarray:
+    """:func:`scaled_jacobians` of a 2D mesh at each corner, (cells, corners) in cycle order."""
+    cell = X.function_space.mesh.basix_cell()
     p = _owned_cell_nodes(X)[:, corner_cycle(cell)]
     a = np.roll(p, -1, axis=1) - p
     b = np.roll(p, 1, axis=1) - p
@@ -148,7 +154,7 @@ def scaled_jacobians(X: dolfinx.fem.Function, orientation: np.ndarray | float = 
     value = np.reshape(orientation, (-1, 1)) * cross / lengths
     if cell == basix.CellType.triangle:
         value = value * 2 / np.sqrt(3)
-    return value.min(axis=1)
+    return value
 
 
 def mean_ratios(X: dolfinx.fem.Function, orientation: np.ndarray | float = 1.0) -> np.ndarray:
@@ -170,6 +176,31 @@ def worst_shapes(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray
     if X.function_space.mesh.basix_cell().name in SIMPLICES:
         return mean_ratios(X, orientation)
     return scaled_jacobians(X, orientation)
+
+
+def held_bounds(X: dolfinx.fem.Function, held: np.ndarray,
+                orientation: np.ndarray) -> tuple[float, float]:
+    """Bounds on the worst shape and smallest angle of a 2D mesh whose ``held`` nodes stay.
+
+    A corner whose node and both neighbours in the cell are held keeps its angle and scaled
+    Jacobian wherever the other nodes go; a quadrilateral's shape (:func:`worst_shapes`) is
+    at most the scaled Jacobian of such a corner, a triangle's is held when its corners are.
+    Collective. ``held``: a flag per local node (ghosts included). Returns (worst shape,
+    smallest angle in degrees): inf where nothing is held, and for 3D meshes (not evaluated).
+    """
+    mesh = X.function_space.mesh
+    shape, angle = np.inf, np.inf
+    if mesh.topology.dim == 2:
+        num_owned = mesh.topology.index_map(2).size_local
+        nodes = held[X.function_space.dofmap.list[:num_owned][:, corner_cycle(mesh.basix_cell())]]
+        corners = nodes & np.roll(nodes, 1, axis=1) & np.roll(nodes, -1, axis=1)
+        if mesh.basix_cell().name in SIMPLICES:
+            shapes = mean_ratios(X, orientation)[corners.all(axis=1)]
+        else:
+            shapes = corner_scaled_jacobians(X, orientation)[corners]
+        shape = shapes.min(initial=np.inf)
+        angle = corner_angles(X)[corners].min(initial=np.inf)
+    return (mesh.comm.allreduce(shape, op=MPI.MIN), mesh.comm.allreduce(angle, op=MPI.MIN))
 
 
 def summary(X: dolfinx.fem.Function, orientation: np.ndarray) -> dict:

@@ -9,7 +9,7 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
 2. the paper's method from there; its result is kept only if it converged unfolded;
 3. polish: minimise the sum of w^p (Eq. 45's density to a power, with a barrier), which
    cannot fold a cell and lifts the worst ones; a polish that lowers the worst cell after
-   all is undone;
+   all is undone, and none runs where nothing is left to lift (:func:`polish_needless`);
 4. check the contract (:mod:`ufl_smooth.contract`) against a valid input: if the result is
    worse anywhere, the polish is tried from the input itself, then the cells made worse get
    the input's nodes back and the rest is polished with them held (:func:`repair`), in 3D
@@ -44,6 +44,7 @@ from ufl_smooth.quality import (
     collapsed_cells,
     corner_angles,
     gather_points,
+    held_bounds,
     inverted_locations,
     worst_shapes,
 )
@@ -71,6 +72,12 @@ POLISH_P = 16.0
 # squares after the paper's stage, 1 - 9e-10 at 1e4 cells, and the hexahedral cube: 6-7
 # Newton steps, a third to two thirds of the run).
 POLISH_IDEAL = RTOL
+# The polish is skipped where corners the boundary holds cap the worst cell and the smallest
+# angle within this (relative) of where they are: the folded swans' worst cells after the
+# paper's stage have a held corner at 19.3, 19.0 and 18.9 degrees (the swan 41's worst corner,
+# 161.1 degrees at a boundary node, can gain 5e-4 before that caps it). Their polishes took 8,
+# 9 and 13 Newton steps, gained nothing and raised the NSF (907 -> 968 on the swan 21).
+POLISH_HELD_GAIN = 5e-3
 # The robust default's energy stages stop when their purpose is served, not at the minimiser
 # (``benchmarks/bench_folded.py --corpus``, 44 meshes: 2,902 Newton steps in all before,
 # 2,298 after, the worst cells equal to 1e-4): the untangling at the first valid iterate,
@@ -274,9 +281,9 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             X.x.array[:], figures = x_input, before
         start_figures, start_x = figures, X.x.array.copy()
         start = time.perf_counter()
-        if figures.worst_shape >= 1.0 - POLISH_IDEAL:  # no cell for the polish to lift
+        if skipped := polish_needless(X, polish_bcs, orientation, figures):
             stages.append({"stage": f"polish from the {source}", "time_s": 0.0,
-                           "converged": True, "iterations": 0, "skipped": "cells ideal",
+                           "converged": True, "iterations": 0, "skipped": skipped,
                            **figures.as_dict(), **slid})
             if not contract or not shortfalls(figures, before):
                 return run, stages, figures
@@ -327,6 +334,28 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     stages.append({"stage": BACK_OFF_STAGE, "time_s": time.perf_counter() - start,
                    "converged": step > 0, "iterations": 0, "step": step, **figures.as_dict()})
     return run, stages, figures
+
+
+def polish_needless(X, bcs: list, orientation, figures: MeshQuality) -> str | None:
+    """Why the polish cannot better X's worst cell and smallest angle, or None (collective).
+
+    The polish is judged by these two (it is undone where it lowers the worst cell), and it
+    raises the NSF. Nothing is left for it where every cell is ideal to the contract's
+    tolerance, or where corners the boundary holds (``quality.held_bounds``; 2D meshes of one
+    cell type) leave neither figure more than ``POLISH_HELD_GAIN`` to gain.
+    """
+    if figures.worst_shape >= 1.0 - POLISH_IDEAL:
+        return "cells ideal"
+    if isinstance(X, dolfinx.fem.Function):
+        held = np.zeros(len(X.x.array), dtype=bool)
+        for bc in bcs:
+            held[bc.dof_indices()[0]] = True
+        shape, angle = held_bounds(X, held.reshape(len(held) // X.function_space.dofmap.bs,
+                                                   -1).all(axis=1), orientation)
+        gain = 1.0 + POLISH_HELD_GAIN
+        if shape <= figures.worst_shape * gain and angle <= figures.min_angle_deg * gain:
+            return "worst cell held by the boundary"
+    return None
 
 
 def stepped_back(stages: list) -> bool:
