@@ -86,3 +86,11 @@ def planar_mesh(mesh) -> dolfinx.mesh.Mesh:
 def boundary_dofs(X: dolfinx.fem.Function) -> np.ndarray:
     """Local indices into ``X.x.array`` of the boundary nodes' components (owned and ghost)."""
     return boundary_condition(X).dof_indices()[0]
+
+
+def held_dofs(X: dolfinx.fem.Function, bcs: list) -> np.ndarray:
+    """A flag per entry of ``X.x.array`` (owned and ghost): held by one of ``bcs``."""
+    held = np.zeros(len(X.x.array), dtype=bool)
+    for bc in bcs:
+        held[bc.dof_indices()[0]] = True
+    return held

@@ -12,7 +12,7 @@ import dolfinx
 import numpy as np
 from mpi4py import MPI
 
-from ufl_smooth.coordinates import boundary_dofs, coordinate_function
+from ufl_smooth.coordinates import boundary_dofs, coordinate_function, held_dofs
 from ufl_smooth.parallel import any_rank, mark_shared
 from ufl_smooth.quality import worst_shapes
 
@@ -85,10 +85,7 @@ class Region:
 
     def held(self, bcs: list) -> np.ndarray:
         """Local sub dofs held: the submesh's boundary, and every dof ``bcs`` hold in X."""
-        held_parent = np.zeros(len(self.X.x.array), dtype=bool)
-        for bc in bcs:
-            held_parent[bc.dof_indices()[0]] = True
-        held = held_parent[self.parent_dofs]
+        held = held_dofs(self.X, bcs)[self.parent_dofs]
         held[boundary_dofs(self.X_sub)] = True
         return held
 

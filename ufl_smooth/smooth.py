@@ -34,6 +34,7 @@ from ufl_smooth.coordinates import (
     boundary_dofs,
     check_mesh,
     coordinate_function,
+    held_dofs,
     mesh_with_coordinates,
     planar_mesh,
 )
@@ -347,11 +348,8 @@ def polish_needless(X, bcs: list, orientation, figures: MeshQuality) -> str | No
     if figures.worst_shape >= 1.0 - POLISH_IDEAL:
         return "cells ideal"
     if isinstance(X, dolfinx.fem.Function):
-        held = np.zeros(len(X.x.array), dtype=bool)
-        for bc in bcs:
-            held[bc.dof_indices()[0]] = True
-        shape, angle = held_bounds(X, held.reshape(len(held) // X.function_space.dofmap.bs,
-                                                   -1).all(axis=1), orientation)
+        held = held_dofs(X, bcs).reshape(-1, X.function_space.dofmap.bs).all(axis=1)
+        shape, angle = held_bounds(X, held, orientation)
         gain = 1.0 + POLISH_HELD_GAIN
         if shape <= figures.worst_shape * gain and angle <= figures.min_angle_deg * gain:
             return "worst cell held by the boundary"
