@@ -69,6 +69,47 @@ def test_negative_curvature_raises_the_shift_and_convergence_lowers_it():
     assert _curvature_shift(INDEFINITE_SHIFT, reason.CONVERGED_RTOL) == 0.0
 
 
+def test_an_accepted_step_eases_the_shift():
+    """``untangle._eased_shift``: tenfold down after each accepted Newton step, then 0."""
+    from ufl_smooth.untangle import EASED_SHIFT_FLOOR, SHIFT_START, _eased_shift
+
+    shifts = [SHIFT_START]
+    while shifts[-1] > 0.0:
+        shifts.append(_eased_shift(shifts[-1]))
+    assert np.allclose(shifts[1:-1], SHIFT_START / 10.0 ** np.arange(1, len(shifts) - 1))
+    assert shifts[-2] <= EASED_SHIFT_FLOOR < 10 * shifts[-2]
+
+
+@pytest.mark.mpi
+def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
+    """The L grid just untangled (its worst cell 0.04): the p = 1 stage's first line searches
+    fail and bring in the Hessian shift; eased after the accepted steps, the last steps are
+    Newton's again: the gap to the minimum energy falls quadratically, not by a fixed factor."""
+    from mpi4py import MPI
+    from petsc4py import PETSc
+
+    from ufl_smooth import corpus
+    from ufl_smooth.coordinates import boundary_condition, coordinate_function
+    from ufl_smooth.io import read_mesh
+    from ufl_smooth.orientation import mesh_orientation
+    from ufl_smooth.untangle import improve, untangle
+
+    folder = MPI.COMM_WORLD.bcast(str(tmp_path_factory.mktemp("lgrid"))
+                                  if MPI.COMM_WORLD.rank == 0 else None)
+    X = coordinate_function(read_mesh(corpus.build("l-tfi", folder).path).mesh)
+    orientation, bcs = mesh_orientation(X), [boundary_condition(X)]
+    untangle(X, bcs, orientation, max_it=3, until_valid=True)
+    record = improve(X, bcs, orientation, p=1.0, rtol=1e-10, linear_solver="lu")
+    assert record.reasons[0] == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH
+    assert record.converged
+    energies = np.array(record.energy_history)
+    gaps = (energies[:-1] - energies[-1]) / energies[-1]
+    gaps = gaps[gaps > 1e-12]  # beyond round-off
+    rates = gaps[1:] / gaps[:-1]
+    assert rates[-1] < 1e-3 and rates[-2] < 1e-2  # a fixed-factor rate would be ~0.85
+    assert np.all(np.diff(rates[-3:]) < 0)
+
+
 @pytest.mark.mpi
 def test_the_polish_is_skipped_where_every_cell_is_ideal():
     """On a perturbed square the paper's stage ends at the uniform grid (to its tolerance): no

@@ -101,6 +101,11 @@ SHIFT_START = 0.1
 INDEFINITE_SHIFT = 1e-2
 # Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
 STAGE_RETRIES = 3
+# The shift a failed line search brought in is eased tenfold after each accepted Newton step,
+# to zero below this (times the mean |diagonal|; LU solves). Kept on, the shifted steps
+# converge linearly: the L grid's p = 1 stage took 20 steps, the last 8 full ones gaining
+# 15 % each, and 11 eased. ``bench_folded.py --corpus --quick``: 1,410 -> 1,172 linear solves.
+EASED_SHIFT_FLOOR = 1e-4
 # The last eps of Garanzha's schedule (in units of the target determinant).
 EPS_FLOOR = 1e-9
 # The least share sigma of the barrier parameter's decrease per solve, by Newton matrix.
@@ -637,7 +642,8 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     its mean |diagonal|. The barrier's Hessian is indefinite where cells are folded or
     distorted, and the Newton step is then no descent direction (the line search fails); the
     diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. With
-    ``check`` and CG, the shift also follows each CG solve (:func:`_curvature_shift`). For AMG the
+    ``check`` and CG, the shift also follows each CG solve (:func:`_curvature_shift`); else it
+    is eased after each accepted Newton step (:func:`_eased_shift`). For AMG the
     matrix gets the rigid motions as near null space. A Krylov solve gives a step that is
     only nearly zero at the held nodes (the preconditioner mixes them with the free ones), so
     it is set to zero there after every solve.
@@ -670,8 +676,11 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
 
     def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
         system.jacobian(snes, x, A, P)
-        if by_curvature and snes.getIterationNumber() > 0:  # the last CG solve was this one's
+        stepped = snes.getIterationNumber() > 0  # a Newton step was accepted since the last
+        if by_curvature and stepped:  # the last CG solve was this one's
             shift[0] = _curvature_shift(shift[0], snes.getKSP().getConvergedReason())
+        elif stepped:
+            shift[0] = _eased_shift(shift[0])
         if shift[0] > 0.0:
             diagonal = A.getDiagonal()
             scale = diagonal.norm(PETSc.NormType.NORM_1) / diagonal.getSize()
@@ -694,6 +703,11 @@ def _curvature_shift(shift: float, reason: int) -> float:
     if reason == PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_MAT:
         return max(10.0 * shift, INDEFINITE_SHIFT)
     return shift / 10.0 if shift > INDEFINITE_SHIFT else 0.0
+
+
+def _eased_shift(shift: float) -> float:
+    """The Hessian shift after an accepted Newton step: tenfold down, to 0 below the floor."""
+    return shift / 10.0 if shift > EASED_SHIFT_FLOOR else 0.0
 
 
 def _record(record: EnergyResult, snes: PETSc.SNES) -> int:
