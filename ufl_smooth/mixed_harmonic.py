@@ -189,8 +189,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
         x = snes.getSolution()
         problem.load(x)
         step["mode"], restore = policy(snes, x)
-        if policy.linesearch:
-            snes.getLineSearch().setType(policy.linesearch[step["mode"]])
+        policy.set_linesearch(snes, step["mode"])
         if restore:
             policy.restore(x)
             problem.residual(snes, x, snes.getFunction()[0])

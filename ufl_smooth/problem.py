@@ -239,8 +239,7 @@ def choose_step(snes, iteration, policy, step, residual) -> None:
     """Ask the policy for this step's Jacobian; it may first send x back to a checkpoint."""
     x = snes.getSolution()
     step["mode"], restore = policy(snes, x)
-    if policy.linesearch:
-        snes.getLineSearch().setType(policy.linesearch[step["mode"]])
+    policy.set_linesearch(snes, step["mode"])
     if restore:
         policy.restore(x)
         assemble_residual(snes, x, snes.getFunction()[0], **residual)
