@@ -202,6 +202,24 @@ def test_user_line_search_is_kept_by_the_switch(monkeypatch):
     assert "l2" in seen
 
 
+@pytest.mark.mpi
+def test_user_line_search_iterations_reach_the_newton_steps(monkeypatch):
+    """A user's ``snes_linesearch_max_it`` holds in every Newton step, though the switch sets
+    the ``l2`` type (which resets it to 1) before each one."""
+    given = []
+    original = PETSc.SNESLineSearch.setTolerances
+
+    def spy(self, **tolerances):
+        given.append(tolerances)
+        return original(self, **tolerances)
+
+    monkeypatch.setattr(PETSc.SNESLineSearch, "setTolerances", spy)
+    result = ufl_smooth.smooth(gallery.engine(10), method="paper",
+                               petsc_options={"snes_linesearch_max_it": 2})
+    assert result.converged
+    assert given == [{"max_its": 2}] * result.linear_solves
+
+
 def test_options_scope_restores_what_was_there():
     database = PETSc.Options()
     database["scope_test_ksp_type"] = "cg"

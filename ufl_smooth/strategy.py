@@ -4,13 +4,6 @@ from collections.abc import Callable
 
 from petsc4py import PETSc
 
-# Secant iterations of the ``l2`` line search of Newton steps from a valid mesh (PETSc's
-# default is 1, kept where cells are inverted). With one, the minimiser of the quadratic
-# through ||F||^2 at lambda = 0, 1/2 and 1 is taken even where the midpoint was lower: the
-# engine at 1e5 cells, second step, ||F|| 0.108 -> 0.079 at lambda = 0.26, where lambda = 1/2
-# gave 0.054. DECISIONS.md "Two secant steps in the Newton steps' line search".
-VALID_LINESEARCH_ITS = 2
-
 
 class PicardNewtonSwitch:
     """Newton where it works, Picard where it does not, with rejected Newton steps undone.
@@ -79,9 +72,10 @@ class PicardNewtonSwitch:
         if not self.linesearch:
             return
         linesearch = snes.getLineSearch()
-        linesearch.setType(self.linesearch[mode])  # an l2 line search gets 1 iteration here
-        if self.linesearch[mode] == "l2" and self._last[2] == 0:  # no cell inverted
-            linesearch.setTolerances(max_its=VALID_LINESEARCH_ITS)
+        linesearch.setType(self.linesearch[mode])  # this resets l2's iterations to 1
+        its = PETSc.Options(snes.getOptionsPrefix()).getInt("snes_linesearch_max_it", 0)
+        if its:  # a user's option (DECISIONS.md "Two secant steps": 1 is the better default)
+            linesearch.setTolerances(max_its=its)
 
     def restore(self, x: PETSc.Vec) -> None:
         """Put the iterate back where the rejected Newton step started."""
