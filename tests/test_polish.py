@@ -104,7 +104,7 @@ def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
     assert record.converged
     energies = np.array(record.energy_history)
     gaps = (energies[:-1] - energies[-1]) / energies[-1]
-    gaps = gaps[gaps > 1e-12]  # beyond round-off
+    gaps = gaps[gaps > 1e-14]  # beyond round-off
     rates = gaps[1:] / gaps[:-1]
     assert rates[-1] < 1e-3 and rates[-2] < 1e-2  # a fixed-factor rate would be ~0.85
     assert np.all(np.diff(rates[-3:]) < 0)
