@@ -70,12 +70,13 @@ def test_negative_curvature_raises_the_shift_and_convergence_lowers_it():
 
 
 def test_an_accepted_step_eases_the_shift():
-    """``untangle._eased_shift``: tenfold down after each accepted Newton step, then 0."""
-    from ufl_smooth.untangle import EASED_SHIFT_FLOOR, SHIFT_START, _eased_shift
+    """After each accepted Newton step the shift goes tenfold down, then to 0
+    (``untangle._lowered`` to ``EASED_SHIFT_FLOOR``)."""
+    from ufl_smooth.untangle import EASED_SHIFT_FLOOR, SHIFT_START, _lowered
 
     shifts = [SHIFT_START]
     while shifts[-1] > 0.0:
-        shifts.append(_eased_shift(shifts[-1]))
+        shifts.append(_lowered(shifts[-1], EASED_SHIFT_FLOOR))
     assert np.allclose(shifts[1:-1], SHIFT_START / 10.0 ** np.arange(1, len(shifts) - 1))
     assert shifts[-2] <= EASED_SHIFT_FLOOR < 10 * shifts[-2]
 

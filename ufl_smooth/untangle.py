@@ -644,7 +644,7 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     distorted, and the Newton step is then no descent direction (the line search fails); the
     diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. With
     ``check`` and CG, the shift also follows each CG solve (:func:`_curvature_shift`); else it
-    is eased after each accepted Newton step (:func:`_eased_shift`). For AMG the
+    is lowered after each accepted Newton step (``EASED_SHIFT_FLOOR``). For AMG the
     matrix gets the rigid motions as near null space. A Krylov solve gives a step that is
     only nearly zero at the held nodes (the preconditioner mixes them with the free ones), so
     it is set to zero there after every solve.
@@ -681,7 +681,7 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
         if by_curvature and stepped:  # the last CG solve was this one's
             shift[0] = _curvature_shift(shift[0], snes.getKSP().getConvergedReason())
         elif stepped:
-            shift[0] = _eased_shift(shift[0])
+            shift[0] = _lowered(shift[0], EASED_SHIFT_FLOOR)
         if shift[0] > 0.0:
             diagonal = A.getDiagonal()
             scale = diagonal.norm(PETSc.NormType.NORM_1) / diagonal.getSize()
@@ -703,12 +703,12 @@ def _curvature_shift(shift: float, reason: int) -> float:
     """
     if reason == PETSc.KSP.ConvergedReason.DIVERGED_INDEFINITE_MAT:
         return max(10.0 * shift, INDEFINITE_SHIFT)
-    return shift / 10.0 if shift > INDEFINITE_SHIFT else 0.0
+    return _lowered(shift, INDEFINITE_SHIFT)
 
 
-def _eased_shift(shift: float) -> float:
-    """The Hessian shift after an accepted Newton step: tenfold down, to 0 below the floor."""
-    return shift / 10.0 if shift > EASED_SHIFT_FLOOR else 0.0
+def _lowered(shift: float, floor: float) -> float:
+    """The Hessian shift tenfold down, or 0 if it is at ``floor`` or below it."""
+    return shift / 10.0 if shift > floor else 0.0
 
 
 def _record(record: EnergyResult, snes: PETSc.SNES) -> int:
@@ -725,7 +725,7 @@ def _next_shift(shift: float, reason: int) -> float:
     """Raise the Hessian shift tenfold after a failed line search, else lower it tenfold."""
     if reason == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH:
         return max(10.0 * shift, SHIFT_START)
-    return shift / 10.0 if shift > SHIFT_START else 0.0
+    return _lowered(shift, SHIFT_START)
 
 
 def _chi(eps: float, d: float) -> float:
