@@ -102,10 +102,11 @@ INDEFINITE_SHIFT = 1e-2
 # Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
 STAGE_RETRIES = 3
 # The shift a failed line search brought in is eased tenfold after each accepted Newton step,
-# to zero below this (times the mean |diagonal|; LU solves). Kept on, the shifted steps
-# converge linearly: the L grid's p = 1 stage took 20 steps, the last 8 full ones gaining
-# 27 % down to 10 % each, and 11 eased. ``bench_folded.py --corpus --quick``: 1,410 -> 1,200
-# linear solves (DECISIONS.md "The Hessian shift is eased").
+# to zero below this (times the mean |diagonal|; where it does not follow CG's curvature test,
+# see :func:`_configure`). Kept on, the shifted steps converge linearly: the L grid's p = 1
+# stage took 20 steps, the last 8 full ones gaining 27 % down to 10 % each, and 11 eased.
+# ``bench_folded.py --corpus --quick``: 1,410 -> 1,200 linear solves (DECISIONS.md "The
+# Hessian shift is eased").
 EASED_SHIFT_FLOOR = 1e-4
 # The last eps of Garanzha's schedule (in units of the target determinant).
 EPS_FLOOR = 1e-9
