@@ -199,13 +199,13 @@ def test_user_line_search_is_kept_by_the_switch(monkeypatch):
     ufl_smooth.smooth(gallery.swan(11), petsc_options={"snes_linesearch_type": "bt"})
     assert seen == []
     ufl_smooth.smooth(gallery.swan(11))
-    assert "l2" in seen
+    assert "basic" in seen  # the Newton steps' search is a pre-check (ufl_smooth.line_search)
 
 
 @pytest.mark.mpi
 def test_user_line_search_iterations_reach_the_newton_steps(monkeypatch):
-    """A user's ``snes_linesearch_max_it`` holds in every Newton step, though the switch sets
-    the ``l2`` type (which resets it to 1) before each one."""
+    """A user's ``snes_linesearch_max_it`` holds in every Newton step: they take the ``l2``
+    search with these secant iterations, though setting its type resets them to 1."""
     given = []
     original = PETSc.SNESLineSearch.setTolerances
 

@@ -92,7 +92,7 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
 
     policy = PicardNewtonSwitch(
         timed_inverted, newton_linesearch=None if "snes_linesearch_type" in options.user
-        else "l2") if solver == "auto" else solver
+        else "best") if solver == "auto" else solver
     initial_nsf = nsf.value()
     residuals, nsf_history = [], []
 

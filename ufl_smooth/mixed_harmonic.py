@@ -165,7 +165,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
     """One SNES run from the field's vector (left at the last iterate)."""
     policy = PicardNewtonSwitch(
         lambda: _count_inverted(field), newton_linesearch=None
-        if "snes_linesearch_type" in options.user else "l2") if solver == "auto" else solver
+        if "snes_linesearch_type" in options.user else "best") if solver == "auto" else solver
     step = {"mode": "picard" if policy == "picard" else "newton", "pc": None}
     initial_nsf = nsf()
     residuals, nsf_history = [], []
@@ -210,6 +210,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
         snes.setJacobian(jacobian, problem.J)
         if callable(policy) and problem.depends_on_x:
             snes.setUpdate(update)
+            policy.attach(snes)
         snes.setMonitor(record)
         with scope:
             snes.setFromOptions()

@@ -109,6 +109,7 @@ class SmoothingProblem(dolfinx.fem.petsc.NonlinearProblem):
         if callable(policy) and chain:
             self.solver.setUpdate(choose_step, kargs={"policy": policy, "step": step,
                                                       "residual": context | {"F": self.F}})
+            policy.attach(self.solver)
         self._A.setOptionsPrefix(f"{petsc_options_prefix}A_")
         self._options = OptionsScope(petsc_options_prefix, petsc_options or {})
         with self._options:

@@ -4,6 +4,8 @@ from collections.abc import Callable
 
 from petsc4py import PETSc
 
+from ufl_smooth.line_search import BestOfThree
+
 
 class PicardNewtonSwitch:
     """Newton where it works, Picard where it does not, with rejected Newton steps undone.
@@ -14,21 +16,23 @@ class PicardNewtonSwitch:
     by ``factor`` below that point; then Newton is tried again. Newton is tried first unless
     the input is folded.
 
-    Newton steps are taken with the ``l2`` line search (minimising ||F||^2 along the step), Picard
-    steps in full: a Picard step is the solve K(T) X = f, not a descent direction for ||F||.
-    On the engine grid (40 nodes per block side) full Newton steps diverge from a valid mesh;
-    with ``l2`` it converges in 8 steps (``benchmarks/bench_strategies.py``).
+    Newton steps are searched for the lowest ||F|| along the step (``"best"``: the best of
+    three points, :mod:`ufl_smooth.line_search`), Picard steps are taken in full: a Picard step
+    is the solve K(T) X = f, not a descent direction for ||F||. On the engine grid (40 nodes
+    per block side) full Newton steps diverge from a valid mesh; with PETSc's ``l2`` search it
+    converges in 8 steps (``benchmarks/bench_strategies.py``), with ``"best"`` in 7.
 
     Args:
         count_inverted: the number of inverted cells at the current iterate.
         factor: residual reduction Picard must reach before Newton is tried again.
-        newton_linesearch: SNES line search type of the Newton steps; ``None`` leaves the
-            line search to the SNES options (a user's ``snes_linesearch_type``).
+        newton_linesearch: line search of the Newton steps: ``"best"``, or a SNES line search
+            type; ``None`` leaves the line search to the SNES options (a user's
+            ``snes_linesearch_type``). ``"best"`` needs :meth:`attach`.
     """
 
     def __init__(
         self, count_inverted: Callable[[], int], factor: float = 0.5,
-        newton_linesearch: str | None = "l2",
+        newton_linesearch: str | None = "best",
     ):
         self.count_inverted = count_inverted
         self.factor = factor
@@ -38,6 +42,7 @@ class PicardNewtonSwitch:
         self._last = None  # (mode, fnorm, inverted) where the previous step started
         self._checkpoint: PETSc.Vec | None = None
         self._retry_below = 0.0
+        self._best: BestOfThree | None = None
 
     def __call__(self, snes: PETSc.SNES, x: PETSc.Vec) -> tuple[str, bool]:
         """Return (Jacobian to use, whether x must first go back to the checkpoint)."""
@@ -67,14 +72,26 @@ class PicardNewtonSwitch:
         self.modes.append(mode)
         return mode, restore
 
+    def attach(self, snes: PETSc.SNES) -> None:
+        """Install the Newton steps' search on the SNES (once, with the SNES its owner keeps)."""
+        if self.linesearch and self.linesearch["newton"] == "best":
+            self._best = BestOfThree(snes)
+
     def set_linesearch(self, snes: PETSc.SNES, mode: str) -> None:
         """Give the SNES the line search of the step just chosen (unless the options do)."""
         if not self.linesearch:
             return
-        linesearch = snes.getLineSearch()
-        linesearch.setType(self.linesearch[mode])  # this resets l2's iterations to 1
+        kind = self.linesearch[mode]
         its = PETSc.Options(snes.getOptionsPrefix()).getInt("snes_linesearch_max_it", 0)
-        if its:  # a user's option (DECISIONS.md "Two secant steps": 1 is the better default)
+        if kind == "best" and its:  # a user's iterations are those of the secant search
+            kind = "l2"
+        if kind == "best" and self._best is None:
+            raise RuntimeError("attach() the switch to its SNES first")
+        if self._best is not None:
+            self._best.active = kind == "best"
+        linesearch = snes.getLineSearch()
+        linesearch.setType("basic" if kind == "best" else kind)  # this resets l2's iterations
+        if its:
             linesearch.setTolerances(max_its=its)
 
     def restore(self, x: PETSc.Vec) -> None:
@@ -85,3 +102,5 @@ class PicardNewtonSwitch:
         """Free the checkpoint vector."""
         if self._checkpoint is not None:
             self._checkpoint.destroy()
+        if self._best is not None:
+            self._best.destroy()
