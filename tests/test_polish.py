@@ -166,3 +166,30 @@ def test_the_continuation_ends_where_the_worst_cell_stays_put():
     worst = [stage["worst"] for stage in record.exponents]
     assert len(worst) == 2 and record.iterations > 0
     assert all(abs(w - before) <= WORST_STILL * before for w in worst)
+
+
+def _graded_quarter_annulus(n: int = 20, growth: float = 1.25):
+    """A quarter annulus of radii 1 and 2, its radial cells growing by ``growth`` outwards."""
+    from mpi4py import MPI
+    from ufl_smooth.meshes import create_mesh, structured_quads
+
+    spacing = growth ** np.arange(n - 1)
+    r = 1.0 + np.concatenate([[0.0], np.cumsum(spacing / spacing.sum())])
+    R, theta = np.meshgrid(r, np.linspace(0.0, np.pi / 2, n), indexing="xy")
+    x = np.stack([(R * np.cos(theta)).ravel(), (R * np.sin(theta)).ravel()], axis=1)
+    return create_mesh(MPI.COMM_WORLD, structured_quads(n, n), x, "quadrilateral", 1)
+
+
+@pytest.mark.mpi
+def test_a_near_ideal_input_is_not_polished_from_the_result():
+    """The graded annular sectors are all near ideal, the paper's stage is not (it evens out
+    the radial spacing): no polish of its result runs, and the input is returned."""
+    import ufl_smooth
+    from ufl_smooth.smooth import POLISH_HELD_GAIN
+
+    result = ufl_smooth.smooth(_graded_quarter_annulus())
+    stages = {s["stage"]: s for s in result.stages}
+    assert result.quality_before["worst_shape"] >= 1.0 - POLISH_HELD_GAIN
+    assert stages["paper"]["worst_shape"] < 1.0 - POLISH_HELD_GAIN
+    assert list(stages) == ["paper", "polish from the input"]
+    assert result.converged and result.quality_after == result.quality_before

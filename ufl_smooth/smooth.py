@@ -277,7 +277,15 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     # it is not undone (that would hand back the input as a success), nor run twice.
     comm = X.comm if hasattr(X, "comm") else X.function_space.mesh.comm
     from_input = contract and not any_rank(comm, not np.array_equal(X.x.array, x_input))
-    for source in ("result", "input") if contract and not from_input else ("result",):
+    sources = ("result", "input") if contract and not from_input else ("result",)
+    # Against an input whose cells are all within POLISH_HELD_GAIN of ideal (the boundary
+    # layer's annular sectors: worst 0.9997 at 1e3 cells) only a result as near ideal holds
+    # the contract. The polish of one further off did not get there (the boundary layer at
+    # 1e5 cells: 18 Newton steps, 0.765 -> 0.882), so the polish from the input comes first.
+    near_ideal = 1.0 - POLISH_HELD_GAIN
+    if len(sources) == 2 and before.worst_shape >= near_ideal > figures.worst_shape:
+        sources = ("input",)
+    for source in sources:
         if source == "input":  # only with the contract: the input is valid and unmoved
             X.x.array[:], figures = x_input, before
         start_figures, start_x = figures, X.x.array.copy()
