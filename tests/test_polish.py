@@ -171,6 +171,7 @@ def test_the_continuation_ends_where_the_worst_cell_stays_put():
 def _graded_quarter_annulus(n: int = 20, growth: float = 1.25):
     """A quarter annulus of radii 1 and 2, its radial cells growing by ``growth`` outwards."""
     from mpi4py import MPI
+
     from ufl_smooth.meshes import create_mesh, structured_quads
 
     spacing = growth ** np.arange(n - 1)

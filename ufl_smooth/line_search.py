@@ -4,7 +4,8 @@ PETSc's ``l2`` line search samples ||F||^2 at lambda = 1/2 and 1, fits the parab
 these and ||F||^2 at lambda = 0, and takes the parabola's minimiser without comparing it with
 what it sampled. On the engine at 1e5 cells it once took lambda = 0.26 (||F|| = 0.079) where
 lambda = 1/2 had given 0.054 (DECISIONS.md "The best of three points"). This search also
-evaluates the minimiser and takes the lowest of the three points.
+evaluates the minimiser and takes the lowest of the three points; where none is below ||F||
+at x, it halves the shortest step tried, down to ``SHORTEST_STEP``.
 
 It runs as the line search's pre-check, which may change the step y: y is scaled to the chosen
 lambda, and the ``basic`` line search then takes it in full. That costs one residual more per
@@ -61,7 +62,7 @@ class BestOfThree:
         if self._point is None:
             self._point, self._residual = x.duplicate(), x.duplicate()
         self.samples = {lam: self._norm(snes, x, y, lam) for lam in (1.0, 0.5)}
-        f0 = snes.getFunction()[0].norm()  # F(x) (the SNES's norm is stale after a restore)
+        f0 = snes.getFunction()[0].norm()  # the SNES's function vector holds F(x)
         fit = parabola_minimiser(f0**2, self.samples[0.5] ** 2, self.samples[1.0] ** 2)
         if fit is not None and fit != 0.5:
             self.samples[fit] = self._norm(snes, x, y, fit)

@@ -281,7 +281,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     # Against an input whose cells are all within POLISH_HELD_GAIN of ideal (the boundary
     # layer's annular sectors: worst 0.9997 at 1e3 cells) only a result as near ideal holds
     # the contract. The polish of one further off did not get there (the boundary layer at
-    # 1e5 cells: 18 Newton steps, 0.765 -> 0.882), so the polish from the input comes first.
+    # 1e5 cells: 18 Newton steps, 0.765 -> 0.882), so only the polish from the input runs.
     near_ideal = 1.0 - POLISH_HELD_GAIN
     if len(sources) == 2 and before.worst_shape >= near_ideal > figures.worst_shape:
         sources = ("input",)
