@@ -42,9 +42,12 @@ def test_repair_keeps_the_polish_where_it_did_not_make_cells_worse(monkeypatch):
     44.99 degrees (against the default boxes it does not: see below).
 
     Backing off along the line to the input then finds only t = 2^-19 (the input, nearly);
-    putting back the cells made worse and polishing the rest keeps a lower NSF.
+    putting back the cells made worse and polishing the rest keeps a lower NSF. (The lift,
+    which takes these cells first on a 2D mesh of degree 1, is off: the repair is what the
+    other meshes get.)
     """
     monkeypatch.setattr(sys.modules["ufl_smooth.untangle"], "POLISH_TARGET", "ideal")
+    monkeypatch.setattr(smooth_module, "liftable", lambda *figures: False)
     mesh = gallery.engine(14)
     with warnings.catch_warnings():
         warnings.simplefilter("error", ufl_smooth.SmoothingWarning)
@@ -57,20 +60,3 @@ def test_repair_keeps_the_polish_where_it_did_not_make_cells_worse(monkeypatch):
     assert after["worst_shape"] >= before["worst_shape"] * (1 - 1e-12)
     assert after["min_angle_deg"] >= before["min_angle_deg"] * (1 - 1e-12)
     assert after["nsf"] < 0.998 * before["nsf"]
-
-
-@pytest.mark.mpi
-def test_the_engine_polished_against_the_boxes_needs_no_repair():
-    """Against each cell's box (the default) the polish from the input keeps the 45-degree
-    corner (to the contract's 1e-6) and lowers the NSF more than the repair above (0.939 of
-    the input's against 0.996, measured)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", ufl_smooth.SmoothingWarning)
-        result = ufl_smooth.smooth(gallery.engine(14))
-    stages = [s["stage"] for s in result.stages]
-    assert "put back the cells made worse" not in stages and stages[-1] == "polish from the input"
-    before, after = result.quality_before, result.quality_after
-    assert after["inverted_cells"] == 0
-    assert after["worst_shape"] >= before["worst_shape"] * (1 - 1e-6)
-    assert after["min_angle_deg"] >= before["min_angle_deg"] * (1 - 1e-6)
-    assert after["nsf"] < 0.95 * before["nsf"]

@@ -120,11 +120,15 @@ def corner_angles(X: dolfinx.fem.Function) -> np.ndarray:
     """
     if X.function_space.mesh.topology.dim == 3:
         return dihedral_angles(X)
-    cycle = corner_cycle(X.function_space.mesh.basix_cell())
-    p = _owned_cell_nodes(X)[:, cycle]
-    to_next = np.roll(p, -1, axis=1) - p
-    to_prev = np.roll(p, 1, axis=1) - p
-    cos = np.einsum("cki,cki->ck", to_next, to_prev) / (
+    return planar_corner_angles(_owned_cell_nodes(X), X.function_space.mesh.basix_cell())
+
+
+def planar_corner_angles(nodes: np.ndarray, cell: basix.CellType) -> np.ndarray:
+    """:func:`corner_angles` of 2D cells given their nodes, (..., cells, nodes, 2)."""
+    p = nodes[..., corner_cycle(cell), :]
+    to_next = np.roll(p, -1, axis=-2) - p
+    to_prev = np.roll(p, 1, axis=-2) - p
+    cos = np.einsum("...i,...i->...", to_next, to_prev) / (
         np.linalg.norm(to_next, axis=-1) * np.linalg.norm(to_prev, axis=-1)
     )
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
@@ -146,9 +150,15 @@ def corner_scaled_jacobians(X: dolfinx.fem.Function,
                             orientation: np.ndarray | float = 1.0) -> np.ndarray:
     """:func:`scaled_jacobians` of a 2D mesh at each corner, (cells, corners) in cycle order."""
     cell = X.function_space.mesh.basix_cell()
-    p = _owned_cell_nodes(X)[:, corner_cycle(cell)]
-    a = np.roll(p, -1, axis=1) - p
-    b = np.roll(p, 1, axis=1) - p
+    return planar_scaled_jacobians(_owned_cell_nodes(X), cell, orientation)
+
+
+def planar_scaled_jacobians(nodes: np.ndarray, cell: basix.CellType,
+                            orientation: np.ndarray | float = 1.0) -> np.ndarray:
+    """:func:`corner_scaled_jacobians` of 2D cells given their nodes, (..., cells, nodes, 2)."""
+    p = nodes[..., corner_cycle(cell), :]
+    a = np.roll(p, -1, axis=-2) - p
+    b = np.roll(p, 1, axis=-2) - p
     cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     lengths = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
     value = np.reshape(orientation, (-1, 1)) * cross / lengths
@@ -165,10 +175,24 @@ def mean_ratios(X: dolfinx.fem.Function, orientation: np.ndarray | float = 1.0) 
     """
     if X.function_space.mesh.topology.dim == 3:
         return mean_ratios_3d(X, orientation)
-    p = _owned_cell_nodes(X)[:, :3]
-    edges = p[:, [1, 2, 0]] - p
-    area = 0.5 * (edges[:, 0, 0] * edges[:, 1, 1] - edges[:, 0, 1] * edges[:, 1, 0])
-    return 4 * np.sqrt(3) * np.reshape(orientation, -1) * area / np.sum(edges**2, axis=(1, 2))
+    return planar_mean_ratios(_owned_cell_nodes(X), orientation)
+
+
+def planar_mean_ratios(nodes: np.ndarray, orientation: np.ndarray | float = 1.0) -> np.ndarray:
+    """:func:`mean_ratios` of triangles given their nodes, (..., cells, nodes, 2)."""
+    p = nodes[..., :3, :]
+    edges = p[..., [1, 2, 0], :] - p
+    area = 0.5 * (edges[..., 0, 0] * edges[..., 1, 1] - edges[..., 0, 1] * edges[..., 1, 0])
+    return (4 * np.sqrt(3) * np.reshape(orientation, -1) * area
+            / np.sum(edges**2, axis=(-2, -1)))
+
+
+def planar_shapes(nodes: np.ndarray, cell: basix.CellType,
+                  orientation: np.ndarray | float = 1.0) -> np.ndarray:
+    """:func:`worst_shapes` of 2D cells given their nodes, (..., cells, nodes, 2)."""
+    if cell.name in SIMPLICES:
+        return planar_mean_ratios(nodes, orientation)
+    return planar_scaled_jacobians(nodes, cell, orientation).min(axis=-1)
 
 
 def worst_shapes(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarray:

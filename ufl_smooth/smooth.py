@@ -10,8 +10,10 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
 3. polish: minimise the sum of w^p (Eq. 45's density to a power, with a barrier), which
    cannot fold a cell and lifts the worst ones; a polish that lowers the worst cell after
    all is undone, and none runs where nothing is left to lift (:func:`polish_needless`);
-4. check the contract (:mod:`ufl_smooth.contract`) against a valid input: if the result is
-   worse anywhere, the polish is tried from the input itself, then the cells made worse get
+4. check the contract (:mod:`ufl_smooth.contract`) against a valid input: if a polish left
+   a few cells worse, their free nodes are moved to lift them (:mod:`ufl_smooth.lift`, 2D
+   meshes of degree 1); if the result is still worse anywhere, the polish is tried from the
+   input itself (and lifted), then the cells made worse get
    the input's nodes back and the rest is polished with them held (:func:`repair`), in 3D
    then the NSF itself is minimised from the input (:mod:`ufl_smooth.winslow`), and
    then X steps back along the line to the input until it is no worse (:func:`back_off`).
@@ -39,15 +41,14 @@ from ufl_smooth.coordinates import (
     planar_mesh,
 )
 from ufl_smooth.harmonic import HarmonicRun, solve_harmonic
+from ufl_smooth.lift import cell_dofs, lift, liftable, worse_cells
 from ufl_smooth.options import SOLVERS
 from ufl_smooth.parallel import any_rank, mark_shared, raise_if_any
 from ufl_smooth.quality import (
     collapsed_cells,
-    corner_angles,
     gather_points,
     held_bounds,
     inverted_locations,
-    worst_shapes,
 )
 from ufl_smooth.sliding import SlidingBoundary
 from ufl_smooth.target import (
@@ -90,6 +91,7 @@ ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 
 
 REPAIR_STAGE, BACK_OFF_STAGE = "put back the cells made worse", "back off towards the input"
+LIFT_STAGE = "lift the cells made worse"
 NSF_STAGE = "minimise the NSF from the input"
 NOT_IMPROVED = ("no placement better than the input by more than the contract's tolerance "
                 "was found; the input is returned")
@@ -314,6 +316,18 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                              **local_polish.region_of(record)))
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
+        if liftable(X, figures, before):
+            start, polished = time.perf_counter(), X.x.array.copy()
+            held = held_dofs(X, bcs).reshape(-1, X.function_space.dofmap.bs).any(axis=1)
+            moved = lift(X, orientation, before, held)
+            lifted = meter()
+            kept = not shortfalls(lifted, before) and improved(lifted, before)
+            stages.append({"stage": LIFT_STAGE, "time_s": time.perf_counter() - start,
+                           "converged": kept, "iterations": 0, "nodes_moved": moved,
+                           **lifted.as_dict()})
+            if kept:
+                return run, stages, lifted
+            X.x.array[:] = polished
     if sliding is None:  # one cell type or a mixed field
         start, polished = time.perf_counter(), X.x.array.copy()
         figures, nodes, iterations = repair(X, x_input, orientation, before, meter, bcs,
@@ -379,29 +393,22 @@ def put_back_worse_cells(X: dolfinx.fem.Function, x_input: np.ndarray, orientati
 
     A cell whose nodes are all put back is the input's cell again; its neighbours may then be
     worse, and are put back in the next round (the set only grows, so at worst X = input).
-    Worse: a shape below the input's worst shape or an angle below its smallest, beyond the
-    contract's tolerance (an inverted cell's shape is negative). After ``max_rounds`` rounds
+    Worse: as :func:`~ufl_smooth.lift.worse_cells` says. After ``max_rounds`` rounds
     (a spread over the whole mesh: about 60 rounds on the engine grid at 10,000 cells, each a pass
     over all cells) all nodes are put back. Returns which local nodes (ghosts too) were put
     back.
     """
     V = X.function_space
-    mesh, bs = V.mesh, V.dofmap.bs
-    owned = mesh.topology.index_map(mesh.topology.dim).size_local
-    cell_dofs = bs * V.dofmap.list[:owned][:, :, None] + np.arange(bs)
-    marks = dolfinx.fem.Function(V)
-    shape = before.worst_shape - RTOL * abs(before.worst_shape)
-    angle = before.min_angle_deg * (1 - RTOL)
+    dofs, marks = cell_dofs(V), dolfinx.fem.Function(V)
     for _ in range(max_rounds):
-        worse = ((worst_shapes(X, orientation) < shape)
-                 | np.any(corner_angles(X) < angle, axis=1))
-        if not any_rank(mesh.comm, bool(worse.any())):
+        worse = worse_cells(X, orientation, before)
+        if not any_rank(V.mesh.comm, bool(worse.any())):
             break
-        back = mark_shared(marks, cell_dofs[worse].ravel())  # a node worse on any rank
+        back = mark_shared(marks, dofs[worse].ravel())  # a node worse on any rank
         X.x.array[back] = x_input[back]
     else:
         marks.x.array[:], X.x.array[:] = 1.0, x_input
-    return marks.x.array.reshape(-1, bs)[:, 0] > 0
+    return marks.x.array.reshape(-1, V.dofmap.bs)[:, 0] > 0
 
 
 def repair(X, x_input, orientation, before: MeshQuality, meter: QualityMeter, bcs: list,
