@@ -10,7 +10,7 @@ import ufl_smooth
 from ufl_smooth import gallery
 from ufl_smooth.contract import QualityMeter, shortfalls
 from ufl_smooth.coordinates import boundary_dofs, coordinate_function
-from ufl_smooth.lift import lift
+from ufl_smooth.lift import MAX_WORSE_CELLS, lift, worse_cells
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import planar_corner_angles, planar_shapes
 
@@ -44,6 +44,25 @@ def test_the_lift_puts_a_moved_node_back_and_moves_no_other(cell_type):
     xy, was = X.x.array.reshape(-1, 2), x_moved.reshape(-1, 2)
     assert np.array_equal(xy[~centre], was[~centre])
     assert np.allclose(xy[centre], 0.5, atol=1e-6)
+
+
+@pytest.mark.mpi
+def test_the_lift_leaves_a_spread_to_the_rest_of_the_chain():
+    """Every interior node of a 30 x 30 grid displaced by 1e-4 of a cell: its cells are worse,
+    more than the few the lift is for; it moves nothing (it took 22 s and still fell short)."""
+    mesh = gallery.uniform_square(31, "quadrilateral")
+    X = coordinate_function(mesh)
+    orientation = mesh_orientation(X)
+    before = QualityMeter(X, orientation)()
+    held = np.zeros(len(X.x.array) // 2, dtype=bool)
+    held[boundary_dofs(X) // 2] = True
+    xy = X.x.array.reshape(-1, 2)
+    xy[~held] += 1e-4 / 30 * np.sin(97 * xy[~held] + 31 * xy[~held, ::-1])  # ghosts alike
+    x_displaced = X.x.array.copy()
+    worse = MPI.COMM_WORLD.allreduce(int(worse_cells(X, orientation, before).sum()))
+    assert worse > MAX_WORSE_CELLS
+    assert lift(X, orientation, before, held) == 0
+    assert np.array_equal(X.x.array, x_displaced)
 
 
 def test_the_patch_figures_are_the_quality_modules():

@@ -18,7 +18,6 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.contract import RTOL, MeshQuality
-from ufl_smooth.parallel import any_rank
 from ufl_smooth.quality import corner_angles, planar_corner_angles, planar_shapes, worst_shapes
 
 # The compass: 8 directions, the first step a tenth of the node's shortest edge, halved after
@@ -33,6 +32,9 @@ SWEEPS = 5  # over the worse cells' nodes, the set renewed after each
 # (the bunched square with sliding walls, 3 % below: the lift got the worst cell to the
 # input's 0.893, the back-off to 0.930).
 MAX_SHORTFALL = 5e-3
+# Nor where more cells than this are worse: a spread, not a few cells (every node of a 30 x 30
+# grid displaced by 1e-4 of a cell: 840 nodes moved in 22 s, and an angle still short).
+MAX_WORSE_CELLS = 100
 
 
 def worse_cells(X: dolfinx.fem.Function, orientation: np.ndarray,
@@ -144,8 +146,8 @@ def lift(X: dolfinx.fem.Function, orientation: np.ndarray, before: MeshQuality,
 
     ``held``: a flag per local node (ghosts too), the nodes that stay. The nodes of more worse
     cells go first (one node displaced in a uniform grid: it goes back, and its neighbours'
-    cells are then no worse: they stay). Sweeps until no cell is worse or ``SWEEPS`` sweeps.
-    Returns how many nodes moved.
+    cells are then no worse: they stay). Sweeps until no cell is worse or ``SWEEPS`` sweeps;
+    none where more than ``MAX_WORSE_CELLS`` are worse. Returns how many nodes moved.
     """
     V = X.function_space
     comm, owned = V.mesh.comm, V.dofmap.index_map.size_local
@@ -154,7 +156,7 @@ def lift(X: dolfinx.fem.Function, orientation: np.ndarray, before: MeshQuality,
     moved = set()
     for _ in range(SWEEPS):
         worse = worse_cells(X, orientation, before)
-        if not any_rank(comm, bool(worse.any())):
+        if not 0 < comm.allreduce(int(worse.sum())) <= MAX_WORSE_CELLS:
             break
         counts.x.array[:] = 0.0
         np.add.at(counts.x.array, cell_dofs(V)[worse][..., 0].ravel(), 1.0)
