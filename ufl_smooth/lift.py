@@ -79,10 +79,11 @@ class _Node:
         dofmap = V.dofmap.list[:owned]
         self.X, self.comm, self.cell = X, V.mesh.comm, V.mesh.basix_cell()
         self.local = local
-        self.cells = np.flatnonzero((dofmap == local).any(axis=1)) if local >= 0 else []
+        at = dofmap == local  # all False where the node is absent (local = -1)
+        self.cells = np.flatnonzero(at.any(axis=1))
         self.orientation = orientation[self.cells]
         self.nodes = X.x.array.reshape(-1, 2)[dofmap[self.cells]]  # (cells, nodes, 2)
-        self.at = dofmap[self.cells] == local
+        self.at = at[self.cells]
         self.scale = (before.worst_shape, before.min_angle_deg)
 
     def position(self) -> np.ndarray:
