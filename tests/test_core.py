@@ -57,6 +57,27 @@ def test_taylor_jacobian(cell, target, ghost):
     assert orders.min() >= 1.9, orders
 
 
+@pytest.mark.parametrize("cell,order", [("quadrilateral", 2), ("triangle", 1)])
+def test_target_map_made_in_chunks_is_made_in_one(monkeypatch, cell, order):
+    """M summed a few cells at a time (rows across chunks, repeats within) is M made at once."""
+    from ufl_smooth import target
+
+    mesh = gallery.perturbed_square(9, cell, amplitude=0.3, seed=4, order=order)
+    X = coordinate_function(mesh)
+    rule = "neighbour" if cell == "quadrilateral" else "paper-triangle"
+    maps = []
+    for chunk in (target.MAP_CHUNK, 5):
+        monkeypatch.setattr(target, "MAP_CHUNK", chunk)
+        maps.append(target.build_target(X, rule, "normal"))
+    whole, chunked = maps
+    assert chunked.M.getInfo()["nz_used"] == whole.M.getInfo()["nz_used"] > 0
+    difference = chunked.M.copy()
+    difference.axpy(-1.0, whole.M)
+    assert difference.norm() <= 1e-14 * whole.M.norm()
+    for target_map in (*maps, difference):
+        target_map.destroy()
+
+
 def test_newton_quadratic_and_picard_linear():
     """Newton converges quadratically near the solution; Picard needs many more steps."""
     mesh = gallery.perturbed_square(21)

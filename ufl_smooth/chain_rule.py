@@ -96,7 +96,8 @@ class ChainRuleOperator:
     def getDiagonal(self, mat: PETSc.Mat, d: PETSc.Vec) -> None:  # noqa: D102, N802
         self.K.getDiagonal(d)
         if self.newton:
-            indptr, _, values = self.B.getValuesCSR()  # a copy: multiplied in place
+            indptr, indices, values = self.B.getValuesCSR()  # copies: multiplied in place
+            del indices
             values *= self._m_at_b
             d.array[:] += row_sums(indptr, values)
 

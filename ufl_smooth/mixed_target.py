@@ -24,19 +24,17 @@ from ufl_smooth.target import (
     TargetMap,
     _by_dof,
     _Context,
-    _matrix,
     _rule,
     boundary_facets,
     ghost_points,
     ideal_target,
+    map_matrix,
     mean_boundary_width,
-    own_cell_pattern,
     own_centres,
     resolve_ghost,
     resolve_target,
     spacing_shift,
     tensor_space,
-    triplets,
 )
 
 # kappa of P = m_f + kappa (c_nb - m_f) for (own cell, neighbour cell) of different types
@@ -173,12 +171,7 @@ def build_mixed_targets(field: MixedField, name: str, ghost: str = "continuous",
                  *ghost_points(ctx, ghost, e, f, facet_nodes, normal)]
         Q = tensor_space(X.function_space.mesh)
         tdofs = Q.dofmap.list[: len(ctx.own), 0]
-        rows, cols, vals = own_cell_pattern(ctx.own, tdofs, table)
-        for term in terms:
-            for pieces, more in zip((rows, cols, vals), triplets(term, beta, tdofs, table),
-                                    strict=True):
-                pieces.extend(more)
-        M = _matrix(Q, None, *(np.concatenate(p) for p in (rows, cols, vals)), columns=columns)
+        M = map_matrix(Q, columns, beta, terms, ctx.own, tdofs, table)
         b = dolfinx.fem.petsc.create_vector(Q)
         b.set(0.0)
         if ghost == "spacing":

@@ -54,6 +54,7 @@ import ufl
 from mpi4py import MPI
 from petsc4py import PETSc
 
+from ufl_smooth.chain_rule import row_sums
 from ufl_smooth.forms.harmonic_map import conductivity, matrix_sqrt, residual
 from ufl_smooth.options import OptionsScope
 
@@ -300,35 +301,37 @@ class PicardSquared:
             return
         J = pc.getOperators()[0]
         picard = self._newton_picard(K) if self.squared and self.root_metric else K
+        x = self._components[0]  # K and K_root have one pattern: the submatrix is reused
+        self._K_s = picard.createSubMatrix(x, x, submat=self._K_s)
         if self.squared:
-            self._set_scale(J, picard)
+            self._set_scale(J)
         # GAMG reads its level options at every set-up: the defaults are there while it does.
         with self._defaults:
             if first:
                 self._inner.setFromOptions()
-            x = self._components[0]  # K and K_root have one pattern: the submatrix is reused
-            self._K_s = picard.createSubMatrix(x, x, submat=self._K_s)
             self._inner.setOperators(self._K_s)
             self._inner.setUp()
 
-    def _set_scale(self, J: PETSc.Mat, K: PETSc.Mat) -> None:
+    def _set_scale(self, J: PETSc.Mat) -> None:
         """D of P = K D^-1 K, row by row diag(P) ~ diag(J): D_i = sum_j K_ij^2 / |J_ii|.
 
         (diag(K D^-1 K)_i = sum_j K_ij^2 / D_j, with D_j ~ D_i nearby.) Scaled to geometric
-        mean 1, so that GMRES's residuals keep their size; 1 where J_ii = 0. K is the matrix
-        whose x-x block the solves use.
+        mean 1, so that GMRES's residuals keep their size; 1 where J_ii = 0. K is K_s in every
+        component, as the solves take it: the squares are summed in K_s, whose copy is a
+        quarter of K's in 2D.
         """
-        indptr, _, values = K.getValuesCSR()
-        squares = np.add.reduceat(values**2, indptr[:-1]) if len(values) else np.zeros(0)
-        squares[indptr[:-1] == indptr[1:]] = 0.0
+        indptr, indices, values = self._K_s.getValuesCSR()  # copies
+        del indices
+        squares = np.repeat(row_sums(indptr, np.square(values, out=values)), len(self._components))
+        del values
         if self._scale is None:
-            self._scale = K.createVecLeft()
+            self._scale = J.createVecLeft()
         diagonal = J.getDiagonal()
         d = np.abs(diagonal.array_r)
         usable = (d > 0) & (squares > 0)
         scale = np.where(usable, squares / np.where(usable, d, 1.0), 1.0)
-        comm = K.getComm().tompi4py()
-        mean = comm.allreduce(float(np.log(scale).sum()), op=MPI.SUM) / K.getSize()[0]
+        comm = J.getComm().tompi4py()
+        mean = comm.allreduce(float(np.log(scale).sum()), op=MPI.SUM) / J.getSize()[0]
         self._scale.array_w[:] = scale / np.exp(mean)
         diagonal.destroy()
 

@@ -36,6 +36,10 @@ GHOST_RULES = ("continuous", "normal", "spacing")
 # Old names kept for one release.
 RENAMED_TARGETS = {"paper-eq31": "paper-triangle"}
 RENAMED_GHOSTS = {"orthogonal": "normal"}
+# M's triplets are made and summed this many cells at a time, and M is made from CSR arrays.
+# All at once, with PETSc's COO assembly (which keeps its maps in the matrix), the build took
+# 1.9 GB at 1e6 cells on one rank (DECISIONS.md "Peak memory").
+MAP_CHUNK = 1 << 16
 
 # beta[a, k] of t_a = sum_k beta[a, k] P_k; P_k is the centre across facet k, the last the own.
 _QUAD_NEIGHBOUR = np.array([[0, -0.5, 0.5, 0, 0], [-0.5, 0, 0, 0.5, 0]])  # Eqs. 28-30
@@ -144,6 +148,12 @@ class PointTerms:
     dofs: np.ndarray
     weights: np.ndarray
     coefficients: np.ndarray | None = None
+
+    def rows(self, keep: np.ndarray) -> "PointTerms":
+        """The terms of the rows ``keep`` selects."""
+        coefficients = None if self.coefficients is None else self.coefficients[keep]
+        return PointTerms(self.cells[keep], self.points[keep], self.dofs[keep],
+                          self.weights[keep], coefficients)
 
 
 @dataclasses.dataclass
@@ -293,7 +303,10 @@ def ideal_target(X: dolfinx.fem.Function) -> TargetMap:
     ideal = np.eye(d) if simplex is None else np.array(simplex)
     b = dolfinx.fem.petsc.create_vector(Q)
     b.array_w[:] = _by_dof(np.broadcast_to(ideal, (num_owned, d, d)), Q)
-    M = _matrix(Q, X.function_space, np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0))
+    vmap = X.function_space.dofmap.index_map
+    M = csr_matrix(Q, (d * vmap.size_local, d * vmap.size_global),
+                   np.zeros(d * d * num_owned + 1, PETSc.IntType), np.empty(0, PETSc.IntType),
+                   np.empty(0))
     return TargetMap(Q, M, b, "gram", "equilateral", False)
 
 
@@ -332,12 +345,9 @@ def build_target(
     Q = tensor_space(mesh)
     tdofs = Q.dofmap.list[:num_owned, 0]
     global_dofs = V.dofmap.index_map.local_to_global(np.arange(len(ctx.x), dtype=np.int32))
-    rows, cols, vals = own_cell_pattern(ctx.own, tdofs, global_dofs, d)
-    for term in terms:
-        for pieces, more in zip((rows, cols, vals), triplets(term, beta, tdofs, global_dofs),
-                                strict=True):
-            pieces.extend(more)
-    M = _matrix(Q, V, *(np.concatenate(p) for p in (rows, cols, vals)))
+    vmap = V.dofmap.index_map
+    M = map_matrix(Q, (d * vmap.size_local, d * vmap.size_global), beta, terms, ctx.own,
+                   tdofs, global_dofs)
 
     b = dolfinx.fem.petsc.create_vector(Q)
     b.set(0.0)
@@ -370,22 +380,47 @@ def _by_dof(values: np.ndarray, Q: dolfinx.fem.FunctionSpace) -> np.ndarray:
     return out.ravel()
 
 
-def _matrix(Q, V, rows, cols, values, columns: tuple | None = None) -> PETSc.Mat:
-    """The PETSc matrix M from triplets (owned local rows of Q, global columns of V).
+def map_matrix(Q, columns: tuple, beta: np.ndarray, terms: list, own: np.ndarray,
+               tdofs: np.ndarray, global_dofs: np.ndarray) -> PETSc.Mat:
+    """M from the terms' triplets and :func:`own_cell_pattern`, ``MAP_CHUNK`` cells at a time.
 
-    ``columns`` (local, global) replaces V's column sizes (a mixed mesh's node vector).
-    PETSc's COO assembly sums repeated (row, column) pairs.
+    ``columns``: M's (local, global) column sizes; ``tdofs`` the owned cells' DG0 dofs (a
+    permutation of their indices) and ``global_dofs`` the node dofs' global numbers, as in
+    :func:`triplets`. Each chunk's repeated (row, column) pairs are summed and its rows sorted,
+    so M is made from CSR arrays.
+    """
+    d = beta.shape[0]
+    cells_in_order = np.argsort(tdofs)  # M's rows run in T's dof order
+    counts, indices, values = [np.zeros(1, PETSc.IntType)], [], []
+    for first in range(0, len(tdofs), MAP_CHUNK):
+        last = min(first + MAP_CHUNK, len(tdofs))
+        chunk = cells_in_order[first:last]
+        pieces = [own_cell_pattern(own[chunk], tdofs[chunk], global_dofs, d)]
+        for term in terms:
+            keep = (tdofs[term.cells] >= first) & (tdofs[term.cells] < last)
+            pieces.append(triplets(term.rows(keep), beta, tdofs, global_dofs))
+        rows, cols, vals = (np.concatenate([a for p in pieces for a in p[n]]) for n in range(3))
+        key = (rows - d * d * first).astype(np.int64) * columns[1] + cols
+        order = np.argsort(key)
+        key = key[order]
+        starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+        counts.append(np.bincount(key[starts] // columns[1], minlength=d * d * (last - first)))
+        indices.append((key[starts] % columns[1]).astype(PETSc.IntType))
+        values.append(np.add.reduceat(vals[order], starts) if len(starts) else np.empty(0))
+    indptr = np.cumsum(np.concatenate(counts)).astype(PETSc.IntType)
+    return csr_matrix(Q, columns, indptr, np.concatenate(indices), np.concatenate(values))
+
+
+def csr_matrix(Q, columns: tuple, indptr, indices, values) -> PETSc.Mat:
+    """The PETSc matrix M of CSR arrays: owned rows of Q (local), global columns.
+
+    ``columns``: the (local, global) column sizes (V's node vector, or a mixed mesh's).
     """
     qmap = Q.dofmap.index_map
     d = Q.mesh.geometry.dim
-    if columns is None:
-        vmap = V.dofmap.index_map
-        columns = (d * vmap.size_local, d * vmap.size_global)
     sizes = ((d * d * qmap.size_local, d * d * qmap.size_global), columns)
-    M = PETSc.Mat().createAIJ(sizes, comm=Q.mesh.comm)
-    first_row = d * d * qmap.local_range[0]
-    M.setPreallocationCOO((rows + first_row).astype(PETSc.IntType), cols.astype(PETSc.IntType))
-    M.setValuesCOO(np.asarray(values, dtype=PETSc.ScalarType))
+    M = PETSc.Mat().createAIJ(sizes, csr=(indptr, indices, values.astype(PETSc.ScalarType)),
+                              comm=Q.mesh.comm)
     M.assemble()
     return M
 
