@@ -33,8 +33,8 @@ def quadrature_degree(cellname: str, degree: int) -> int:
 
 
 def reference_gradient(f):
-    """Gradient with respect to the reference coordinates xi."""
-    return ufl.grad(f) * ufl.Jacobian(ufl.domain.extract_unique_domain(f))
+    """Gradient with respect to the reference coordinates xi (of a vector or a scalar f)."""
+    return ufl.dot(ufl.grad(f), ufl.Jacobian(ufl.domain.extract_unique_domain(f)))
 
 
 def reference_measure(mesh, degree: int):
@@ -82,7 +82,7 @@ def matrix_sqrt(G):
 def residual(X, w, A, degree: int):
     """Eq. 33: sum over cells of the reference integral of (grad_xi X) A : grad_xi w."""
     weight, dx = reference_measure(ufl.domain.extract_unique_domain(X), degree)
-    return ufl.inner(reference_gradient(X) * A, reference_gradient(w)) * weight * dx
+    return ufl.inner(ufl.dot(reference_gradient(X), A), reference_gradient(w)) * weight * dx
 
 
 def smoothness_density(X, equilateral: bool = False):

@@ -167,9 +167,9 @@ def test_newton_krylov_with_the_root_metric_reaches_lus_mesh(monkeypatch, forced
     used = []
     original = preconditioner.PicardSquared._newton_picard
 
-    def counted(self, K):
+    def counted(self):
         used.append(1)
-        return original(self, K)
+        return original(self)
 
     monkeypatch.setattr(preconditioner.PicardSquared, "_newton_picard", counted)
     options = {} if forced is None else {"pc_picard_root_metric": forced}

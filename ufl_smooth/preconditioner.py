@@ -117,17 +117,28 @@ ROOT_METRIC_SHARE = 0.1
 
 
 def root_metric_picard_form(X, G, degree: int):
-    """The Picard matrix of Eq. 33 with the metric G replaced by G^(1/2^METRIC_ROOTS).
+    """K_s of Eq. 33's Picard matrix with the metric G replaced by G^(1/2^METRIC_ROOTS).
 
-    ``None`` in 3D (no closed-form root there) or with ``METRIC_ROOTS`` = 0: the Newton steps
-    then use K itself.
+    The form is on X's first component's space, whose nodes are numbered as X's: its matrix is
+    the x-x block of the Picard matrix, without the other blocks' storage. ``None`` in 3D (no
+    closed-form root there) or with ``METRIC_ROOTS`` = 0: the Newton steps then use K itself.
     """
     if G.ufl_shape != (2, 2) or METRIC_ROOTS == 0:
         return None
     for _ in range(METRIC_ROOTS):
         G = matrix_sqrt(G)
-    F = residual(X, ufl.TestFunction(X.function_space), conductivity(G), degree)
-    return dolfinx.fem.form(ufl.derivative(F, X))
+    component, _ = X.function_space.sub(0).collapse()
+    u, v = ufl.TrialFunction(component), ufl.TestFunction(component)
+    return dolfinx.fem.form(residual(u, v, conductivity(G), degree))
+
+
+def component_bcs(bcs: list, form) -> list:
+    """The first component of ``bcs`` (on X's space) on that of ``form`` (its nodes)."""
+    space = form.function_spaces[0]
+    held = [bc.dof_indices()[0] for bc in bcs]  # X's dofs: node d + component
+    d = space.mesh.geometry.dim
+    return [dolfinx.fem.dirichletbc(PETSc.ScalarType(0.0), dofs[dofs % d == 0] // d, space)
+            for dofs in held]
 
 
 def anisotropic_metric(G, mesh: dolfinx.mesh.Mesh, ratio: float | None = None) -> bool:
@@ -215,15 +226,16 @@ class PicardSquared:
     def _has_root_metric(self) -> bool:
         return self._root_form is not None or self._make_root_form is not None
 
-    def _newton_picard(self, K: PETSc.Mat) -> PETSc.Mat:
-        """The Picard matrix of the root metric at the current X (K if there is none)."""
+    def _newton_picard(self) -> PETSc.Mat | None:
+        """K_s of the root metric at the current X (None if there is none)."""
         if self._root_form is None and self._make_root_form is not None:
             self._root_form, self._make_root_form = self._make_root_form(), None
+            if self._root_form is not None:
+                self._root_bcs = component_bcs(self._root_bcs, self._root_form)
         if self._root_form is None:
-            return K
+            return None
         if self._K_root is None:
             self._K_root = dolfinx.fem.petsc.create_matrix(self._root_form)
-            self._K_root.setBlockSize(K.getBlockSize())
         self._K_root.zeroEntries()
         dolfinx.fem.petsc.assemble_matrix(self._K_root, self._root_form, bcs=self._root_bcs)
         self._K_root.assemble()
@@ -300,19 +312,20 @@ class PicardSquared:
             self._set_up_direct(pc)
             return
         J = pc.getOperators()[0]
-        picard = self._newton_picard(K) if self.squared and self.root_metric else K
-        x = self._components[0]  # K and K_root have one pattern: the submatrix is reused
-        self._K_s = picard.createSubMatrix(x, x, submat=self._K_s)
+        K_s = self._newton_picard() if self.squared and self.root_metric else None
+        if K_s is None:
+            x = self._components[0]
+            K_s = self._K_s = K.createSubMatrix(x, x, submat=self._K_s)
         if self.squared:
-            self._set_scale(J)
+            self._set_scale(J, K_s)
         # GAMG reads its level options at every set-up: the defaults are there while it does.
         with self._defaults:
             if first:
                 self._inner.setFromOptions()
-            self._inner.setOperators(self._K_s)
+            self._inner.setOperators(K_s)
             self._inner.setUp()
 
-    def _set_scale(self, J: PETSc.Mat) -> None:
+    def _set_scale(self, J: PETSc.Mat, K_s: PETSc.Mat) -> None:
         """D of P = K D^-1 K, row by row diag(P) ~ diag(J): D_i = sum_j K_ij^2 / |J_ii|.
 
         (diag(K D^-1 K)_i = sum_j K_ij^2 / D_j, with D_j ~ D_i nearby.) Scaled to geometric
@@ -320,7 +333,7 @@ class PicardSquared:
         component, as the solves take it: the squares are summed in K_s, whose copy is a
         quarter of K's in 2D.
         """
-        indptr, indices, values = self._K_s.getValuesCSR()  # copies
+        indptr, indices, values = K_s.getValuesCSR()  # copies
         del indices
         squares = np.repeat(row_sums(indptr, np.square(values, out=values)), len(self._components))
         del values
