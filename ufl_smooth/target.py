@@ -403,7 +403,9 @@ def map_matrix(Q, columns: tuple, beta: np.ndarray, terms: list, own: np.ndarray
         key = (rows - d * d * first).astype(np.int64) * columns[1] + cols
         order = np.argsort(key)
         key = key[order]
-        starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+        new = np.ones(len(key), dtype=bool)
+        new[1:] = key[1:] != key[:-1]
+        starts = np.flatnonzero(new)
         counts.append(np.bincount(key[starts] // columns[1], minlength=d * d * (last - first)))
         indices.append((key[starts] % columns[1]).astype(PETSc.IntType))
         values.append(np.add.reduceat(vals[order], starts) if len(starts) else np.empty(0))
