@@ -194,3 +194,28 @@ def test_a_near_ideal_input_is_not_polished_from_the_result():
     assert stages["paper"]["worst_shape"] < 1.0 - POLISH_HELD_GAIN
     assert list(stages) == ["paper", "polish from the input"]
     assert result.converged and result.quality_after == result.quality_before
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("mesh", [lambda: gallery.perturbed_square(9, amplitude=0.25, seed=5),
+                                  lambda: gallery.annulus(6, cell="triangle")],
+                         ids=["perturbed-quads", "annulus-triangles"])
+def test_early_stages_stopped_sooner_reach_the_same_minimiser(mesh, monkeypatch):
+    """The continuation's stages before the last only give the next its start: stopped at
+    ``CONTINUATION_RTOL`` instead of the last stage's rtol, they lead to the same minimiser of
+    sum w^p in fewer Newton steps."""
+    from helpers import max_over_ranks
+
+    from ufl_smooth import untangle
+
+    mesh = mesh()
+    nodes, records = [], []
+    for early in (0.0, untangle.CONTINUATION_RTOL):
+        monkeypatch.setattr(untangle, "CONTINUATION_RTOL", early)
+        X, bc, orientation = setup(mesh)
+        records.append(untangle.improve(X, [bc], orientation, p=8.0, rtol=1e-10))
+        nodes.append(X.x.array.copy())
+    tight, loose = records
+    assert tight.converged and loose.converged
+    assert loose.iterations < tight.iterations
+    assert max_over_ranks(np.abs(nodes[1] - nodes[0]).max()) <= 1e-10  # the domains' size ~1

@@ -108,6 +108,13 @@ STAGE_RETRIES = 3
 # ``bench_folded.py --corpus --quick``: 1,410 -> 1,200 linear solves (DECISIONS.md "The
 # Hessian shift is eased").
 EASED_SHIFT_FLOOR = 1e-4
+# The continuation's stages before the last (p below the requested exponent) only give the
+# next stage its start: they stop at this relative residual, or at ``rtol`` where that is
+# looser. ``bench_folded.py --corpus --quick`` (44 meshes): 1,219 -> 1,035 linear solves, every
+# worst cell equal to 1e-4 but the random airfoil row; the robust default's polish at 1e5
+# cells: dome 19 -> 16 Newton steps, engine 22 -> 17, mixed 14 -> 10 (DECISIONS.md "The
+# continuation's early stages stop sooner").
+CONTINUATION_RTOL = 3e-2
 # The last eps of Garanzha's schedule (in units of the target determinant).
 EPS_FLOOR = 1e-9
 # The least share sigma of the barrier parameter's decrease per solve, by Newton matrix.
@@ -957,8 +964,9 @@ def improve(
         orientation: +-1 per owned cell (``orientation.mesh_orientation``).
         p: the exponent (p = 1 is the Winslow functional, which can worsen the worst cell).
         max_it: Newton iterations per stage of the continuation.
-        rtol: relative tolerance on the residual norm of each stage; a stage also ends when
-            a step no longer lowers the energy by a relative 1e-14 (round-off).
+        rtol: relative tolerance on the residual norm of the last stage (the stages before
+            stop at ``CONTINUATION_RTOL`` if that is looser); a stage also ends when a step
+            no longer lowers the energy by a relative 1e-14 (round-off).
         linear_solver: ``auto`` (MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, inexact
             Newton with CG + GAMG above), ``lu`` or ``krylov``.
         petsc_options_prefix: options prefix of the SNES.
@@ -1189,7 +1197,8 @@ class _Tracker:
             x.copy(self.best_x)
         stalled = abs(self.previous - value) <= 1e-14 * abs(value)
         self.previous = value
-        if fnorm <= self.rtol * self.fnorm0:
+        rtol = self.rtol if self.at_target() else max(self.rtol, CONTINUATION_RTOL)
+        if fnorm <= rtol * self.fnorm0:
             return reason.CONVERGED_FNORM_RELATIVE
         if stalled:
             return reason.CONVERGED_SNORM_RELATIVE
