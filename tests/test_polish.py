@@ -219,3 +219,33 @@ def test_early_stages_stopped_sooner_reach_the_same_minimiser(mesh, monkeypatch)
     assert tight.converged and loose.converged
     assert loose.iterations < tight.iterations
     assert max_over_ranks(np.abs(nodes[1] - nodes[0]).max()) <= 1e-10  # the domains' size ~1
+
+
+@pytest.mark.mpi
+def test_smoothed_aggregation_changes_the_path_not_the_minimiser(monkeypatch):
+    """Above ``SMOOTHED_AGGREGATION_FROM`` unknowns the polish's GAMG smooths its prolongator
+    (``pc_gamg_agg_nsmooths`` 1): the same minimiser of sum w^p as with plain aggregation."""
+    from helpers import max_over_ranks
+
+    from ufl_smooth import untangle
+
+    configure, used = untangle._configure, []
+
+    def spy(system, snes, point, energy, prefix, options, *args, **kwargs):
+        used.append(options.get("pc_gamg_agg_nsmooths"))
+        return configure(system, snes, point, energy, prefix, options, *args, **kwargs)
+
+    monkeypatch.setattr(untangle, "_configure", spy)
+    mesh = gallery.perturbed_square(24, amplitude=0.25, seed=7)
+    nodes = []
+    for limit in (10**9, 0):
+        monkeypatch.setattr(untangle, "SMOOTHED_AGGREGATION_FROM", limit)
+        X, bc, orientation = setup(mesh)
+        record = untangle.improve(X, [bc], orientation, p=8.0, rtol=1e-10,
+                                  linear_solver="krylov")
+        assert record.converged
+        nodes.append(X.x.array.copy())
+    assert used == [0, 1]
+    # both stop at 1e-10 of the residual; the nodes then agree to that times the Hessian's
+    # condition (about 24^2): measured 1.7e-9 serially, 2.5e-9 on 2 ranks
+    assert max_over_ranks(np.abs(nodes[1] - nodes[0]).max()) <= 1e-10 * 24**2

@@ -86,6 +86,13 @@ KRYLOV_OPTIONS = {
 # recombined channel of 5,201 cells the polish ended at a worst shape of 0.027 instead of
 # LU's 0.766). 20 steps: 0.766 in 29 Newton steps, 1.3 s (LU: 93, 5.1 s).
 POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_max_it": 20}
+# Above this many unknowns (2D) the minimisations' GAMG smooths its aggregates' prolongator
+# once: its CG takes half the iterations, and from about 2e5 cells that outweighs the dearer
+# Galerkin products (``benchmarks/bench_polish_solver.py``, the polish from the paper's result,
+# one process each size: dome 1e5 cells 10.6-10.9 s plain against 11.4-11.9 s smoothed, 3e5
+# 46.4-48.6 s against 41.1-41.7 s; engine 1e5 8.1-8.6 s against 8.4-8.6 s, 3e5 37.5-39.0 s
+# against 33.8-36.7 s; the same worst cells).
+SMOOTHED_AGGREGATION_FROM = 400_000
 LINEAR_SOLVERS = ("auto", "lu", "krylov")
 
 # Garanzha et al.: weight of the area term against the shape term.
@@ -1070,6 +1077,9 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     level_options = POLISH_KRYLOV_OPTIONS if linear.get("pc_type") == "gamg" else {}
     options = linear | {"snes_linesearch_type": "bt", "snes_max_it": max_it,
                         "snes_max_funcs": 100 * max_it}
+    if (level_options and system.vector.getSize() > SMOOTHED_AGGREGATION_FROM
+            and all(s.mesh.topology.dim == 2 for s in setup.parts)):
+        options["pc_gamg_agg_nsmooths"] = 1
     shift, constrained = [0.0], None
     residuals, hessians = setup.derivatives(stage_energies)
     projections = []
