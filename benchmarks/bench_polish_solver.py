@@ -88,7 +88,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("families", nargs="+")
     parser.add_argument("--cells", type=float, default=1e5)
-    parser.add_argument("--variants", nargs="*", default=["plain:pc_gamg_agg_nsmooths=0", "sa:pc_gamg_agg_nsmooths=1"])
+    parser.add_argument("--variants", nargs="*",
+                        default=["plain:pc_gamg_agg_nsmooths=0", "sa:pc_gamg_agg_nsmooths=1"])
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args()
