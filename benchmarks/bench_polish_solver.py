@@ -59,8 +59,11 @@ def polish(X, start, options: dict) -> dict:
     """The robust polish of X from ``start`` with ``options`` added: its figures."""
     levels = {k: v for k, v in options.items() if k.startswith("mg_levels_")}
     saved = dict(UNTANGLE.KRYLOV_OPTIONS), dict(UNTANGLE.POLISH_KRYLOV_OPTIONS)
+    threshold = UNTANGLE.SMOOTHED_AGGREGATION_FROM
     UNTANGLE.KRYLOV_OPTIONS.update({k: v for k, v in options.items() if k not in levels})
     UNTANGLE.POLISH_KRYLOV_OPTIONS.update(levels)
+    if "pc_gamg_agg_nsmooths" in options:  # the variant's, not the size rule's
+        UNTANGLE.SMOOTHED_AGGREGATION_FROM = float("inf")
     X.x.array[:] = start
     orientation = mesh_orientation(X)
     try:
@@ -70,6 +73,7 @@ def polish(X, start, options: dict) -> dict:
                                           p=SMOOTH.POLISH_P, rtol=SMOOTH.POLISH_RTOL)
             elapsed = time.perf_counter() - clock
     finally:
+        UNTANGLE.SMOOTHED_AGGREGATION_FROM = threshold
         for target, values in zip((UNTANGLE.KRYLOV_OPTIONS, UNTANGLE.POLISH_KRYLOV_OPTIONS),
                                   saved, strict=True):
             target.clear()
