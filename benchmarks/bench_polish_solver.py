@@ -8,7 +8,8 @@ default's polish (``smooth.ROBUST_POLISH`` with ``POLISH_P`` and ``POLISH_RTOL``
 result with ``untangle.KRYLOV_OPTIONS`` as it is (``base``) and with each variant's options
 added (``label:key=value,key=value``; level options, ``mg_levels_*``, go where GAMG reads
 them, ``untangle.POLISH_KRYLOV_OPTIONS``), the runs interleaved ``--repeat`` times. Prints and
-stores each polish's time, Newton steps per exponent, CG iterations, worst cell and NSF.
+stores each polish's time, Newton steps per exponent, PC applications (``CG``: one per CG
+iteration and one per solve), worst cell and NSF.
 
 ``base`` is the default, which smooths the aggregates' prolongator above
 ``untangle.SMOOTHED_AGGREGATION_FROM`` unknowns; ``polish_solver_{1e5,3e5}.json`` were made
@@ -42,7 +43,8 @@ def parse_variant(spec: str) -> tuple[str, dict]:
 
 
 class CGCount:
-    """The CG iterations of every KSP solve while installed (PETSc's log of KSPSolve's calls)."""
+    """The preconditioner's applications while installed (one per CG iteration and one per
+    solve): PETSc's log of PCApply, in a log stage of its own."""
 
     def __enter__(self):
         self._stage = PETSc.Log.Stage(f"polish-{time.perf_counter_ns()}")
