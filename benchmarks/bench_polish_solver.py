@@ -42,7 +42,7 @@ def parse_variant(spec: str) -> tuple[str, dict]:
     return label, dict(pair.split("=", 1) for pair in pairs.split(",") if pair)
 
 
-class CGCount:
+class PCApplications:
     """The preconditioner's applications while installed (one per CG iteration and one per
     solve): PETSc's log of PCApply, in a log stage of its own."""
 
@@ -62,14 +62,14 @@ def polish(X, start, options: dict) -> dict:
     levels = {k: v for k, v in options.items() if k.startswith("mg_levels_")}
     saved = dict(UNTANGLE.KRYLOV_OPTIONS), dict(UNTANGLE.POLISH_KRYLOV_OPTIONS)
     threshold = UNTANGLE.SMOOTHED_AGGREGATION_FROM
-    UNTANGLE.KRYLOV_OPTIONS.update({k: v for k, v in options.items() if k not in levels})
-    UNTANGLE.POLISH_KRYLOV_OPTIONS.update(levels)
-    if "pc_gamg_agg_nsmooths" in options:  # the variant's, not the size rule's
-        UNTANGLE.SMOOTHED_AGGREGATION_FROM = float("inf")
-    X.x.array[:] = start
-    orientation = mesh_orientation(X)
     try:
-        with CGCount() as count:
+        UNTANGLE.KRYLOV_OPTIONS.update({k: v for k, v in options.items() if k not in levels})
+        UNTANGLE.POLISH_KRYLOV_OPTIONS.update(levels)
+        if "pc_gamg_agg_nsmooths" in options:  # the variant's, not the size rule's
+            UNTANGLE.SMOOTHED_AGGREGATION_FROM = float("inf")
+        X.x.array[:] = start
+        orientation = mesh_orientation(X)
+        with PCApplications() as count:
             clock = time.perf_counter()
             record = SMOOTH.ROBUST_POLISH(X, [boundary_condition(X)], orientation,
                                           p=SMOOTH.POLISH_P, rtol=SMOOTH.POLISH_RTOL)
