@@ -391,13 +391,14 @@ def map_matrix(Q, columns: tuple, beta: np.ndarray, terms: list, own: np.ndarray
     """
     d = beta.shape[0]
     cells_in_order = np.argsort(tdofs)  # M's rows run in T's dof order
+    term_rows = [tdofs[term.cells] for term in terms]  # each term's T row, once
     counts, indices, values = [np.zeros(1, PETSc.IntType)], [], []
     for first in range(0, len(tdofs), MAP_CHUNK):
         last = min(first + MAP_CHUNK, len(tdofs))
         chunk = cells_in_order[first:last]
         pieces = [own_cell_pattern(own[chunk], tdofs[chunk], global_dofs, d)]
-        for term in terms:
-            keep = (tdofs[term.cells] >= first) & (tdofs[term.cells] < last)
+        for term, row in zip(terms, term_rows, strict=True):
+            keep = (row >= first) & (row < last)
             pieces.append(triplets(term.rows(keep), beta, tdofs, global_dofs))
         rows, cols, vals = (np.concatenate([a for p in pieces for a in p[n]]) for n in range(3))
         key = (rows - d * d * first).astype(np.int64) * columns[1] + cols
