@@ -1,17 +1,19 @@
-"""The polish's early stages: ``untangle.CONTINUATION_RTOL`` values side by side, in one process.
+"""The polish's continuation: ``untangle.CONTINUATION_RTOL`` values and the secant predictor
+(``untangle.SECANT_STEPS``) side by side, in one process.
 
 Run: ``python benchmarks/bench_continuation.py dome engine mixed [--cells 1e5]
-[--values 1e-3 3e-2 1e-1] [--repeat 2] [--json FILE]``.
+[--values 1e-3 3e-2 1e-1] [--secant on off] [--repeat 2] [--json FILE]``.
 
 For each family (``benchmarks/families.py``) it builds the mesh once and runs the robust
-default, ``smooth(mesh)``, with each value in turn (the order kept, the runs interleaved
-``--repeat`` times: the machine is shared, compare within one run). A value at or below
-``smooth.POLISH_RTOL`` (1e-3) is the rule before session 16: every stage to the polish's own
-tolerance. Prints and stores each run's time, worst cell, smallest angle, NSF and every stage's
-Newton steps (the polish's per exponent).
+default, ``smooth(mesh)``, with each value and predictor setting in turn (the order kept, the
+runs interleaved ``--repeat`` times: the machine is shared, compare within one run). A value at
+or below ``smooth.POLISH_RTOL`` (1e-3) is the rule before session 16: every stage to the
+polish's own tolerance. Prints and stores each run's time, worst cell, smallest angle, NSF and
+every stage's Newton steps (the polish's per exponent).
 
 The corpus's view of the same change is ``bench_folded.py --corpus --quick`` with the value set
-(DECISIONS.md "The continuation's early stages stop sooner").
+(DECISIONS.md "The continuation's early stages stop sooner", "A secant predictor between the
+continuation's stages").
 """
 
 import argparse  # noqa: I001 (ufl_smooth first: it loads the MPI library dolfinx needs)
@@ -28,19 +30,22 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 UNTANGLE = sys.modules["ufl_smooth.untangle"]
 
 
-def one_run(mesh, value: float) -> dict:
-    """``smooth(mesh)`` with the early stages stopped at ``value``: its figures and stages."""
-    saved, UNTANGLE.CONTINUATION_RTOL = UNTANGLE.CONTINUATION_RTOL, value
+def one_run(mesh, value: float, secant: bool) -> dict:
+    """``smooth(mesh)`` with the early stages stopped at ``value``, the secant predictor on or
+    off: its figures and stages."""
+    saved = UNTANGLE.CONTINUATION_RTOL, UNTANGLE.SECANT_STEPS
+    UNTANGLE.CONTINUATION_RTOL = value
+    UNTANGLE.SECANT_STEPS = saved[1] if secant else ()
     try:
         start = time.perf_counter()
         result = ufl_smooth.smooth(mesh)
         elapsed = time.perf_counter() - start
     finally:
-        UNTANGLE.CONTINUATION_RTOL = saved
+        UNTANGLE.CONTINUATION_RTOL, UNTANGLE.SECANT_STEPS = saved
     stages = [{"stage": s["stage"], "time_s": s["time_s"], "iterations": s["iterations"],
                "exponents": [{"p": e["p"], "iterations": e["iterations"]}
                              for e in s.get("exponents", [])]} for s in result.stages]
-    return {"value": value, "converged": result.converged, "time_s": elapsed,
+    return {"value": value, "secant": secant, "converged": result.converged, "time_s": elapsed,
             "newton_steps": sum(s["iterations"] for s in stages), "stages": stages,
             **{key: result.quality_after[key]
                for key in ("worst_shape", "min_angle_deg", "nsf", "inverted_cells")}}
@@ -50,7 +55,8 @@ def line(family: str, row: dict) -> str:
     """One printed row."""
     polish = " ".join(f"p{e['p']:g}:{e['iterations']}" for s in row["stages"]
                       for e in s["exponents"])
-    return (f"{family:10s} {row['value']:8.0e} {row['time_s']:7.2f} s  conv {row['converged']!s:5s}"
+    return (f"{family:10s} {row['value']:8.0e} {'secant' if row['secant'] else 'plain':6s}"
+            f" {row['time_s']:7.2f} s  conv {row['converged']!s:5s}"
             f"  Newton {row['newton_steps']:3d} ({polish})  worst {row['worst_shape']:.5f}"
             f"  angle {row['min_angle_deg']:.3f}  NSF {row['nsf']:.1f}")
 
@@ -63,6 +69,7 @@ def main() -> None:
     parser.add_argument("families", nargs="+")
     parser.add_argument("--cells", type=float, default=1e5)
     parser.add_argument("--values", type=float, nargs="+", default=[1e-3, 3e-2, 1e-1])
+    parser.add_argument("--secant", choices=("on", "off"), nargs="+", default=["on"])
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args()
@@ -72,11 +79,13 @@ def main() -> None:
         mesh = build(family, args.cells)
         for repeat in range(args.repeat):
             for value in args.values:
-                row = {"family": family, "cells": args.cells, "repeat": repeat,
-                       "ranks": MPI.COMM_WORLD.size, **one_run(mesh, value)}
-                rows.append(row)
-                if MPI.COMM_WORLD.rank == 0:
-                    print(line(family, row), flush=True)
+                for secant in args.secant:
+                    row = {"family": family, "cells": args.cells, "repeat": repeat,
+                           "ranks": MPI.COMM_WORLD.size,
+                           **one_run(mesh, value, secant == "on")}
+                    rows.append(row)
+                    if MPI.COMM_WORLD.rank == 0:
+                        print(line(family, row), flush=True)
     if args.json and MPI.COMM_WORLD.rank == 0:
         args.json.write_text(json.dumps(rows, indent=1))
 

@@ -208,6 +208,7 @@ def test_early_stages_stopped_sooner_reach_the_same_minimiser(mesh, monkeypatch)
 
     from ufl_smooth import untangle
 
+    monkeypatch.setattr(untangle, "SECANT_STEPS", ())  # one change of the path at a time
     mesh = mesh()
     nodes, records = [], []
     for early in (0.0, untangle.CONTINUATION_RTOL):
@@ -219,6 +220,39 @@ def test_early_stages_stopped_sooner_reach_the_same_minimiser(mesh, monkeypatch)
     assert tight.converged and loose.converged
     assert loose.iterations < tight.iterations
     assert max_over_ranks(np.abs(nodes[1] - nodes[0]).max()) <= 1e-10  # the domains' size ~1
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("mesh", [lambda: gallery.perturbed_square(9, amplitude=0.25, seed=5),
+                                  lambda: gallery.annulus(6, cell="triangle")],
+                         ids=["perturbed-quads", "annulus-triangles"])
+def test_secant_predictor_changes_the_start_not_the_minimiser(mesh, monkeypatch):
+    """From the third stage on a stage may start on the secant through the last two stages'
+    ends (``SECANT_STEPS``): the same minimiser of sum w^p as from the last end, and the
+    predicted starts are taken."""
+    from helpers import max_over_ranks
+
+    from ufl_smooth import untangle
+
+    mesh = mesh()
+    nodes, records = [], []
+    for steps in ((), untangle.SECANT_STEPS):
+        monkeypatch.setattr(untangle, "SECANT_STEPS", steps)
+        X, bc, orientation = setup(mesh)
+        records.append(untangle.improve(X, [bc], orientation, p=8.0, rtol=1e-10))
+        nodes.append(X.x.array.copy())
+    plain, predicted = records
+    assert plain.converged and predicted.converged
+    assert [e["secant"] for e in plain.exponents] == [0.0] * 4
+    secants = [e["secant"] for e in predicted.exponents]
+    assert secants[:2] == [0.0, 0.0] and any(a > 0 for a in secants[2:])
+    assert predicted.inverted_cells == 0
+    energies = plain.energy_history[-1], predicted.energy_history[-1]
+    assert abs(energies[1] - energies[0]) <= 2e-14 * energies[0]
+    # Both end at the energy's round-off (a step lowering it by 1e-14 of itself): that allows
+    # sqrt(2e-14 E / lambda_min) of the minimiser, 3.6e-7 on the annulus (E = 442, the least
+    # eigenvalue of the Hessian 66); measured 2.7e-10 there and 2.9e-13 on the quads.
+    assert max_over_ranks(np.abs(nodes[1] - nodes[0]).max()) <= 1e-9
 
 
 @pytest.mark.mpi

@@ -122,6 +122,11 @@ EASED_SHIFT_FLOOR = 1e-4
 # cells: dome 19 -> 16 Newton steps, engine 22 -> 17, mixed 14 -> 10 (DECISIONS.md "The
 # continuation's early stages stop sooner").
 CONTINUATION_RTOL = 3e-2
+# From the continuation's third stage on, the stage starts at the point of least energy (at its
+# p) among the last stage's end S and S + a (S - S'), S' the end before, for these a (a secant
+# predictor along log p); only a valid point is taken. Measured in DECISIONS.md "A secant
+# predictor between the continuation's stages"; () switches it off.
+SECANT_STEPS = (1.0, 0.5, 0.25)
 # The last eps of Garanzha's schedule (in units of the target determinant).
 EPS_FLOOR = 1e-9
 # The least share sigma of the barrier parameter's decrease per solve, by Newton matrix.
@@ -203,8 +208,8 @@ class EnergyResult:
         linear_solver: ``"lu-mumps"`` or ``"cg-gamg"`` (see ``linear_solver`` of the calls).
         linear_iterations: Krylov iterations over all Newton steps (1 per step with LU).
         exponents: improve: per stage of the continuation in p, its exponent, Newton
-            iterations (repeats included) and, with ``watch_worst``, the worst shape of its
-            best iterate.
+            iterations (repeats included), the secant step its start took (``secant``, 0 for
+            none) and, with ``watch_worst``, the worst shape of its best iterate.
     """
 
     converged: bool
@@ -958,7 +963,9 @@ def improve(
     Straight from a poor mesh, Newton on w^8 is dominated by the worst cell and its Hessian
     is indefinite there: steps fold at once and the line search creeps (a perturbed 21 x 21
     grid with worst scaled Jacobian 0.04 stays at 0.04 after 30 steps). So p is reached by
-    continuation, 1, 2, 4, ..., p, each stage started from the previous one's best iterate.
+    continuation, 1, 2, 4, ..., p, each stage started from the previous one's best iterate
+    (from the third stage on, from the secant through the last two stages' best iterates
+    instead, where a point on it is valid and lower in energy: ``SECANT_STEPS``).
     A stage whose line search fails (an indefinite Hessian gives no descent direction) is
     repeated up to ``STAGE_RETRIES`` times from its best iterate with a Levenberg-Marquardt
     shift of the Hessian, tenfold larger each time (see :func:`_configure`). Whatever
@@ -1108,9 +1115,12 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
             for projection in projections:
                 projection.project = q >= PROJECTED_FROM
             iterations = record.iterations
+            # a secant leaves a sliding boundary's curve
+            secant = track.predict(snes) if stage and constrained is None else 0.0
             _solve_stage(system, snes, track, record, shift, prefix, level_options,
                          constrained)
-            record.exponents.append({"p": q, "iterations": record.iterations - iterations})
+            record.exponents.append({"p": q, "iterations": record.iterations - iterations,
+                                     "secant": secant})
             if watch_worst:  # the stage's best iterate is in the parts now
                 worst = record.exponents[-1]["worst"] = setup.worst_shape()
                 change = worst - worst_before
@@ -1171,6 +1181,41 @@ class _Tracker:
         point.at(system.vector)
         self.best_value = point.energy(target_energy)
         self.history: list[float] = []
+        self.last_end: PETSc.Vec | None = None  # the end of the stage before the last
+        self.predicted_fnorm0: float | None = None
+
+    def predict(self, snes: PETSc.SNES) -> float:
+        """Before a stage (p set): start it on the secant through the last two stages' ends.
+
+        Returns the step a taken along the secant (0: the start is the last stage's end).
+        The stage's tolerance stays relative to the residual at the last stage's end (the
+        start without the prediction): a better start is not asked to go further.
+        """
+        end = self.stage_x
+        if self.last_end is None or not SECANT_STEPS:
+            self.last_end = end.copy()
+            return 0.0
+        self.point.at(end)
+        self.point.new_parameters()
+        best = self.point.energy(self.stage_energy)
+        trial, chosen = end.duplicate(), 0.0
+        for a in SECANT_STEPS:
+            trial.waxpy(-1.0, self.last_end, end)  # S - S'
+            trial.aypx(a, end)
+            self.point.at(trial)
+            if self.point.valid() and (value := self.point.energy(self.stage_energy)) < best:
+                best, chosen = value, a
+        if chosen:
+            residual = end.duplicate()
+            snes.computeFunction(end, residual)
+            self.predicted_fnorm0 = residual.norm()
+            residual.destroy()
+            trial.waxpy(-1.0, self.last_end, end)
+            trial.aypx(chosen, end)
+        end.copy(self.last_end)
+        (trial if chosen else end).copy(self.system.vector)  # the trials moved it
+        trial.destroy()
+        return chosen
 
     def start_stage(self, first: bool = True) -> None:
         """Reset the stage's records to the current point (the previous stage's best).
@@ -1182,7 +1227,7 @@ class _Tracker:
         self.point.new_parameters()  # p has changed
         self.stage_value = self.previous = self.point.energy(self.stage_energy)
         if first:
-            self.fnorm0 = None
+            self.fnorm0, self.predicted_fnorm0 = self.predicted_fnorm0, None
 
     def converged(self, snes: PETSc.SNES, it: int, norms) -> int:
         """Relative residual test, round-off stagnation test; records the iterate."""
@@ -1223,8 +1268,9 @@ class _Tracker:
         """Put the best iterate at the requested p into the parts and free the copies."""
         self.best_x.copy(self.system.vector)
         self.system.sync()
-        self.best_x.destroy()
-        self.stage_x.destroy()
+        for vector in (self.best_x, self.stage_x, self.last_end):
+            if vector is not None:
+                vector.destroy()
 
 
 __all__ = ["EnergyResult", "StageEnergy", "improve", "untangle"]
