@@ -78,8 +78,9 @@ def measure(name: str, mesh) -> dict:
         warnings.simplefilter("ignore")
         result = ufl_smooth.smooth(mesh)
     stages = {s["stage"]: s["iterations"] for s in result.stages}
-    if "paper" in stages:
-        stages["paper"] = result.linear_solves  # its iterations are its accepted steps
+    if "paper" in stages:  # its iterations are its accepted steps; the record holds its
+        stages["paper"] = result.linear_solves  # continuation's too (smooth._continued)
+        stages.pop("paper continued", None)
     barrier = [s.get("solves", 0) for s in result.stages if s["stage"] == "untangle"]
     before, after = result.quality_before, result.quality_after
     return {"mesh": name, "converged": bool(result.converged),

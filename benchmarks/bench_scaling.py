@@ -203,6 +203,10 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
         warnings.simplefilter("ignore")
         result = ufl_smooth.smooth(mesh, method=method, linear_solver=linear_solver)
     peak_memory = maxrss_mb()
+    # the floor again after the run: one run of it moved by 40 % on the shared machine
+    # (session 17); the ratio is against the faster of the two
+    floors = [floor, poisson_floor(floor_mesh)]
+    floor = min(floors)
     same_space = same_space_floor(floor_mesh)  # after: its memory must not mask ours
     if same_space:
         same_space["ratio_to_same_space_floor"] = (
@@ -217,7 +221,8 @@ def one_family(family: str, cells: float, method: str, linear_solver: str = "aut
         "converged": bool(result.converged), "newton_steps": result.iterations,
         "linear_solves": result.linear_solves, "linear_solver": result.linear_solver,
         "krylov": log.solves, "time_s": result.wall_time_s, "build_s": build_s,
-        "phases_s": phases, "poisson_floor_s": floor, "ratio_to_floor":
+        "phases_s": phases, "poisson_floor_s": floor, "poisson_floor_runs_s": floors,
+        "ratio_to_floor":
         result.wall_time_s / floor, "peak_memory_mb": peak_memory,
         "peak_memory_after_floor_mb": floor_memory, **same_space,
         "stages": [{"stage": s["stage"], "time_s": s["time_s"], "iterations": s["iterations"],

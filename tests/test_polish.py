@@ -114,14 +114,18 @@ def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
 @pytest.mark.mpi
 def test_the_polish_is_skipped_where_every_cell_is_ideal():
     """On a perturbed square the paper's stage ends at the uniform grid (to its tolerance): no
-    cell is left for the polish to lift, so it does not run, and the result holds the contract."""
+    cell is left for the polish to lift, so it does not run, and the result holds the contract.
+    The stage, stopped at ``PAPER_START_RTOL`` as the polish's start, is then continued to the
+    paper's rtol: its result is the run's."""
     import ufl_smooth
 
     result = ufl_smooth.smooth(gallery.perturbed_square(11, amplitude=0.3, seed=3))
     stages = {s["stage"]: s for s in result.stages}
     polish = stages["polish from the result"]
     assert result.converged and polish["skipped"] and polish["iterations"] == 0
-    assert stages["paper"]["worst_shape"] >= 1.0 - 1e-6
+    assert list(stages) == ["paper", "polish from the result", "paper continued"]
+    assert stages["paper continued"]["worst_shape"] >= 1.0 - 1e-6
+    assert result.residual_history[-1] <= 1e-6 * result.residual_history[0]
     assert result.quality_after["worst_shape"] >= 1.0 - 1e-6
 
 
@@ -138,12 +142,12 @@ def test_the_polish_runs_where_a_cell_is_not_ideal():
 def test_the_polish_is_skipped_where_the_boundary_holds_the_worst_cell():
     """After the paper's stage the swan's worst cell and smallest angle are at a corner whose
     node and both neighbours are on the boundary: the polish cannot lift them, so it does not
-    run, and the result is the paper's stage's."""
+    run, and the result is the paper's stage's (continued to its rtol)."""
     import ufl_smooth
 
     result = ufl_smooth.smooth(gallery.swan(21))
     stages = {s["stage"]: s for s in result.stages}
-    paper, polish = stages["paper"], stages["polish from the result"]
+    paper, polish = stages["paper continued"], stages["polish from the result"]
     assert result.converged and polish["iterations"] == 0
     assert polish["skipped"] == "worst cell held by the boundary"
     assert result.quality_after == {k: paper[k] for k in result.quality_after}

@@ -11,6 +11,7 @@ from collections.abc import Callable
 
 import dolfinx
 import numpy as np
+from petsc4py import PETSc
 
 from ufl_smooth.options import (
     LU_OPTIONS,
@@ -79,8 +80,20 @@ def option_sets(depends_on_x, num_unknowns, *, solver, linear_solver, rtol, atol
     return sets
 
 
+def stop_early(snes: PETSc.SNES, iteration: int, fnorm: float, first: float,
+               start_rtol: float | None, count_inverted: Callable[[], int]) -> None:
+    """End SNES at this iterate (a monitor's call) if it meets ``start_rtol`` unfolded.
+
+    Collective: the norms and the count are global. SNES's own test has run; its verdict
+    stands.
+    """
+    if (start_rtol is not None and iteration and snes.getConvergedReason() == 0
+            and fnorm <= start_rtol * first and count_inverted() == 0):
+        snes.setConvergedReason(PETSc.SNES.ConvergedReason.CONVERGED_FNORM_RELATIVE)
+
+
 def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inverted, nsf,
-             monitor, report_inverted, sliding=None) -> dict:
+             monitor, report_inverted, sliding=None, start_rtol=None) -> dict:
     """Run SNES from X with these options; X holds the last iterate."""
     quality = [0.0]  # seconds of quality checks inside SNES (monitor and policy)
 
@@ -107,6 +120,7 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
         inverted = timed_inverted() if report_inverted else None
         if monitor is not None:
             monitor(iteration, float(fnorm), nsf_history[-1], inverted)
+        stop_early(snes, iteration, fnorm, residuals[0], start_rtol, timed_inverted)
 
     problem = SmoothingProblem(X, target_map, bcs, petsc_options_prefix=prefix,
                                petsc_options=options.all, policy=policy,
@@ -150,13 +164,16 @@ def solve_harmonic(
     petsc_options_prefix: str = "ufl_smooth_",
     monitor: Callable | None = None,
     sliding=None,
+    start_rtol: float | None = None,
 ) -> HarmonicRun:
     """Solve Eq. 33 from the current X (collective; the arguments are :func:`smooth`'s).
 
     Converged means SNES converged and no cell is inverted. Every linear-solver attempt
     starts from the X this was called with. With ``sliding`` (a
     :class:`~ufl_smooth.sliding.SlidingBoundary`, ``bcs`` its fixed nodes) the boundary
-    nodes slide along the boundary.
+    nodes slide along the boundary. ``start_rtol``: also stop, converged, at the first
+    iterate with no inverted cell whose ||F|| / ||F0|| is at most this (the robust default's
+    start of its polish, ``smooth.PAPER_START_RTOL``).
     """
     comm = X.function_space.mesh.comm
     target_map, target_name = make_target(X, target, ghost, delta, orientation)
@@ -179,7 +196,8 @@ def solve_harmonic(
             attempts.append(_attempt(
                 X, target_map, bcs, options, solver=solver, prefix=petsc_options_prefix,
                 count_inverted=inverted, nsf=nsf, monitor=monitor,
-                report_inverted=any_rank(comm, monitor is not None), sliding=sliding))
+                report_inverted=any_rank(comm, monitor is not None), sliding=sliding,
+                start_rtol=start_rtol))
             inverted_after = inverted()
             if attempts[-1]["reason"] > 0 and inverted_after == 0:
                 break

@@ -20,7 +20,7 @@ from petsc4py import PETSc
 
 from ufl_smooth import forcing
 from ufl_smooth.forms.harmonic_map import conductivity, quadrature_degree, residual, target_metric
-from ufl_smooth.harmonic import HarmonicRun, option_sets
+from ufl_smooth.harmonic import HarmonicRun, option_sets, stop_early
 from ufl_smooth.mixed import GlobalSystem, MixedField
 from ufl_smooth.mixed_target import build_mixed_targets, update_targets
 from ufl_smooth.options import OptionsScope
@@ -161,7 +161,8 @@ def _count_inverted(field: MixedField) -> int:
                                                         strict=True))
 
 
-def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_inverted) -> dict:
+def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_inverted,
+             start_rtol=None) -> dict:
     """One SNES run from the field's vector (left at the last iterate)."""
     policy = PicardNewtonSwitch(
         lambda: _count_inverted(field), newton_linesearch=None
@@ -201,6 +202,8 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
         inverted = _count_inverted(field) if report_inverted else None
         if monitor is not None:
             monitor(iteration, float(fnorm), nsf_history[-1], inverted)
+        stop_early(snes, iteration, fnorm, residuals[0], start_rtol,
+                   lambda: _count_inverted(field))
 
     scope = OptionsScope(prefix, options.all)
     x = field.vector.copy()
@@ -241,7 +244,8 @@ def solve_harmonic_mixed(field: MixedField, bcs=None, orientation=None, *, targe
                          ghost: str = "continuous", delta: float | None = None,
                          solver: str = "auto", linear_solver: str = "auto", rtol: float = 1e-6,
                          max_it: int = 50, petsc_options: dict | None = None,
-                         petsc_options_prefix: str = "ufl_smooth_", monitor=None) -> HarmonicRun:
+                         petsc_options_prefix: str = "ufl_smooth_", monitor=None,
+                         start_rtol: float | None = None) -> HarmonicRun:
     """:func:`ufl_smooth.harmonic.solve_harmonic` on a mixed field (collective).
 
     ``bcs`` and ``orientation`` are ignored: the field holds its boundary nodes and
@@ -266,7 +270,8 @@ def solve_harmonic_mixed(field: MixedField, bcs=None, orientation=None, *, targe
             field.x.array[:] = x0
             attempts.append(_attempt(field, problem, options, solver=solver,
                                      prefix=petsc_options_prefix, nsf=nsf, monitor=monitor,
-                                     report_inverted=any_rank(field.comm, monitor is not None)))
+                                     report_inverted=any_rank(field.comm, monitor is not None),
+                                     start_rtol=start_rtol))
             inverted = _count_inverted(field)
             if attempts[-1]["reason"] > 0 and inverted == 0:
                 break

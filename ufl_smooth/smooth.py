@@ -6,7 +6,9 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
 
 1. untangle, if the start is folded (a folded input, or one whose boundary was moved):
    Garanzha et al.'s regularised barrier, until no cell is inverted;
-2. the paper's method from there; its result is kept only if it converged unfolded;
+2. the paper's method from there; its result is kept only if it converged unfolded. As the
+   polish's start it stops at ``PAPER_START_RTOL`` (at an unfolded iterate), and it is
+   continued to ``rtol`` where its result is what the run returns;
 3. polish: minimise the sum of w^p (Eq. 45's density to a power, with a barrier), which
    cannot fold a cell and lifts the worst ones; a polish that lowers the worst cell after
    all is undone, and none runs where nothing is left to lift (:func:`polish_needless`);
@@ -87,6 +89,11 @@ POLISH_HELD_GAIN = 5e-3
 # polish after two stages of its continuation in p that lower the worst cell (the swans: 60,
 # 39, 36 steps to a result that was then undone; now 15, 16, 17).
 ROBUST_UNTANGLE = functools.partial(untangle, max_it=3, until_valid=True)
+# Where a polish follows, the paper's stage is its start, and the polish moves every node: the
+# stage stops at this relative residual (or at the user's rtol where that is looser). It is
+# continued to rtol where its result is what the run returns (the polish skipped or undone)
+# and where it stopped folded (DECISIONS.md "The paper's stage as the polish's start").
+PAPER_START_RTOL = 1e-2
 ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 
 
@@ -270,11 +277,28 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     if harmonic is not None:
         valid, valid_figures = X.x.array.copy(), figures
         start = time.perf_counter()
-        run = paper_stage(X, bcs, orientation, petsc_options_prefix=prefix, **harmonic)
+        early = PAPER_START_RTOL if PAPER_START_RTOL > harmonic["rtol"] else None
+        run = paper_stage(X, bcs, orientation, petsc_options_prefix=prefix, start_rtol=early,
+                          **harmonic)
         figures = meter()
         stages.append(_stage("paper", start, run, figures, kept=run.converged))
         if not run.converged:
             X.x.array[:], figures = valid, valid_figures
+
+    def finished(figures: MeshQuality) -> MeshQuality:
+        """X's figures, the paper's stage first continued to rtol if X is its result."""
+        nonlocal run
+        if run is None or not run.converged or (
+                run.residual_history[-1] <= harmonic["rtol"] * run.residual_history[0]):
+            return figures
+        start, stopped, loose = time.perf_counter(), run, (X.x.array.copy(), figures)
+        run = _continued(run, X, bcs, orientation, paper_stage, prefix, harmonic)
+        figures = meter()
+        stages.append(_stage("paper continued", start, run, figures, kept=run.converged,
+                             iterations=run.iterations - stopped.iterations))
+        if not run.converged:  # folded further on: the valid stop stays
+            run, (X.x.array[:], figures) = stopped, loose
+        return figures
     # Where no stage has moved X, the polish from the result is the polish from the input:
     # it is not undone (that would hand back the input as a success), nor run twice.
     comm = X.comm if hasattr(X, "comm") else X.function_space.mesh.comm
@@ -296,6 +320,8 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             stages.append({"stage": f"polish from the {source}", "time_s": 0.0,
                            "converged": True, "iterations": 0, "skipped": skipped,
                            **figures.as_dict(), **slid})
+            if source == "result":
+                figures = finished(figures)
             if not contract or not shortfalls(figures, before):
                 return run, stages, figures
             continue
@@ -314,6 +340,8 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         stages.append(_stage(f"polish from the {source}", start, record, figures, undone=undone,
                              exponents=record.exponents, **slid,
                              **local_polish.region_of(record)))
+        if undone:
+            figures = finished(figures)
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
         if liftable(X, figures, before):
@@ -357,6 +385,36 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     stages.append({"stage": BACK_OFF_STAGE, "time_s": time.perf_counter() - start,
                    "converged": step > 0, "iterations": 0, "step": step, **figures.as_dict()})
     return run, stages, figures
+
+
+def _continued(run: HarmonicRun, X, bcs, orientation, paper_stage, prefix: str,
+               harmonic: dict) -> HarmonicRun:
+    """The paper's stage, stopped at ``PAPER_START_RTOL``, continued from X to the user's rtol.
+
+    One record: the histories go on from ``run``'s (the NSF still relative to the first
+    start), the counts and times are summed, and the user's monitor sees the iterations
+    numbered on.
+    """
+    first, last = run.residual_history[0], run.residual_history[-1]
+    if last <= harmonic["rtol"] * first:
+        return run
+    done, scale, monitor = run.iterations, run.nsf_history[-1], harmonic["monitor"]
+
+    def numbered_on(iteration: int, fnorm: float, nsf: float, inverted: int) -> None:
+        if iteration:  # iteration 0 is where the monitor last saw the stage
+            monitor(done + iteration, fnorm, nsf * scale, inverted)
+
+    more = paper_stage(X, bcs, orientation, petsc_options_prefix=prefix,
+                       **(harmonic | {"rtol": harmonic["rtol"] * first / last,
+                                      "monitor": numbered_on if monitor else None}))
+    timings = {key: run.timings.get(key, 0.0) + more.timings.get(key, 0.0)
+               for key in run.timings | more.timings}
+    return dataclasses.replace(
+        more, iterations=done + more.iterations,
+        linear_solves=run.linear_solves + more.linear_solves,
+        residual_history=run.residual_history + more.residual_history[1:],
+        nsf_history=run.nsf_history + [nsf * scale for nsf in more.nsf_history[1:]],
+        steps=run.steps + more.steps, timings=timings)
 
 
 def polish_needless(X, bcs: list, orientation, figures: MeshQuality) -> str | None:
@@ -518,7 +576,9 @@ def smooth(
         linear_solver: ``auto`` (by problem size), ``lu`` (MUMPS) or ``krylov`` (GMRES with
             :class:`~ufl_smooth.preconditioner.PicardSquared` for Newton, CG + GAMG for a
             linear problem); see :func:`~ufl_smooth.options.linear_solver_options`.
-        rtol: the paper's method stops when ||F|| / ||F0|| <= rtol.
+        rtol: the paper's method stops when ||F|| / ||F0|| <= rtol. In the robust default,
+            where a polish follows, its stage stops sooner (``PAPER_START_RTOL``) and is
+            continued to rtol only where its result is returned.
         max_it: iteration limit of the paper's method.
         delta: ghost spacing for ``ghost="spacing"`` (default: mean boundary cell width).
         boundary_displacement: move the boundary nodes by u(x) first (a callable of x with
