@@ -299,6 +299,13 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         if not run.converged:  # folded further on: the valid stop stays
             run, (X.x.array[:], figures) = stopped, loose
         return figures
+
+    # Within POLISH_HELD_GAIN of ideal, the paper's own last steps end its work sooner than
+    # the polish's five stages would (the perturbed squares at 1e5 cells: worst 0.9995 at the
+    # stop, then 2 more paper steps and the polish skipped, against 4 polish steps).
+    near_ideal = 1.0 - POLISH_HELD_GAIN
+    if figures.worst_shape >= near_ideal:
+        figures = finished(figures)
     # Where no stage has moved X, the polish from the result is the polish from the input:
     # it is not undone (that would hand back the input as a success), nor run twice.
     comm = X.comm if hasattr(X, "comm") else X.function_space.mesh.comm
@@ -308,7 +315,6 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     # layer's annular sectors: worst 0.9997 at 1e3 cells) only a result as near ideal holds
     # the contract. The polish of one further off did not get there (the boundary layer at
     # 1e5 cells: 18 Newton steps, 0.765 -> 0.882), so only the polish from the input runs.
-    near_ideal = 1.0 - POLISH_HELD_GAIN
     if len(sources) == 2 and before.worst_shape >= near_ideal > figures.worst_shape:
         sources = ("input",)
     for source in sources:
