@@ -115,16 +115,16 @@ def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
 def test_the_polish_is_skipped_where_every_cell_is_ideal():
     """On a perturbed square the paper's stage ends at the uniform grid (to its tolerance): no
     cell is left for the polish to lift, so it does not run, and the result holds the contract.
-    The stage, stopped at ``PAPER_START_RTOL`` as the polish's start, is continued to the
-    paper's rtol: its result is the run's."""
+    Near ideal, the stage does not stop early as the polish's start (``smooth.polish_start``):
+    it runs to its rtol."""
     import ufl_smooth
 
     result = ufl_smooth.smooth(gallery.perturbed_square(11, amplitude=0.3, seed=3))
     stages = {s["stage"]: s for s in result.stages}
     polish = stages["polish from the result"]
     assert result.converged and polish["skipped"] and polish["iterations"] == 0
-    assert sorted(stages) == ["paper", "paper continued", "polish from the result"]
-    assert stages["paper continued"]["worst_shape"] >= 1.0 - 1e-6
+    assert list(stages) == ["paper", "polish from the result"]
+    assert stages["paper"]["worst_shape"] >= 1.0 - 1e-6
     assert result.residual_history[-1] <= 1e-6 * result.residual_history[0]
     assert result.quality_after["worst_shape"] >= 1.0 - 1e-6
 

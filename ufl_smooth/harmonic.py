@@ -81,19 +81,19 @@ def option_sets(depends_on_x, num_unknowns, *, solver, linear_solver, rtol, atol
 
 
 def stop_early(snes: PETSc.SNES, iteration: int, fnorm: float, first: float,
-               start_rtol: float | None, count_inverted: Callable[[], int]) -> None:
-    """End SNES at this iterate (a monitor's call) if it meets ``start_rtol`` unfolded.
+               start_rtol: float | None, start_ok: Callable[[], bool]) -> None:
+    """End SNES at this iterate (a monitor's call) if it meets ``start_rtol`` and ``start_ok``.
 
-    Collective: the norms and the count are global. SNES's own test has run; its verdict
-    stands.
+    Collective: the norms are global, ``start_ok`` must be collective. SNES's own test has
+    run; its verdict stands.
     """
     if (start_rtol is not None and iteration and snes.getConvergedReason() == 0
-            and fnorm <= start_rtol * first and count_inverted() == 0):
+            and fnorm <= start_rtol * first and start_ok()):
         snes.setConvergedReason(PETSc.SNES.ConvergedReason.CONVERGED_FNORM_RELATIVE)
 
 
 def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inverted, nsf,
-             monitor, report_inverted, sliding=None, start_rtol=None) -> dict:
+             monitor, report_inverted, sliding=None, start_rtol=None, start_ok=None) -> dict:
     """Run SNES from X with these options; X holds the last iterate."""
     quality = [0.0]  # seconds of quality checks inside SNES (monitor and policy)
 
@@ -120,7 +120,8 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
         inverted = timed_inverted() if report_inverted else None
         if monitor is not None:
             monitor(iteration, float(fnorm), nsf_history[-1], inverted)
-        stop_early(snes, iteration, fnorm, residuals[0], start_rtol, timed_inverted)
+        stop_early(snes, iteration, fnorm, residuals[0], start_rtol,
+                   start_ok or (lambda: timed_inverted() == 0))
 
     problem = SmoothingProblem(X, target_map, bcs, petsc_options_prefix=prefix,
                                petsc_options=options.all, policy=policy,
@@ -165,6 +166,7 @@ def solve_harmonic(
     monitor: Callable | None = None,
     sliding=None,
     start_rtol: float | None = None,
+    start_ok: Callable[[], bool] | None = None,
 ) -> HarmonicRun:
     """Solve Eq. 33 from the current X (collective; the arguments are :func:`smooth`'s).
 
@@ -172,8 +174,9 @@ def solve_harmonic(
     starts from the X this was called with. With ``sliding`` (a
     :class:`~ufl_smooth.sliding.SlidingBoundary`, ``bcs`` its fixed nodes) the boundary
     nodes slide along the boundary. ``start_rtol``: also stop, converged, at the first
-    iterate with no inverted cell whose ||F|| / ||F0|| is at most this (the robust default's
-    start of its polish, ``smooth.PAPER_START_RTOL``).
+    iterate whose ||F|| / ||F0|| is at most this and that ``start_ok()`` accepts (collective;
+    default: no cell inverted): the robust default's start of its polish,
+    ``smooth.PAPER_START_RTOL``.
     """
     comm = X.function_space.mesh.comm
     target_map, target_name = make_target(X, target, ghost, delta, orientation)
@@ -197,7 +200,7 @@ def solve_harmonic(
                 X, target_map, bcs, options, solver=solver, prefix=petsc_options_prefix,
                 count_inverted=inverted, nsf=nsf, monitor=monitor,
                 report_inverted=any_rank(comm, monitor is not None), sliding=sliding,
-                start_rtol=start_rtol))
+                start_rtol=start_rtol, start_ok=start_ok))
             inverted_after = inverted()
             if attempts[-1]["reason"] > 0 and inverted_after == 0:
                 break

@@ -162,7 +162,7 @@ def _count_inverted(field: MixedField) -> int:
 
 
 def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_inverted,
-             start_rtol=None) -> dict:
+             start_rtol=None, start_ok=None) -> dict:
     """One SNES run from the field's vector (left at the last iterate)."""
     policy = PicardNewtonSwitch(
         lambda: _count_inverted(field), newton_linesearch=None
@@ -203,7 +203,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
         if monitor is not None:
             monitor(iteration, float(fnorm), nsf_history[-1], inverted)
         stop_early(snes, iteration, fnorm, residuals[0], start_rtol,
-                   lambda: _count_inverted(field))
+                   start_ok or (lambda: _count_inverted(field) == 0))
 
     scope = OptionsScope(prefix, options.all)
     x = field.vector.copy()
@@ -245,7 +245,7 @@ def solve_harmonic_mixed(field: MixedField, bcs=None, orientation=None, *, targe
                          solver: str = "auto", linear_solver: str = "auto", rtol: float = 1e-6,
                          max_it: int = 50, petsc_options: dict | None = None,
                          petsc_options_prefix: str = "ufl_smooth_", monitor=None,
-                         start_rtol: float | None = None) -> HarmonicRun:
+                         start_rtol: float | None = None, start_ok=None) -> HarmonicRun:
     """:func:`ufl_smooth.harmonic.solve_harmonic` on a mixed field (collective).
 
     ``bcs`` and ``orientation`` are ignored: the field holds its boundary nodes and
@@ -271,7 +271,7 @@ def solve_harmonic_mixed(field: MixedField, bcs=None, orientation=None, *, targe
             attempts.append(_attempt(field, problem, options, solver=solver,
                                      prefix=petsc_options_prefix, nsf=nsf, monitor=monitor,
                                      report_inverted=any_rank(field.comm, monitor is not None),
-                                     start_rtol=start_rtol))
+                                     start_rtol=start_rtol, start_ok=start_ok))
             inverted = _count_inverted(field)
             if attempts[-1]["reason"] > 0 and inverted == 0:
                 break

@@ -279,7 +279,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         start = time.perf_counter()
         early = PAPER_START_RTOL if PAPER_START_RTOL > harmonic["rtol"] else None
         run = paper_stage(X, bcs, orientation, petsc_options_prefix=prefix, start_rtol=early,
-                          **harmonic)
+                          start_ok=lambda: polish_start(meter()), **harmonic)
         figures = meter()
         stages.append(_stage("paper", start, run, figures, kept=run.converged))
         if not run.converged:
@@ -299,13 +299,6 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         if not run.converged:  # folded further on: the valid stop stays
             run, (X.x.array[:], figures) = stopped, loose
         return figures
-
-    # Within POLISH_HELD_GAIN of ideal, the paper's own last steps end its work sooner than
-    # the polish's five stages would (the perturbed squares at 1e5 cells: worst 0.9995 at the
-    # stop, then 2 more paper steps and the polish skipped, against 4 polish steps).
-    near_ideal = 1.0 - POLISH_HELD_GAIN
-    if figures.worst_shape >= near_ideal:
-        figures = finished(figures)
     # Where no stage has moved X, the polish from the result is the polish from the input:
     # it is not undone (that would hand back the input as a success), nor run twice.
     comm = X.comm if hasattr(X, "comm") else X.function_space.mesh.comm
@@ -315,6 +308,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     # layer's annular sectors: worst 0.9997 at 1e3 cells) only a result as near ideal holds
     # the contract. The polish of one further off did not get there (the boundary layer at
     # 1e5 cells: 18 Newton steps, 0.765 -> 0.882), so only the polish from the input runs.
+    near_ideal = 1.0 - POLISH_HELD_GAIN
     if len(sources) == 2 and before.worst_shape >= near_ideal > figures.worst_shape:
         sources = ("input",)
     for source in sources:
@@ -391,6 +385,17 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     stages.append({"stage": BACK_OFF_STAGE, "time_s": time.perf_counter() - start,
                    "converged": step > 0, "iterations": 0, "step": step, **figures.as_dict()})
     return run, stages, figures
+
+
+def polish_start(figures: MeshQuality) -> bool:
+    """Whether the paper's stage may stop early at X (figures) as the polish's start.
+
+    Not at a folded iterate (the stage is judged at its rtol), nor within
+    ``POLISH_HELD_GAIN`` of ideal: there the paper's own last steps end the work sooner than
+    the polish's five stages (the perturbed squares at 1e5 cells stopped at a worst cell of
+    0.9995, then took 4 polish steps where the paper's stage needed 2 more).
+    """
+    return not figures.inverted_cells and figures.worst_shape < 1.0 - POLISH_HELD_GAIN
 
 
 def _continued(run: HarmonicRun, X, bcs, orientation, paper_stage, prefix: str,
