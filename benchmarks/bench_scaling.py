@@ -568,9 +568,9 @@ def growth_text(rows: list[dict]) -> str:
     for family, method, ranks in sorted(series):
         chosen = sorted((r for r in rows if (r["family"], r["method"], r["ranks"]) ==
                          (family, method, ranks)), key=lambda r: r["cells"])
-        if len(chosen) < 2:
-            continue
         a, b = chosen[0], chosen[-1]
+        if b["cells"] == a["cells"]:  # one size (repeats): no growth to give
+            continue
         scale = math.log(b["cells"] / a["cells"])
         lines.append(f"{family} {method} {ranks} rank(s): time ~ N^"
                      f"{math.log(b['time_s'] / a['time_s']) / scale:.2f}, memory ~ N^"
