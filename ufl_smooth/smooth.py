@@ -90,9 +90,10 @@ POLISH_HELD_GAIN = 5e-3
 # 39, 36 steps to a result that was then undone; now 15, 16, 17).
 ROBUST_UNTANGLE = functools.partial(untangle, max_it=3, until_valid=True)
 # Where a polish follows, the paper's stage is its start, and the polish moves every node: the
-# stage stops at this relative residual (or at the user's rtol where that is looser). It is
-# continued to rtol where its result is what the run returns (the polish skipped or undone)
-# and where it stopped folded (DECISIONS.md "The paper's stage as the polish's start").
+# stage stops at this relative residual (or at the user's rtol where that is looser), at an
+# iterate ``polish_start`` accepts. It is continued to rtol where its result is what the run
+# returns (the polish skipped or undone; DECISIONS.md "The paper's stage as the polish's
+# start").
 PAPER_START_RTOL = 1e-2
 ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 
@@ -297,7 +298,8 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         stages.append(_stage("paper continued", start, run, figures, kept=run.converged,
                              iterations=run.iterations - stopped.iterations))
         if not run.converged:  # folded further on: the valid stop stays
-            run, (X.x.array[:], figures) = stopped, loose
+            run, figures = stopped, loose[1]
+            X.x.array[:] = loose[0]
         return figures
     # Where no stage has moved X, the polish from the result is the polish from the input:
     # it is not undone (that would hand back the input as a success), nor run twice.

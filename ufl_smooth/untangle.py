@@ -1198,23 +1198,21 @@ class _Tracker:
         self.point.at(end)
         self.point.new_parameters()
         best = self.point.energy(self.stage_energy)
-        trial, chosen = end.duplicate(), 0.0
+        secant, trial, chosen = end.duplicate(), end.duplicate(), 0.0
+        secant.waxpy(-1.0, self.last_end, end)  # S - S'
         for a in SECANT_STEPS:
-            trial.waxpy(-1.0, self.last_end, end)  # S - S'
-            trial.aypx(a, end)
+            trial.waxpy(a, secant, end)
             self.point.at(trial)
             if self.point.valid() and (value := self.point.energy(self.stage_energy)) < best:
                 best, chosen = value, a
         if chosen:
-            residual = end.duplicate()
-            snes.computeFunction(end, residual)
-            self.predicted_fnorm0 = residual.norm()
-            residual.destroy()
-            trial.waxpy(-1.0, self.last_end, end)
-            trial.aypx(chosen, end)
+            snes.computeFunction(end, trial)
+            self.predicted_fnorm0 = trial.norm()
+        trial.waxpy(chosen, secant, end)
+        trial.copy(self.system.vector)  # the stage's start (the trials moved the vector)
         end.copy(self.last_end)
-        (trial if chosen else end).copy(self.system.vector)  # the trials moved it
-        trial.destroy()
+        for vector in (secant, trial):
+            vector.destroy()
         return chosen
 
     def start_stage(self, first: bool = True) -> None:
