@@ -200,10 +200,28 @@ def test_a_near_ideal_input_is_not_polished_from_the_result():
     assert result.converged and result.quality_after == result.quality_before
 
 
+CONTINUATION_MESHES = pytest.mark.parametrize(
+    "mesh", [lambda: gallery.perturbed_square(9, amplitude=0.25, seed=5),
+             lambda: gallery.annulus(6, cell="triangle")],
+    ids=["perturbed-quads", "annulus-triangles"])
+
+
+def polished_with(mesh, monkeypatch, name: str, values) -> tuple[list, list]:
+    """``improve(p=8, rtol=1e-10)`` of ``mesh`` with ``untangle.<name>`` at each value in turn:
+    the records and the nodes."""
+    from ufl_smooth import untangle
+
+    nodes, records = [], []
+    for value in values:
+        monkeypatch.setattr(untangle, name, value)
+        X, bc, orientation = setup(mesh)
+        records.append(untangle.improve(X, [bc], orientation, p=8.0, rtol=1e-10))
+        nodes.append(X.x.array.copy())
+    return records, nodes
+
+
 @pytest.mark.mpi
-@pytest.mark.parametrize("mesh", [lambda: gallery.perturbed_square(9, amplitude=0.25, seed=5),
-                                  lambda: gallery.annulus(6, cell="triangle")],
-                         ids=["perturbed-quads", "annulus-triangles"])
+@CONTINUATION_MESHES
 def test_early_stages_stopped_sooner_reach_the_same_minimiser(mesh, monkeypatch):
     """The continuation's stages before the last only give the next its start: stopped at
     ``CONTINUATION_RTOL`` instead of the last stage's rtol, they lead to the same minimiser of
@@ -213,23 +231,15 @@ def test_early_stages_stopped_sooner_reach_the_same_minimiser(mesh, monkeypatch)
     from ufl_smooth import untangle
 
     monkeypatch.setattr(untangle, "SECANT_STEPS", ())  # one change of the path at a time
-    mesh = mesh()
-    nodes, records = [], []
-    for early in (0.0, untangle.CONTINUATION_RTOL):
-        monkeypatch.setattr(untangle, "CONTINUATION_RTOL", early)
-        X, bc, orientation = setup(mesh)
-        records.append(untangle.improve(X, [bc], orientation, p=8.0, rtol=1e-10))
-        nodes.append(X.x.array.copy())
-    tight, loose = records
+    (tight, loose), nodes = polished_with(mesh(), monkeypatch, "CONTINUATION_RTOL",
+                                          (0.0, untangle.CONTINUATION_RTOL))
     assert tight.converged and loose.converged
     assert loose.iterations < tight.iterations
     assert max_over_ranks(np.abs(nodes[1] - nodes[0]).max()) <= 1e-10  # the domains' size ~1
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("mesh", [lambda: gallery.perturbed_square(9, amplitude=0.25, seed=5),
-                                  lambda: gallery.annulus(6, cell="triangle")],
-                         ids=["perturbed-quads", "annulus-triangles"])
+@CONTINUATION_MESHES
 def test_secant_predictor_changes_the_start_not_the_minimiser(mesh, monkeypatch):
     """From the third stage on a stage may start on the secant through the last two stages'
     ends (``SECANT_STEPS``): the same minimiser of sum w^p as from the last end, and the
@@ -238,14 +248,8 @@ def test_secant_predictor_changes_the_start_not_the_minimiser(mesh, monkeypatch)
 
     from ufl_smooth import untangle
 
-    mesh = mesh()
-    nodes, records = [], []
-    for steps in ((), untangle.SECANT_STEPS):
-        monkeypatch.setattr(untangle, "SECANT_STEPS", steps)
-        X, bc, orientation = setup(mesh)
-        records.append(untangle.improve(X, [bc], orientation, p=8.0, rtol=1e-10))
-        nodes.append(X.x.array.copy())
-    plain, predicted = records
+    (plain, predicted), nodes = polished_with(mesh(), monkeypatch, "SECANT_STEPS",
+                                              ((), untangle.SECANT_STEPS))
     assert plain.converged and predicted.converged
     assert [e["secant"] for e in plain.exponents] == [0.0] * 4
     secants = [e["secant"] for e in predicted.exponents]
