@@ -406,11 +406,9 @@ def _continued(run: HarmonicRun, X, bcs, orientation, paper_stage, prefix: str,
 
     One record: the histories go on from ``run``'s (the NSF still relative to the first
     start), the counts and times are summed, and the user's monitor sees the iterations
-    numbered on.
+    numbered on. The caller has checked that ``run`` stopped above the user's rtol.
     """
     first, last = run.residual_history[0], run.residual_history[-1]
-    if last <= harmonic["rtol"] * first:
-        return run
     done, scale, monitor = run.iterations, run.nsf_history[-1], harmonic["monitor"]
 
     def numbered_on(iteration: int, fnorm: float, nsf: float, inverted: int) -> None:
