@@ -1,4 +1,6 @@
-"""The robust default's paper stage as the polish's start (``smooth.PAPER_START_RTOL``)."""
+"""The robust default's paper stage: the polish's start, given up where it folds."""
+
+import sys
 
 import numpy as np
 import pytest
@@ -43,3 +45,36 @@ def test_the_continued_stage_is_one_record_the_monitor_sees_numbered_on():
         assert np.allclose([f for _, f in seen], result.residual_history, rtol=1e-12)
     assert len(result.nsf_history) == len(result.residual_history) == result.iterations + 1
     assert result.residual_history[-1] <= 1e-6 * result.residual_history[0]
+
+
+@pytest.mark.mpi
+def test_a_stage_headed_for_a_folded_result_is_given_up(tmp_path_factory, monkeypatch):
+    """The degenerate L grid's paper stage converges to a folded mesh, which the robust
+    default discards. Given up at the first folded iterate within ``PAPER_START_RTOL`` of
+    the solution, it saves its last Newton steps and changes nothing else: the polish starts
+    from the same untangled mesh and ends at the same nodes (to round-off: two runs of the
+    same code differ by 4e-16 here, serially and on 2 ranks)."""
+    from mpi4py import MPI
+
+    import ufl_smooth
+    from ufl_smooth import corpus
+    from ufl_smooth.io import read_mesh
+
+    smooth = sys.modules["ufl_smooth.smooth"]
+    folder = tmp_path_factory.mktemp("l") if MPI.COMM_WORLD.rank == 0 else None
+    path = corpus.build("l-tfi", MPI.COMM_WORLD.bcast(str(folder))).path
+    given_up = ufl_smooth.smooth(read_mesh(path).mesh)
+    monkeypatch.setattr(smooth, "PAPER_FOLDED_AFTER", 10**6)
+    monkeypatch.setattr(smooth, "PAPER_GIVEN_UP", 0)  # a folded iterate goes on
+    finished = ufl_smooth.smooth(read_mesh(path).mesh)
+    ours, theirs = ({s["stage"]: s for s in r.stages} for r in (given_up, finished))
+    assert ours["paper"]["given_up"] and not theirs["paper"]["given_up"]
+    assert not ours["paper"]["kept"] and not theirs["paper"]["kept"]
+    first, last = given_up.residual_history[0], given_up.residual_history[-1]
+    assert 1e-6 * first < last <= smooth.PAPER_START_RTOL * first
+    assert ours["paper"]["iterations"] < theirs["paper"]["iterations"]
+    assert ours["polish from the result"]["iterations"] == (
+        theirs["polish from the result"]["iterations"])
+    assert given_up.converged and given_up.quality_after["inverted_cells"] == 0
+    nodes, again = given_up.coordinates.x.array, finished.coordinates.x.array
+    assert np.allclose(nodes, again, rtol=0.0, atol=1e-12)

@@ -81,19 +81,22 @@ def option_sets(depends_on_x, num_unknowns, *, solver, linear_solver, rtol, atol
 
 
 def stop_early(snes: PETSc.SNES, iteration: int, fnorm: float, first: float,
-               start_rtol: float | None, start_ok: Callable[[], bool]) -> None:
-    """End SNES at this iterate (a monitor's call) if it meets ``start_rtol`` and ``start_ok``.
+               stop_rule: Callable[[int, float], int] | None) -> bool:
+    """End SNES at this iterate (a monitor's call) with the reason ``stop_rule`` gives, if any.
 
-    Collective: the norms are global, ``start_ok`` must be collective. SNES's own test has
-    run; its verdict stands.
+    ``stop_rule(iteration, ||F|| / ||F0||)`` returns a SNES converged reason, or 0 to go on
+    (collective: the norms are global, so must the rule be). SNES's own test has run; its
+    verdict stands. Returns whether the rule gave up on the solve (a negative reason).
     """
-    if (start_rtol is not None and iteration and snes.getConvergedReason() == 0
-            and fnorm <= start_rtol * first and start_ok()):
-        snes.setConvergedReason(PETSc.SNES.ConvergedReason.CONVERGED_FNORM_RELATIVE)
+    if stop_rule is None or not iteration or snes.getConvergedReason() != 0:
+        return False
+    if reason := stop_rule(iteration, fnorm / first if first else 0.0):
+        snes.setConvergedReason(reason)
+    return reason < 0
 
 
 def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inverted, nsf,
-             monitor, report_inverted, sliding=None, start_rtol=None, start_ok=None) -> dict:
+             monitor, report_inverted, sliding=None, stop_rule=None) -> dict:
     """Run SNES from X with these options; X holds the last iterate."""
     quality = [0.0]  # seconds of quality checks inside SNES (monitor and policy)
 
@@ -107,7 +110,7 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
         timed_inverted, newton_linesearch=None if "snes_linesearch_type" in options.user
         else "best") if solver == "auto" else solver
     initial_nsf = nsf.value()
-    residuals, nsf_history = [], []
+    residuals, nsf_history, given_up = [], [], [False]
 
     def record(snes, iteration: int, fnorm: float) -> None:
         # X holds the last residual evaluation; make sure it is this iterate.
@@ -120,8 +123,7 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
         inverted = timed_inverted() if report_inverted else None
         if monitor is not None:
             monitor(iteration, float(fnorm), nsf_history[-1], inverted)
-        stop_early(snes, iteration, fnorm, residuals[0], start_rtol,
-                   start_ok or (lambda: timed_inverted() == 0))
+        given_up[0] = stop_early(snes, iteration, fnorm, residuals[0], stop_rule)
 
     problem = SmoothingProblem(X, target_map, bcs, petsc_options_prefix=prefix,
                                petsc_options=options.all, policy=policy,
@@ -139,7 +141,7 @@ def _attempt(X, target_map, bcs, options: _Options, *, solver, prefix, count_inv
         return {"linear_solver": options.name, "reason": int(reason),
                 "iterations": problem.solver.getIterationNumber(),
                 "linear_solves": problem.linear_solves, "residual_history": residuals,
-                "nsf_history": nsf_history, "timings": timings,
+                "nsf_history": nsf_history, "timings": timings, "given_up": given_up[0],
                 "steps": policy.modes if isinstance(policy, PicardNewtonSwitch) else []}
     finally:
         if constrained is not None:
@@ -165,18 +167,16 @@ def solve_harmonic(
     petsc_options_prefix: str = "ufl_smooth_",
     monitor: Callable | None = None,
     sliding=None,
-    start_rtol: float | None = None,
-    start_ok: Callable[[], bool] | None = None,
+    stop_rule: Callable[[int, float], int] | None = None,
 ) -> HarmonicRun:
     """Solve Eq. 33 from the current X (collective; the arguments are :func:`smooth`'s).
 
     Converged means SNES converged and no cell is inverted. Every linear-solver attempt
     starts from the X this was called with. With ``sliding`` (a
     :class:`~ufl_smooth.sliding.SlidingBoundary`, ``bcs`` its fixed nodes) the boundary
-    nodes slide along the boundary. ``start_rtol``: also stop, converged, at the first
-    iterate whose ||F|| / ||F0|| is at most this and that ``start_ok()`` accepts (collective;
-    default: no cell inverted): the robust default's start of its polish,
-    ``smooth.PAPER_START_RTOL``.
+    nodes slide along the boundary. ``stop_rule``: a rule that may end SNES early
+    (:func:`stop_early`; the robust default's, ``smooth.paper_stop``); a solve it gives up
+    is not tried again with another linear solver.
     """
     comm = X.function_space.mesh.comm
     target_map, target_name = make_target(X, target, ghost, delta, orientation)
@@ -200,9 +200,9 @@ def solve_harmonic(
                 X, target_map, bcs, options, solver=solver, prefix=petsc_options_prefix,
                 count_inverted=inverted, nsf=nsf, monitor=monitor,
                 report_inverted=any_rank(comm, monitor is not None), sliding=sliding,
-                start_rtol=start_rtol, start_ok=start_ok))
+                stop_rule=stop_rule))
             inverted_after = inverted()
-            if attempts[-1]["reason"] > 0 and inverted_after == 0:
+            if attempts[-1]["reason"] > 0 and inverted_after == 0 or attempts[-1]["given_up"]:
                 break
     finally:
         if target_map is not None:

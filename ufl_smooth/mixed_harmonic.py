@@ -162,14 +162,14 @@ def _count_inverted(field: MixedField) -> int:
 
 
 def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_inverted,
-             start_rtol=None, start_ok=None) -> dict:
+             stop_rule=None) -> dict:
     """One SNES run from the field's vector (left at the last iterate)."""
     policy = PicardNewtonSwitch(
         lambda: _count_inverted(field), newton_linesearch=None
         if "snes_linesearch_type" in options.user else "best") if solver == "auto" else solver
     step = {"mode": "picard" if policy == "picard" else "newton", "pc": None}
     initial_nsf = nsf()
-    residuals, nsf_history = [], []
+    residuals, nsf_history, given_up = [], [], [False]
     forcing_state = forcing.new_state()
     snes = PETSc.SNES().create(field.comm)
     b = field.vector.duplicate()
@@ -202,8 +202,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
         inverted = _count_inverted(field) if report_inverted else None
         if monitor is not None:
             monitor(iteration, float(fnorm), nsf_history[-1], inverted)
-        stop_early(snes, iteration, fnorm, residuals[0], start_rtol,
-                   start_ok or (lambda: _count_inverted(field) == 0))
+        given_up[0] = stop_early(snes, iteration, fnorm, residuals[0], stop_rule)
 
     scope = OptionsScope(prefix, options.all)
     x = field.vector.copy()
@@ -231,7 +230,7 @@ def _attempt(field, problem, options, *, solver, prefix, nsf, monitor, report_in
         problem.load(x)
         return {"linear_solver": options.name, "reason": int(snes.getConvergedReason()),
                 "iterations": snes.getIterationNumber(), "residual_history": residuals,
-                "nsf_history": nsf_history,
+                "nsf_history": nsf_history, "given_up": given_up[0],
                 "steps": policy.modes if isinstance(policy, PicardNewtonSwitch) else []}
     finally:
         for item in (snes, b, x):
@@ -245,7 +244,7 @@ def solve_harmonic_mixed(field: MixedField, bcs=None, orientation=None, *, targe
                          solver: str = "auto", linear_solver: str = "auto", rtol: float = 1e-6,
                          max_it: int = 50, petsc_options: dict | None = None,
                          petsc_options_prefix: str = "ufl_smooth_", monitor=None,
-                         start_rtol: float | None = None, start_ok=None) -> HarmonicRun:
+                         stop_rule=None) -> HarmonicRun:
     """:func:`ufl_smooth.harmonic.solve_harmonic` on a mixed field (collective).
 
     ``bcs`` and ``orientation`` are ignored: the field holds its boundary nodes and
@@ -271,9 +270,9 @@ def solve_harmonic_mixed(field: MixedField, bcs=None, orientation=None, *, targe
             attempts.append(_attempt(field, problem, options, solver=solver,
                                      prefix=petsc_options_prefix, nsf=nsf, monitor=monitor,
                                      report_inverted=any_rank(field.comm, monitor is not None),
-                                     start_rtol=start_rtol, start_ok=start_ok))
+                                     stop_rule=stop_rule))
             inverted = _count_inverted(field)
-            if attempts[-1]["reason"] > 0 and inverted == 0:
+            if attempts[-1]["reason"] > 0 and inverted == 0 or attempts[-1]["given_up"]:
                 break
         timings = dict(problem.timings)
         solves = problem.linear_solves

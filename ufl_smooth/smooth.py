@@ -8,7 +8,8 @@ the meshes users have (:mod:`ufl_smooth.untangle`):
    Garanzha et al.'s regularised barrier, until no cell is inverted;
 2. the paper's method from there; its result is kept only if it converged unfolded. As the
    polish's start it stops at ``PAPER_START_RTOL`` (at an unfolded iterate), and it is
-   continued to ``rtol`` where its result is what the run returns;
+   continued to ``rtol`` where its result is what the run returns; it is given up where it
+   heads for a folded result (:func:`paper_stop`);
 3. polish: minimise the sum of w^p (Eq. 45's density to a power, with a barrier), which
    cannot fold a cell and lifts the worst ones; a polish that lowers the worst cell after
    all is undone, and none runs where nothing is left to lift (:func:`polish_needless`);
@@ -30,6 +31,7 @@ from collections.abc import Callable, Collection
 import dolfinx
 import numpy as np
 from mpi4py import MPI
+from petsc4py import PETSc
 
 from ufl_smooth import local_polish
 from ufl_smooth.contract import RTOL, MeshQuality, QualityMeter, improved, shortfalls
@@ -95,6 +97,12 @@ ROBUST_UNTANGLE = functools.partial(untangle, max_it=3, until_valid=True)
 # returns (the polish skipped or undone; DECISIONS.md "The paper's stage as the polish's
 # start").
 PAPER_START_RTOL = 1e-2
+# The robust default keeps the paper stage's result only if it is unfolded, so the stage is
+# given up at a folded iterate that is within PAPER_START_RTOL of the solution, or after this
+# many Newton steps (the kept stages of ``bench_folded.py --corpus --quick`` took at most 6;
+# DECISIONS.md "A paper stage headed for a folded result is given up").
+PAPER_FOLDED_AFTER = 10
+PAPER_GIVEN_UP = PETSc.SNES.ConvergedReason.DIVERGED_FUNCTION_DOMAIN  # the stage's reason then
 ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 
 
@@ -278,11 +286,11 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     if harmonic is not None:
         valid, valid_figures = X.x.array.copy(), figures
         start = time.perf_counter()
-        early = PAPER_START_RTOL if PAPER_START_RTOL > harmonic["rtol"] else None
-        run = paper_stage(X, bcs, orientation, petsc_options_prefix=prefix, start_rtol=early,
-                          start_ok=lambda: polish_start(meter()), **harmonic)
+        run = paper_stage(X, bcs, orientation, petsc_options_prefix=prefix,
+                          stop_rule=paper_stop(meter, harmonic["rtol"]), **harmonic)
         figures = meter()
-        stages.append(_stage("paper", start, run, figures, kept=run.converged))
+        stages.append(_stage("paper", start, run, figures, kept=run.converged,
+                             given_up=run.reason == PAPER_GIVEN_UP))
         if not run.converged:
             X.x.array[:], figures = valid, valid_figures
 
@@ -387,6 +395,29 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     stages.append({"stage": BACK_OFF_STAGE, "time_s": time.perf_counter() - start,
                    "converged": step > 0, "iterations": 0, "step": step, **figures.as_dict()})
     return run, stages, figures
+
+
+def paper_stop(meter: QualityMeter, rtol: float) -> Callable[[int, float], int]:
+    """The robust default's early end of its paper stage (``solve_harmonic``'s ``stop_rule``).
+
+    At an iterate whose relative residual is at most ``PAPER_START_RTOL`` (where that is
+    looser than ``rtol``), or from the ``PAPER_FOLDED_AFTER``-th on: give up (the reason
+    ``PAPER_GIVEN_UP``) if a cell is inverted, as the result would be discarded; stop,
+    converged, if :func:`polish_start` accepts it. Collective (``meter`` is).
+    """
+    start_rtol = PAPER_START_RTOL if PAPER_START_RTOL > rtol else 0.0
+
+    def rule(iteration: int, relative: float) -> int:
+        if relative > start_rtol and iteration < PAPER_FOLDED_AFTER:
+            return 0
+        figures = meter()
+        if figures.inverted_cells:
+            return PAPER_GIVEN_UP
+        if relative <= start_rtol and polish_start(figures):
+            return PETSc.SNES.ConvergedReason.CONVERGED_FNORM_RELATIVE
+        return 0
+
+    return rule
 
 
 def polish_start(figures: MeshQuality) -> bool:
