@@ -129,7 +129,8 @@ class SmoothResult:
     node positions differ: ``mesh.geometry.x`` in the input's node order. ``converged`` means
     valid and, for a valid input with a fixed boundary, no worse (``shortfalls`` says where
     it is worse otherwise). The residual, NSF and step histories are those of the paper's
-    method's stage.
+    method's stage, and so is ``reason`` (its SNES reason; ``PAPER_GIVEN_UP`` where the
+    robust default gave the stage up, :func:`paper_stop`).
     """
 
     coordinates: dolfinx.fem.Function
