@@ -78,3 +78,26 @@ def test_a_stage_headed_for_a_folded_result_is_given_up(tmp_path_factory, monkey
     assert given_up.converged and given_up.quality_after["inverted_cells"] == 0
     nodes, again = given_up.coordinates.x.array, finished.coordinates.x.array
     assert np.allclose(nodes, again, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.mpi
+def test_a_failed_polish_from_the_early_stop_is_tried_from_the_stage_at_rtol(tmp_path_factory):
+    """On gmsh's blossom hole the polish from the paper stage's early stop misses the
+    contract (NSF): the stage is continued to rtol and the polish runs from there, before the
+    polish from the input; the record is the stage at rtol, and the result holds the contract."""
+    from mpi4py import MPI
+
+    import ufl_smooth
+    from ufl_smooth import corpus
+    from ufl_smooth.io import read_mesh
+
+    folder = tmp_path_factory.mktemp("blossom") if MPI.COMM_WORLD.rank == 0 else None
+    path = corpus.build("blossom-hole", MPI.COMM_WORLD.bcast(str(folder))).path
+    result = ufl_smooth.smooth(read_mesh(path).mesh)
+    names = [s["stage"] for s in result.stages]
+    at = names.index("polish from the result")
+    assert names[at + 1:at + 4] == ["paper continued", "polish from the continued result",
+                                    "polish from the input"]
+    assert result.stages[at]["iterations"] and result.stages[at + 2]["iterations"]
+    assert result.residual_history[-1] <= 1e-6 * result.residual_history[0]
+    assert result.converged and not result.shortfalls

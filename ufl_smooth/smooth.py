@@ -295,11 +295,16 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         if not run.converged:
             X.x.array[:], figures = valid, valid_figures
 
+    def stopped_early() -> bool:
+        """Whether the paper's result is its stage's early stop (above rtol, not at atol)."""
+        return run is not None and run.converged and (
+            run.reason != PETSc.SNES.ConvergedReason.CONVERGED_FNORM_ABS
+            and run.residual_history[-1] > harmonic["rtol"] * run.residual_history[0])
+
     def finished(figures: MeshQuality) -> MeshQuality:
         """X's figures, the paper's stage first continued to rtol if X is its result."""
         nonlocal run
-        if run is None or not run.converged or (
-                run.residual_history[-1] <= harmonic["rtol"] * run.residual_history[0]):
+        if not stopped_early():
             return figures
         start, stopped, loose = time.perf_counter(), run, (X.x.array.copy(), figures)
         run = _continued(run, X, bcs, orientation, paper_stage, prefix, harmonic)
@@ -314,14 +319,14 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     # it is not undone (that would hand back the input as a success), nor run twice.
     comm = X.comm if hasattr(X, "comm") else X.function_space.mesh.comm
     from_input = contract and not any_rank(comm, not np.array_equal(X.x.array, x_input))
-    sources = ("result", "input") if contract and not from_input else ("result",)
+    sources = ["result", "input"] if contract and not from_input else ["result"]
     # Against an input whose cells are all within POLISH_HELD_GAIN of ideal (the boundary
     # layer's annular sectors: worst 0.9997 at 1e3 cells) only a result as near ideal holds
     # the contract. The polish of one further off did not get there (the boundary layer at
     # 1e5 cells: 18 Newton steps, 0.765 -> 0.882), so only the polish from the input runs.
     near_ideal = 1.0 - POLISH_HELD_GAIN
     if len(sources) == 2 and before.worst_shape >= near_ideal > figures.worst_shape:
-        sources = ("input",)
+        sources = ["input"]
     for source in sources:
         if source == "input":  # only with the contract: the input is valid and unmoved
             X.x.array[:], figures = x_input, before
@@ -344,7 +349,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         figures = meter()
         # The polish lowers the energy, not always the worst cell (the swans: 0.331 -> 0.315);
         # from the input, the back-off below keeps what it can.
-        undone = (source == "result" and not from_input
+        undone = (source != "input" and not from_input
                   and bool(figures.worst_shape < start_figures.worst_shape))
         if undone:
             X.x.array[:], figures = start_x, start_figures
@@ -367,6 +372,17 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             if kept:
                 return run, stages, lifted
             X.x.array[:] = polished
+        if source == "result" and stopped_early():
+            # The polish's end depends on its start (the engine at 1e6 cells: 0.7011 from the
+            # stop at 1e-2, 0.70709 from the stage at rtol; the input's 0.70711), so before
+            # the input, the polish from the paper's stage continued to rtol.
+            polished = X.x.array.copy(), figures
+            X.x.array[:] = start_x
+            figures = finished(start_figures)
+            if stopped_early():  # not continued: it folded, or it was at its solution
+                (X.x.array[:], figures) = polished
+            else:
+                sources.insert(1, "continued result")
     if sliding is None:  # one cell type or a mixed field
         start, polished = time.perf_counter(), X.x.array.copy()
         figures, nodes, iterations = repair(X, x_input, orientation, before, meter, bcs,
