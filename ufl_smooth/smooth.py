@@ -380,7 +380,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             X.x.array[:] = start_x
             figures = finished(start_figures)
             if stopped_early():  # not continued: it folded, or it was at its solution
-                (X.x.array[:], figures) = polished
+                X.x.array[:], figures = polished
             else:
                 sources.insert(1, "continued result")
     if sliding is None:  # one cell type or a mixed field
