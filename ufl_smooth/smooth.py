@@ -379,7 +379,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             polished = X.x.array.copy(), figures
             X.x.array[:] = start_x
             figures = finished(start_figures)
-            if stopped_early():  # not continued: it folded, or it was at its solution
+            if stopped_early():  # the continuation folded: the first polish's end again
                 X.x.array[:], figures = polished
             else:
                 sources.insert(1, "continued result")
