@@ -81,6 +81,95 @@ def test_an_accepted_step_eases_the_shift():
     assert shifts[-2] <= EASED_SHIFT_FLOOR < 10 * shifts[-2]
 
 
+def test_a_step_cut_short_raises_the_shift():
+    """After a step the line search cut below ``SHORT_STEP`` the shift goes tenfold up (from
+    ``SHIFT_START``); after a longer one it is what the other rules give."""
+    from ufl_smooth.untangle import SHIFT_START, SHORT_STEP, _after_step
+
+    short = SHORT_STEP / 2
+    assert _after_step(0.0, 0.0, short) == SHIFT_START
+    assert _after_step(SHIFT_START, SHIFT_START / 10, short) == pytest.approx(10 * SHIFT_START)
+    assert _after_step(SHIFT_START, SHIFT_START / 10, SHORT_STEP) == SHIFT_START / 10
+    assert _after_step(SHIFT_START, 0.0, 1.0) == 0.0
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("damping", [1.0, 0.25, 0.01])
+def test_the_step_length_is_the_line_searchs_lambda(damping):
+    """A damped Newton iteration on x^3 = 2 (one unknown per entry, spread over the ranks):
+    ``untangle._StepLength`` measures each step's lambda, which is the damping."""
+    from mpi4py import MPI
+    from petsc4py import PETSc
+
+    from ufl_smooth.options import options_scope
+    from ufl_smooth.untangle import _StepLength
+
+    comm = MPI.COMM_WORLD
+    x = PETSc.Vec().createMPI((5, None), comm=comm)
+    x.array[:] = 1.0 + 0.1 * np.arange(5) + comm.rank
+    F, A = x.duplicate(), PETSc.Mat().createAIJ(((5, None), (5, None)), nnz=1, comm=comm)
+    A.setUp()
+    start, _ = A.getOwnershipRange()
+    step_length, lambdas = _StepLength(), []
+
+    def residual(snes, x, f):
+        f.array[:] = x.array_r ** 3 - 2.0
+
+    def jacobian(snes, x, J, P):
+        lambdas.append(step_length(snes, x))
+        for i, value in enumerate(x.array_r):
+            J.setValue(start + i, start + i, 3.0 * value**2)
+        J.assemble()
+
+    snes = PETSc.SNES().create(comm)
+    snes.setOptionsPrefix("step_length_test_")
+    snes.setFunction(residual, F)
+    snes.setJacobian(jacobian, A)
+    with options_scope("step_length_test_", {"snes_type": "newtonls", "ksp_type": "preonly",
+                                              "pc_type": "jacobi", "snes_max_it": 4,
+                                              "snes_linesearch_type": "basic",
+                                              "snes_linesearch_damping": damping}):
+        snes.setFromOptions()
+    snes.solve(None, x)
+    for obj in (snes, A, F, x):
+        obj.destroy()
+    assert lambdas[0] is None and len(lambdas) == 4
+    assert np.allclose(lambdas[1:], damping, rtol=1e-12, atol=0.0)
+
+
+@pytest.mark.mpi
+def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeypatch):
+    """gmsh's airfoil boundary layer in triangles (the polish from the input, whose paper
+    stage folds): at p = 1 the exact Newton steps are far too long, the backtracking search
+    accepts 1/1000 to 1/8 of each, and without the rule the stage creeps to its iteration cap.
+    With the shift raised after such steps the stage converges, and the polish takes under
+    half the steps."""
+    from mpi4py import MPI
+
+    import ufl_smooth
+    from ufl_smooth import corpus, untangle
+    from ufl_smooth.io import read_mesh
+
+    folder = MPI.COMM_WORLD.bcast(str(tmp_path_factory.mktemp("airfoil"))
+                                  if MPI.COMM_WORLD.rank == 0 else None)
+    name = "airfoil-layer-triangles"
+    path = corpus.build(name, folder, **corpus.SMALL[name]).path
+
+    def polish_stage():
+        result = ufl_smooth.smooth(read_mesh(path).mesh)
+        assert result.converged and result.quality_after["inverted_cells"] == 0
+        assert result.quality_after["worst_shape"] > result.quality_before["worst_shape"]
+        return next(s for s in result.stages if s["stage"].startswith("polish"))
+
+    shifted = polish_stage()
+    monkeypatch.setattr(untangle, "SHORT_STEP", 0.0)
+    creeping = polish_stage()
+    cap = 30  # improve's max_it, per stage
+    assert creeping["exponents"][0]["iterations"] == cap
+    assert shifted["exponents"][0]["iterations"] < cap / 2
+    assert shifted["iterations"] < creeping["iterations"] / 2
+
+
 @pytest.mark.mpi
 def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
     """The L grid just untangled (its worst cell 0.04): the p = 1 stage's first line searches

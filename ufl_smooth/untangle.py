@@ -106,6 +106,14 @@ SHIFT_START = 0.1
 # the dome's polish 49 -> 33 Newton steps (p = 16: 27 -> 11), the boundary layer 88 -> 77,
 # the engine 30 -> 29; 1e-1: 34, 81, 29; 1e-3: 35 on the dome; 1e-4: 39.
 INDEFINITE_SHIFT = 1e-2
+# An accepted Newton step that the line search cut to less than this fraction raises the shift
+# tenfold (from SHIFT_START) for the next: the quadratic model is then poor far short of the
+# step, and the backtracking search creeps. On the clean airfoil-layer triangles (591 nodes)
+# the polish's p = 1 stage took 30 such steps (lambda 1/1000 to 1/8, the energy down 1-5 %
+# each) to its cap and the polish 59-78 steps in all; with the rule 19. ``bench_folded.py
+# --corpus --quick``: 837 -> 772 linear solves, no worst cell lower (DECISIONS.md "A short
+# step raises the Hessian shift").
+SHORT_STEP = 0.3
 # Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
 STAGE_RETRIES = 3
 # The shift a failed line search brought in is eased tenfold after each accepted Newton step,
@@ -664,7 +672,8 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     distorted, and the Newton step is then no descent direction (the line search fails); the
     diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. With
     ``check`` and CG, the shift also follows each CG solve (:func:`_curvature_shift`); else it
-    is lowered after each accepted Newton step (``EASED_SHIFT_FLOOR``). For AMG the
+    is lowered after each accepted Newton step (``EASED_SHIFT_FLOOR``); either way it is
+    raised after a step the line search cut short (``SHORT_STEP``). For AMG the
     matrix gets the rigid motions as near null space. A Krylov solve gives a step that is
     only nearly zero at the held nodes (the preconditioner mixes them with the free ones), so
     it is set to zero there after every solve.
@@ -694,14 +703,18 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
         system.residual(snes, x, b)
 
     by_curvature = check and options.get("ksp_type") == "cg"
+    step_length = _StepLength()
 
     def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
         system.jacobian(snes, x, A, P)
         stepped = snes.getIterationNumber() > 0  # a Newton step was accepted since the last
+        lam, before = step_length(snes, x), shift[0]
         if by_curvature and stepped:  # the last CG solve was this one's
             shift[0] = _curvature_shift(shift[0], snes.getKSP().getConvergedReason())
         elif stepped:
             shift[0] = _lowered(shift[0], EASED_SHIFT_FLOOR)
+        if stepped and lam is not None:
+            shift[0] = _after_step(before, shift[0], lam)
         if shift[0] > 0.0:
             diagonal = A.getDiagonal()
             scale = diagonal.norm(PETSc.NormType.NORM_1) / diagonal.getSize()
@@ -713,6 +726,39 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     snes.setJacobian(jacobian, system.A, system.P)
     with options_scope(prefix, options):
         snes.setFromOptions()
+
+
+def _after_step(before: float, eased: float, lam: float) -> float:
+    """The Hessian shift after an accepted Newton step the line search cut to ``lam``.
+
+    ``before``: the shift the step was taken with; ``eased``: the shift the other rules give.
+    """
+    if lam < SHORT_STEP:
+        return max(10.0 * before, SHIFT_START, eased)
+    return eased
+
+
+class _StepLength:
+    """The line search's lambda of the last accepted Newton step, measured from the iterates.
+
+    petsc4py does not expose ``SNESLineSearchGetLambda``: lambda is ||x_k - x_(k-1)|| / ||y||,
+    y the Newton direction (``SNESGetSolutionUpdate``, which the line search does not scale).
+    Called with each Newton iterate (collective); holds a copy of the last one's owned part.
+    """
+
+    def __init__(self):
+        self.previous: np.ndarray | None = None
+
+    def __call__(self, snes: PETSc.SNES, x: PETSc.Vec) -> float | None:
+        """Lambda of the step to x; ``None`` at a solve's first iterate."""
+        lam = None
+        if snes.getIterationNumber() > 0 and self.previous is not None:
+            moved = x.comm.tompi4py().allreduce(float(np.sum((x.array_r - self.previous) ** 2)),
+                                                op=MPI.SUM)
+            direction = snes.getSolutionUpdate().norm()
+            lam = np.sqrt(moved) / direction if direction > 0.0 else 1.0
+        self.previous = x.array_r.copy()
+        return lam
 
 
 def _curvature_shift(shift: float, reason: int) -> float:
