@@ -54,6 +54,35 @@ def test_projected_it_is_positive_semi_definite_where_the_exact_one_is_not():
     assert np.linalg.eigvalsh(B).min() >= -1e-10 * scale
 
 
+@pytest.mark.mpi
+@pytest.mark.parametrize("case", ["Q1", "P2", "Q1-3D"])
+def test_the_near_null_space_is_in_the_null_space_of_the_polishs_hessian(case):
+    """GAMG's near null space (``untangle.translations``): d orthonormal modes, each a
+    translation, which the Hessian of sum w^p without boundary conditions maps to zero."""
+    from petsc4py import PETSc
+
+    from ufl_smooth.untangle import translations
+
+    mesh = MESHES[case]()
+    _, exact = polish_parts(mesh, 4.0)
+    A = dolfinx.fem.petsc.assemble_matrix(dolfinx.fem.form(exact))
+    A.assemble()
+    d = mesh.geometry.dim
+    space = translations(A, d)
+    modes = space.getVecs()
+    image = A.createVecLeft()
+    scale = A.norm(PETSc.NormType.NORM_INFINITY)
+    gram = np.array([[u.dot(v) for v in modes] for u in modes])
+    assert np.allclose(gram, np.eye(d), rtol=0.0, atol=1e-14)
+    for k, v in enumerate(modes):
+        nodal = v.array_r.reshape(-1, d)
+        assert np.all(nodal[:, k] > 0.0) and np.all(np.delete(nodal, k, axis=1) == 0.0)
+        A.mult(v, image)
+        assert image.norm() <= 1e-12 * scale * v.norm()
+    for obj in (image, space, A):
+        obj.destroy()
+
+
 def test_negative_curvature_raises_the_shift_and_convergence_lowers_it():
     """The Hessian shift after a CG solve (``untangle._curvature_shift``)."""
     from petsc4py import PETSc

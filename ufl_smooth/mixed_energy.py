@@ -14,7 +14,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from ufl_smooth.mixed import GlobalSystem, MixedField
-from ufl_smooth.untangle import THETA, EnergyResult, _improve, _Parts, _rigid_motions, _untangle
+from ufl_smooth.untangle import THETA, EnergyResult, _improve, _Parts, _untangle, translations
 
 
 class _MixedEnergy(_Parts):
@@ -60,9 +60,8 @@ class _MixedSystem:
         return self.snes
 
     def near_null_space(self) -> PETSc.NullSpace:
-        """The rigid motions of the node positions (``untangle._near_null_space``)."""
-        x = self.field.x.array.reshape(-1, 2)
-        return _rigid_motions(x, self.field.mesh.num_nodes, self.comm, self.A)
+        """The translations of the nodes (``untangle.translations``)."""
+        return translations(self.A, 2)
 
     def held(self):
         """Indices into the owned entries of :attr:`vector` of the held nodes."""

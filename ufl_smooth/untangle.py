@@ -67,8 +67,8 @@ LU_OPTIONS = {
 # a tie at 5,000, the polish 1.5 times faster at 10,000 and 20,000; the gmsh corpus (at most
 # 8,152 unknowns) stays on LU.
 KRYLOV_THRESHOLD = 10_000
-# Inexact Newton: CG preconditioned by aggregation AMG (2 x 2 blocks, near null space the rigid
-# motions, see :func:`_near_null_space`) to a relative 1e-2. A CG stopped early (at its
+# Inexact Newton: CG preconditioned by aggregation AMG (2 x 2 blocks, near null space the
+# translations, see :func:`translations`) to a relative 1e-2. A CG stopped early (at its
 # iteration limit, or on negative curvature where a folded cell makes the Hessian indefinite)
 # still gives a descent direction for the line search.
 KRYLOV_OPTIONS = {
@@ -512,8 +512,8 @@ class _MeshSystem:
         return self.problem.solver
 
     def near_null_space(self) -> PETSc.NullSpace:
-        """The rigid motions (:func:`_near_null_space`)."""
-        return _near_null_space(self.X, self.A)
+        """The translations (:func:`translations`)."""
+        return translations(self.A, self.X.function_space.dofmap.index_map_bs)
 
     def held(self) -> np.ndarray:
         """Indices into the owned entries of :attr:`vector` of the held (Dirichlet) dofs."""
@@ -619,42 +619,24 @@ def _linear_solver(unknowns: int, choice: str) -> tuple[str, dict]:
     return "cg-gamg", dict(KRYLOV_OPTIONS)
 
 
-def _near_null_space(X: dolfinx.fem.Function, A: PETSc.Mat) -> PETSc.NullSpace:
-    """The rigid motions of the node positions (translations, rotations), orthonormal.
+def translations(A: PETSc.Mat, d: int) -> PETSc.NullSpace:
+    """GAMG's near null space: the translations of the nodes (d orthonormal modes).
 
-    The shape energies depend on grad X alone and are invariant under rotation: without the
-    boundary conditions these are in the Hessian's null space (as in elasticity; the polish's
-    invariance under scaling, added as a fourth mode, made GAMG's set-up slower, not better).
+    The shape energies depend on grad X alone, so without the boundary conditions the
+    translations and the rotations are in the Hessian's null space. The rotations are left
+    out: with them (3 modes in 2D, 6 in 3D, as in elasticity) each aggregate carries more
+    coarse unknowns and the polish took 10-17 % longer in the same Newton and CG steps
+    (DECISIONS.md "The translations alone as GAMG's near null space"). ``A``'s rows hold the
+    node vector interleaved, d entries a node.
     """
-    V = X.function_space
-    owned = V.dofmap.index_map.size_local
-    x = X.x.array.reshape(-1, V.mesh.geometry.dim)[:owned]
-    return _rigid_motions(x, V.dofmap.index_map.size_global, V.mesh.comm, A)
-
-
-def _rigid_motions(x: np.ndarray, num_nodes: int, comm: MPI.Comm,
-                   A: PETSc.Mat) -> PETSc.NullSpace:
-    """:func:`_near_null_space` from the owned node positions x (in A's row layout)."""
-    owned, d = x.shape
-    centre = np.array([comm.allreduce(float(x[:, k].sum()), op=MPI.SUM)
-                       for k in range(d)]) / max(num_nodes, 1)
-    y = x - centre
-    modes = [np.stack([np.full(owned, float(i == k)) for i in range(d)], axis=1)
-             for k in range(d)]
-    for a, b in ((0, 1),) if d == 2 else ((0, 1), (1, 2), (2, 0)):
-        rotation = np.zeros((owned, d))
-        rotation[:, a], rotation[:, b] = -y[:, b], y[:, a]
-        modes.append(rotation)
     vectors = []
-    for mode in modes:
+    for k in range(d):
         v = A.createVecRight()
-        v.array_w[:] = mode.ravel()
-        vectors.append(v)
-    for i, v in enumerate(vectors):  # Gram-Schmidt (collective dots)
-        for u in vectors[:i]:
-            v.axpy(-v.dot(u), u)
+        v.set(0.0)
+        v.array_w.reshape(-1, d)[:, k] = 1.0
         v.normalize()
-    space = PETSc.NullSpace().create(vectors=vectors, comm=comm)
+        vectors.append(v)
+    space = PETSc.NullSpace().create(vectors=vectors, comm=A.getComm())
     for v in vectors:
         v.destroy()
     return space
@@ -674,7 +656,7 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     ``check`` and CG, the shift also follows each CG solve (:func:`_curvature_shift`); else it
     is lowered after each accepted Newton step (``EASED_SHIFT_FLOOR``); either way it is
     raised after a step the line search cut short (``SHORT_STEP``). For AMG the
-    matrix gets the rigid motions as near null space. A Krylov solve gives a step that is
+    matrix gets the translations as near null space. A Krylov solve gives a step that is
     only nearly zero at the held nodes (the preconditioner mixes them with the free ones), so
     it is set to zero there after every solve.
     """
