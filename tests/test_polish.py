@@ -56,25 +56,32 @@ def test_projected_it_is_positive_semi_definite_where_the_exact_one_is_not():
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("case", ["Q1", "P2", "Q1-3D"])
-def test_the_near_null_space_is_in_the_null_space_of_the_polishs_hessian(case):
-    """GAMG's near null space (``untangle.translations``): d orthonormal modes, each a
-    translation, which the Hessian of sum w^p without boundary conditions maps to zero."""
+@pytest.mark.parametrize("rotations", [False, True])
+def test_the_near_null_space_is_in_the_null_space_of_the_polishs_hessian(case, rotations):
+    """GAMG's near null space (``untangle.near_null_space``): orthonormal modes, the d
+    translations first (the rotations after them if asked). The Hessian of sum w^p without
+    boundary conditions maps the translations to zero. It does not map the rotations to zero
+    away from a stationary point: differentiating grad E(X) . W X = 0 gives H W X = -W^T grad
+    E."""
     from petsc4py import PETSc
 
-    from ufl_smooth.untangle import translations
+    from ufl_smooth.untangle import near_null_space
 
     mesh = MESHES[case]()
     _, exact = polish_parts(mesh, 4.0)
+    X = setup(mesh)[0]  # the node positions the Hessian is taken at
     A = dolfinx.fem.petsc.assemble_matrix(dolfinx.fem.form(exact))
     A.assemble()
     d = mesh.geometry.dim
-    space = translations(A, d)
+    owned = X.function_space.dofmap.index_map.size_local
+    space = near_null_space(A, X.x.array.reshape(-1, d)[:owned], rotations)
     modes = space.getVecs()
+    assert len(modes) == (d * (d + 1) // 2 if rotations else d)
     image = A.createVecLeft()
     scale = A.norm(PETSc.NormType.NORM_INFINITY)
     gram = np.array([[u.dot(v) for v in modes] for u in modes])
-    assert np.allclose(gram, np.eye(d), rtol=0.0, atol=1e-14)
-    for k, v in enumerate(modes):
+    assert np.allclose(gram, np.eye(len(modes)), rtol=0.0, atol=1e-14)
+    for k, v in enumerate(modes[:d]):
         nodal = v.array_r.reshape(-1, d)
         assert np.all(nodal[:, k] > 0.0) and np.all(np.delete(nodal, k, axis=1) == 0.0)
         A.mult(v, image)

@@ -14,7 +14,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from ufl_smooth.mixed import GlobalSystem, MixedField
-from ufl_smooth.untangle import THETA, EnergyResult, _improve, _Parts, _untangle, translations
+from ufl_smooth.untangle import THETA, EnergyResult, _improve, _Parts, _untangle, near_null_space
 
 
 class _MixedEnergy(_Parts):
@@ -59,9 +59,10 @@ class _MixedSystem:
         self.snes.setOptionsPrefix(prefix)
         return self.snes
 
-    def near_null_space(self) -> PETSc.NullSpace:
-        """The translations of the nodes (``untangle.translations``)."""
-        return translations(self.A, 2)
+    def near_null_space(self, rotations: bool) -> PETSc.NullSpace:
+        """``untangle.near_null_space`` of the owned nodes."""
+        owned = self.A.getLocalSize()[0] // 2
+        return near_null_space(self.A, self.field.x.array.reshape(-1, 2)[:owned], rotations)
 
     def held(self):
         """Indices into the owned entries of :attr:`vector` of the held nodes."""

@@ -68,7 +68,7 @@ LU_OPTIONS = {
 # 8,152 unknowns) stays on LU.
 KRYLOV_THRESHOLD = 10_000
 # Inexact Newton: CG preconditioned by aggregation AMG (2 x 2 blocks, near null space the
-# translations, see :func:`translations`) to a relative 1e-2. A CG stopped early (at its
+# translations, see :func:`near_null_space`) to a relative 1e-2. A CG stopped early (at its
 # iteration limit, or on negative curvature where a folded cell makes the Hessian indefinite)
 # still gives a descent direction for the line search.
 KRYLOV_OPTIONS = {
@@ -511,9 +511,12 @@ class _MeshSystem:
         self._held = self.held()
         return self.problem.solver
 
-    def near_null_space(self) -> PETSc.NullSpace:
-        """The translations (:func:`translations`)."""
-        return translations(self.A, self.X.function_space.dofmap.index_map_bs)
+    def near_null_space(self, rotations: bool) -> PETSc.NullSpace:
+        """:func:`near_null_space` of the owned nodes."""
+        V = self.X.function_space
+        d = V.dofmap.index_map_bs
+        x = self.X.x.array.reshape(-1, d)[:V.dofmap.index_map.size_local]
+        return near_null_space(self.A, x, rotations)
 
     def held(self) -> np.ndarray:
         """Indices into the owned entries of :attr:`vector` of the held (Dirichlet) dofs."""
@@ -619,23 +622,43 @@ def _linear_solver(unknowns: int, choice: str) -> tuple[str, dict]:
     return "cg-gamg", dict(KRYLOV_OPTIONS)
 
 
-def translations(A: PETSc.Mat, d: int) -> PETSc.NullSpace:
-    """GAMG's near null space: the translations of the nodes (d orthonormal modes).
+def near_null_space(A: PETSc.Mat, x: np.ndarray, rotations: bool) -> PETSc.NullSpace:
+    """GAMG's near null space: the translations of the nodes, and their rotations if asked.
 
-    The shape energies depend on grad X alone, so without the boundary conditions the
-    translations and the rotations are in the Hessian's null space. The rotations are left
-    out: with them (3 modes in 2D, 6 in 3D, as in elasticity) each aggregate carries more
-    coarse unknowns and the polish took 10-17 % longer in the same Newton and CG steps
-    (DECISIONS.md "The translations alone as GAMG's near null space"). ``A``'s rows hold the
-    node vector interleaved, d entries a node.
+    The shape energies depend on grad X alone and do not change under rotation: without the
+    boundary conditions the Hessian maps the translations to zero, and the rotations W X only
+    at a stationary point (elsewhere H W X = -W^T grad E). The minimisations from a valid mesh
+    (the polish, the NSF stage) take the d translations alone: with the rotations too (3
+    modes in 2D, 6 in 3D, as in elasticity) each aggregate carries more coarse unknowns and
+    the polish took 10-17 % longer in the same Newton and CG steps. The untangler keeps them
+    (DECISIONS.md "The translations alone as GAMG's near null space").
+
+    Args:
+        A: the Hessian; its rows hold the owned node vector interleaved, d entries a node.
+        x: the owned node positions, shape (nodes, d) (for the rotations' centre).
+        rotations: add the rotations about the mesh's centre.
     """
+    owned, d = x.shape
+    modes = [np.stack([np.full(owned, float(i == k)) for i in range(d)], axis=1)
+             for k in range(d)]
+    if rotations:
+        comm = A.getComm().tompi4py()
+        centre = np.array([comm.allreduce(float(x[:, k].sum()), op=MPI.SUM)
+                           for k in range(d)]) / max(A.getSize()[0] // d, 1)
+        y = x - centre
+        for a, b in ((0, 1),) if d == 2 else ((0, 1), (1, 2), (2, 0)):
+            rotation = np.zeros((owned, d))
+            rotation[:, a], rotation[:, b] = -y[:, b], y[:, a]
+            modes.append(rotation)
     vectors = []
-    for k in range(d):
+    for mode in modes:
         v = A.createVecRight()
-        v.set(0.0)
-        v.array_w.reshape(-1, d)[:, k] = 1.0
-        v.normalize()
+        v.array_w[:] = mode.ravel()
         vectors.append(v)
+    for i, v in enumerate(vectors):  # Gram-Schmidt (collective dots)
+        for u in vectors[:i]:
+            v.axpy(-v.dot(u), u)
+        v.normalize()
     space = PETSc.NullSpace().create(vectors=vectors, comm=A.getComm())
     for v in vectors:
         v.destroy()
@@ -655,13 +678,14 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     diagonal shift (a Levenberg-Marquardt step) bends it towards steepest descent. With
     ``check`` and CG, the shift also follows each CG solve (:func:`_curvature_shift`); else it
     is lowered after each accepted Newton step (``EASED_SHIFT_FLOOR``); either way it is
-    raised after a step the line search cut short (``SHORT_STEP``). For AMG the
-    matrix gets the translations as near null space. A Krylov solve gives a step that is
-    only nearly zero at the held nodes (the preconditioner mixes them with the free ones), so
-    it is set to zero there after every solve.
+    raised after a step the line search cut short (``SHORT_STEP``). For AMG the matrix gets
+    the translations as near null space, and the rotations too without ``check`` (the
+    untangler). A Krylov solve gives a step that is only nearly zero at the held nodes (the
+    preconditioner mixes them with the free ones), so it is set to zero there after every
+    solve.
     """
     if options.get("pc_type") == "gamg":
-        space = system.near_null_space()
+        space = system.near_null_space(rotations=not check)
         system.A.setNearNullSpace(space)
         space.destroy()
     if options.get("ksp_type") != "preonly":
