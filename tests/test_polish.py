@@ -200,8 +200,8 @@ def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeyp
     shifted = polish_stage()
     monkeypatch.setattr(untangle, "SHORT_STEP", 0.0)
     creeping = polish_stage()
-    cap = 30  # improve's max_it, per stage
-    assert creeping["exponents"][0]["iterations"] == cap
+    cap = 30  # improve's max_it, per solve (a stage repeats a solve whose line search fails)
+    assert creeping["exponents"][0]["iterations"] >= cap
     assert shifted["exponents"][0]["iterations"] < cap / 2
     assert shifted["iterations"] < creeping["iterations"] / 2
 
