@@ -111,8 +111,8 @@ INDEFINITE_SHIFT = 1e-2
 # step, and the backtracking search creeps. On the clean airfoil-layer triangles (591 nodes)
 # the polish's p = 1 stage took 30 such steps (lambda 1/1000 to 1/8, the energy down 1-5 %
 # each) to its cap and the polish 59-78 steps in all; with the rule 19. ``bench_folded.py
-# --corpus --quick``: 837 -> 772 linear solves, no worst cell lower (DECISIONS.md "A short
-# step raises the Hessian shift").
+# --corpus --quick``: 837 -> 772 linear solves, no worst cell lower by more than 3e-4
+# (DECISIONS.md "A step the line search cuts short raises the Hessian shift").
 SHORT_STEP = 0.3
 # Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
 STAGE_RETRIES = 3
@@ -719,7 +719,7 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
             shift[0] = _curvature_shift(shift[0], snes.getKSP().getConvergedReason())
         elif stepped:
             shift[0] = _lowered(shift[0], EASED_SHIFT_FLOOR)
-        if stepped and lam is not None:
+        if lam is not None:  # a step was accepted
             shift[0] = _after_step(before, shift[0], lam)
         if shift[0] > 0.0:
             diagonal = A.getDiagonal()
