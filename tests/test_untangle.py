@@ -424,6 +424,56 @@ def polished_by(choice, mesh_factory, folded):
 
 
 @pytest.mark.mpi
+def test_a_barely_valid_untangled_mesh_is_untangled_further(monkeypatch):
+    """The untangler goes on past a valid iterate whose least det J (in units of the target)
+    is below ``UNTANGLED_MIN_DET``, for at most ``UNTANGLE_MORE_SOLVES`` more solves, and
+    returns a valid mesh with a larger least det J. On the 31^2 swan (least det J 0.08 when
+    untangled) the threshold is raised above that to see it."""
+    import ufl_smooth.untangle as module
+
+    def untangled():
+        X, bc, orientation = setup(gallery.swan(31))
+        record = untangle(X, [bc], orientation, max_it=3, until_valid=True)  # the robust one
+        assert record.converged and count_inverted(X, orientation) == 0
+        return record
+
+    first = untangled()
+    monkeypatch.setattr(module, "UNTANGLED_MIN_DET", 2.0 * first.min_det_history[-1])
+    further = untangled()
+    # more Newton steps (the solve that found a valid mesh goes on), at most 2 solves more
+    assert first.iterations < further.iterations
+    assert first.solves <= further.solves <= first.solves + module.UNTANGLE_MORE_SOLVES
+    assert further.min_det_history[-1] > first.min_det_history[-1] > 0.0
+
+
+def test_the_untangler_stops_at_a_good_iterate_only():
+    """``_StopWhenValid`` stops at a valid iterate only if it is ``enough``."""
+    from ufl_smooth.untangle import _StopWhenValid
+
+    class Point:
+        def __init__(self, valid):
+            self.is_valid = valid
+
+        def at(self, x):
+            pass
+
+        def valid(self):
+            return self.is_valid
+
+    class Snes:
+        def getSolution(self):
+            return None
+
+    reason = PETSc.SNES.ConvergedReason
+    for valid, enough, expected in [(True, True, reason.CONVERGED_ITS),
+                                    (True, False, reason.ITERATING),
+                                    (False, True, reason.ITERATING)]:
+        test = _StopWhenValid(Point(valid), 1e-6, 10, lambda enough=enough: enough)
+        assert test(Snes(), 0, (0.0, 0.0, 1.0)) == reason.ITERATING
+        assert test(Snes(), 1, (0.0, 0.0, 0.5)) == expected
+
+
+@pytest.mark.mpi
 @pytest.mark.parametrize("mesh_factory, folded, tolerance", [
     (lambda: gallery.perturbed_square(21, amplitude=0.4), False, 1e-6),
     (lambda: gallery.perturbed_square(21, "triangle", amplitude=0.4), False, 1e-6),

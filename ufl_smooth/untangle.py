@@ -144,6 +144,16 @@ EPS_FLOOR = 1e-9
 # 0.7 takes 3). With the exact Hessian 0.7 fails (the folded duct of 1,000 hexahedra: 13
 # cells still inverted after 100 values of eps), so it keeps 1/10.
 SIGMA_FLOOR = {"projected": 0.7, "exact": 0.1}
+# The untangler goes on past a valid mesh while its least det J is below this (in units of the
+# cell's target determinant), for at most UNTANGLE_MORE_SOLVES more values of eps. The polish's
+# barrier does not recover from a barely valid start: Newton on w^p near det J = 0 lifts the
+# worst cell by a constant factor a step, and the relative stop is met first (the 21^2 swan
+# untangled under CG to 3e-6 was polished to a worst cell of 0.005, against 0.31 from 0.03).
+# The corpus's untangled meshes have 3.2e-4 (the folded DFG Q2 quads) to 0.2: at 1e-3 the DFG
+# Q2 quads took 4 solves more for the same result (DECISIONS.md "A barely valid untangled
+# mesh is untangled further").
+UNTANGLED_MIN_DET = 1e-4
+UNTANGLE_MORE_SOLVES = 2
 # Newton matrices of the untangling: the Hessian in F projected point by point onto the positive
 # semi-definite tensors (``ufl_smooth.projected_newton``), or UFL's exact Hessian.
 HESSIANS = ("projected", "exact")
@@ -813,13 +823,14 @@ def _next_eps(eps: float, d: float, sigma: float) -> float:
 
 
 class _StopWhenValid:
-    """Convergence test of :func:`untangle`'s solves that also stops at the first valid iterate.
+    """Convergence test of :func:`untangle`'s solves that also stops at the first good iterate.
 
+    Good: valid, and ``enough()`` (collective; not barely valid, ``UNTANGLED_MIN_DET``).
     Otherwise PETSc's default: ||F|| <= rtol ||F0|| or ``max_it`` steps.
     """
 
-    def __init__(self, point, rtol: float, max_it: int):
-        self.point, self.rtol, self.max_it = point, rtol, max_it
+    def __init__(self, point, rtol: float, max_it: int, enough: Callable[[], bool]):
+        self.point, self.rtol, self.max_it, self.enough = point, rtol, max_it, enough
 
     def __call__(self, snes, it: int, norms) -> int:
         _, _, fnorm = norms
@@ -830,7 +841,7 @@ class _StopWhenValid:
             self.fnorm0 = fnorm
             return reason.ITERATING
         self.point.at(snes.getSolution())
-        if self.point.valid():
+        if self.point.valid() and self.enough():
             return reason.CONVERGED_ITS
         if fnorm <= self.rtol * self.fnorm0:
             return reason.CONVERGED_FNORM_RELATIVE
@@ -939,13 +950,15 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
             s.degree, s.interior)
             for x, s, lam, e, t in zip(X, o, lams, eps, th, strict=True)]
         hessians = [p.form for p in projections]
+    valid, more = None, 0  # the first valid mesh, the solves after it
     try:
         snes = system.start(residuals, hessians, prefix)
         _configure(system, snes, point, energy, prefix, options, shift, check=False)
         if projections:
             _project_before_assembly(snes, system, projections)
         if until_valid:
-            snes.setConvergenceTest(_StopWhenValid(point, 1e-6, max_it))
+            snes.setConvergenceTest(_StopWhenValid(
+                point, 1e-6, max_it, lambda: setup.min_det(scales) >= UNTANGLED_MIN_DET))
         record.min_det_history.append(d)
         for _ in range(max_solves):
             for e in eps:
@@ -962,13 +975,23 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
             d = setup.min_det(scales)
             record.min_det_history.append(d)
             inverted = setup.count_inverted()
+            if inverted == 0 and (d >= UNTANGLED_MIN_DET or more == UNTANGLE_MORE_SOLVES):
+                break
             if inverted == 0:
+                if valid is None:
+                    valid = system.vector.copy()
+                more += 1
+            elif valid is not None:  # a solve past the valid mesh folded a cell again
+                valid.copy(system.vector)
+                inverted = 0
                 break
             shift[0] = _next_shift(shift[0], reason)
             floor = SIGMA_FLOOR[hessian]
             sigma = max(1.0 - E_now / E_prev, floor) if E_prev > 0 else floor
             eps_value = _next_eps(eps_value, d, sigma)
     finally:
+        if valid is not None:
+            valid.destroy()
         system.destroy()
         system.sync()
     record.inverted_cells = inverted
