@@ -640,8 +640,9 @@ def near_null_space(A: PETSc.Mat, x: np.ndarray, rotations: bool) -> PETSc.NullS
     at a stationary point (elsewhere H W X = -W^T grad E). The minimisations from a valid mesh
     (the polish, the NSF stage) take the d translations alone: with the rotations too (3
     modes in 2D, 6 in 3D, as in elasticity) each aggregate carries more coarse unknowns and
-    the polish took 10-17 % longer in the same Newton and CG steps. The untangler keeps them
-    (DECISIONS.md "The translations alone as GAMG's near null space").
+    the polish took 10-17 % longer at 1e5 and 3e5 cells in the same Newton steps (at 1e6 on 2
+    ranks 4 % less in one run). The untangler keeps them (DECISIONS.md "The translations
+    alone as GAMG's near null space").
 
     Args:
         A: the Hessian; its rows hold the owned node vector interleaved, d entries a node.
