@@ -983,7 +983,7 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
                     valid = system.vector.copy()
                 more += 1
             elif valid is not None:  # a solve past the valid mesh folded a cell again
-                valid.copy(system.vector)
+                valid.copy(system.vector)  # returned (the history keeps the folded end)
                 inverted = 0
                 break
             shift[0] = _next_shift(shift[0], reason)
