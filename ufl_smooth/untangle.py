@@ -641,7 +641,7 @@ def near_null_space(A: PETSc.Mat, x: np.ndarray, rotations: bool) -> PETSc.NullS
     (the polish, the NSF stage) take the d translations alone: with the rotations too (3
     modes in 2D, 6 in 3D, as in elasticity) each aggregate carries more coarse unknowns and
     the polish took 10-17 % longer at 1e5 and 3e5 cells in the same Newton steps (at 1e6 on 2
-    ranks 4 % less in one run). The untangler keeps them (DECISIONS.md "The translations
+    ranks 4 % shorter, in one run). The untangler keeps them (DECISIONS.md "The translations
     alone as GAMG's near null space").
 
     Args:
@@ -882,7 +882,9 @@ def untangle(
     with sigma = max(1 - E/E_prev, ``SIGMA_FLOOR[hessian]``) and
     mu = (1 - sigma) chi(min D, eps), eps = 2 sqrt(mu (mu - min D)) if min D < mu, else
     ``EPS_FLOOR``. The loop ends when ``quality.count_inverted`` finds no inverted cell (at
-    the nodes and quadrature points), or after ``max_solves`` solves.
+    the nodes and quadrature points) and the least D / lam is at least ``UNTANGLED_MIN_DET``
+    (or ``UNTANGLE_MORE_SOLVES`` solves after the first valid mesh; a solve among those that
+    folds a cell again returns that mesh), or after ``max_solves`` solves.
 
     Args:
         X: node positions (``coordinates.coordinate_function`` of the integration mesh).
@@ -894,9 +896,9 @@ def untangle(
         linear_solver: ``auto`` (MUMPS LU up to ``KRYLOV_THRESHOLD`` unknowns, inexact
             Newton with CG + GAMG above), ``lu`` or ``krylov``.
         petsc_options_prefix: options prefix of the SNES.
-        until_valid: end at the first Newton iterate with no inverted cell, not at the end of
-            its solve (what the robust default needs: a valid start for its next stages, not
-            the barrier's minimiser).
+        until_valid: end at the first Newton iterate with no inverted cell (and D / lam at
+            least ``UNTANGLED_MIN_DET``), not at the end of its solve (what the robust default
+            needs: a valid start for its next stages, not the barrier's minimiser).
         hessian: Newton's matrix: ``projected`` (the Hessian in F made positive
             semi-definite at every quadrature point, ``ufl_smooth.projected_newton``) or
             ``exact`` (UFL's second derivative, indefinite where cells are folded).
