@@ -44,7 +44,8 @@ def parse_variant(spec: str) -> tuple[str, dict]:
 
 class PCApplications:
     """The preconditioner's applications while installed (one per CG iteration and one per
-    solve): PETSc's log of PCApply, in a log stage of its own."""
+    solve) and the seconds of its set-ups, of its applications and of the Hessians' assembly:
+    PETSc's log, in a log stage of its own."""
 
     def __enter__(self):
         self._stage = PETSc.Log.Stage(f"polish-{time.perf_counter_ns()}")
@@ -53,8 +54,10 @@ class PCApplications:
 
     def __exit__(self, *exc):
         self._stage.pop()
-        info = PETSc.Log.Event("PCApply").getPerfInfo(self._stage)
-        self.applies = info["count"]
+        info = {name: PETSc.Log.Event(name).getPerfInfo(self._stage)
+                for name in ("PCApply", "PCSetUp", "SNESJacobianEval")}
+        self.applies = info["PCApply"]["count"]
+        self.seconds = {name: event["time"] for name, event in info.items()}
 
 
 def polish(X, start, options: dict) -> dict:
@@ -84,6 +87,8 @@ def polish(X, start, options: dict) -> dict:
     worst = X.function_space.mesh.comm.allreduce(float(shapes.min(initial=2.0)), op=MPI.MIN)
     return {"time_s": elapsed, "newton_steps": record.iterations,
             "exponents": record.exponents, "pc_applies": count.applies,
+            "pc_apply_s": count.seconds["PCApply"], "pc_setup_s": count.seconds["PCSetUp"],
+            "hessian_s": count.seconds["SNESJacobianEval"],
             "worst_shape": worst, "nsf": SmoothnessFunctional(X).value()}
 
 
@@ -115,7 +120,9 @@ def main() -> None:
                 if MPI.COMM_WORLD.rank == 0:
                     steps = " ".join(f"p{e['p']:g}:{e['iterations']}" for e in row["exponents"])
                     print(f"{family:10s} {label:8s} {row['time_s']:7.2f} s  Newton "
-                          f"{row['newton_steps']:3d} ({steps})  CG {row['pc_applies']:4d}  "
+                          f"{row['newton_steps']:3d} ({steps})  CG {row['pc_applies']:4d} "
+                          f"({row['pc_apply_s']:.1f} s, set-up {row['pc_setup_s']:.1f} s, "
+                          f"Hessian {row['hessian_s']:.1f} s)  "
                           f"worst {row['worst_shape']:.5f}  NSF {row['nsf']:.1f}", flush=True)
     if args.json and MPI.COMM_WORLD.rank == 0:
         args.json.write_text(json.dumps(rows, indent=1))

@@ -446,6 +446,38 @@ def test_a_barely_valid_untangled_mesh_is_untangled_further(monkeypatch):
     assert further.min_det_history[-1] > first.min_det_history[-1] > 0.0
 
 
+@pytest.mark.mpi
+def test_a_solve_that_folds_the_untangled_mesh_again_gives_back_the_valid_one(monkeypatch):
+    """If a solve past the first valid (barely valid) mesh folds a cell again, the untangler
+    returns that valid mesh, node for node, as untangled. Here every valid mesh counts as
+    barely valid, and the solve after the first valid one is made to fold a cell (an interior
+    node moved far outside the domain)."""
+    import ufl_smooth.untangle as module
+
+    monkeypatch.setattr(module, "UNTANGLED_MIN_DET", np.inf)
+    X, bc, orientation = setup(gallery.swan(21))
+    free = np.setdiff1d(np.arange(X.x.array.size), bc.dof_indices()[0])
+    ends = []  # after each solve: the nodes, whether valid
+
+    class Folding(module._MeshSystem):
+        def solve(self):
+            super().solve()
+            if ends and ends[-1][1]:  # the solve after a valid mesh
+                X.x.array[free[:2]] += 10.0
+                X.x.scatter_forward()
+            ends.append((X.x.array.copy(), count_inverted(X, orientation) == 0))
+
+    record = module._untangle(Folding(X, [bc], orientation), max_solves=20, max_it=3,
+                              theta=module.THETA, linear_solver="auto",
+                              prefix="test_fold_again_", until_valid=True)
+    valid = [i for i, (_, ok) in enumerate(ends) if ok]
+    assert valid and not ends[-1][1] and len(ends) == valid[0] + 2  # folded, then stopped
+    assert record.converged and record.inverted_cells == 0
+    assert record.solves == len(ends)
+    assert count_inverted(X, orientation) == 0
+    assert np.array_equal(X.x.array, ends[valid[0]][0])
+
+
 def test_the_untangler_stops_at_a_good_iterate_only():
     """``_StopWhenValid`` stops at a valid iterate only if it is ``enough``."""
     from ufl_smooth.untangle import _StopWhenValid
