@@ -100,3 +100,20 @@ def test_the_engine_keeps_its_polish_through_the_lift():
     # the polish's gain in NSF is kept (to 0.4 % of it: 2 nodes of 2,535 moved, measured)
     gain = before["nsf"] - polish["nsf"]
     assert 0 <= after["nsf"] - polish["nsf"] < 0.01 * gain
+
+
+def test_a_polish_one_percent_short_is_liftable_three_percent_is_not():
+    """``liftable`` takes the engine at 1e6 cells (its polish 1.1 % below the input's 45
+    degrees, 4 cells: lifted) and not the bunched square with sliding walls (3 % below, where
+    the polish from the input and the back-off do better)."""
+    from ufl_smooth.contract import MeshQuality
+    from ufl_smooth.lift import liftable
+
+    X = coordinate_function(gallery.uniform_square(5, "quadrilateral", comm=MPI.COMM_SELF))
+    before = MeshQuality(0, 100.0, 0.70711, 45.0)
+    engine = MeshQuality(0, 92.0, 0.7011, 44.52)
+    bunched = MeshQuality(0, 92.0, 0.97 * 0.70711, 0.97 * 45.0)
+    assert liftable(X, engine, before)
+    assert not liftable(X, bunched, before)
+    assert not liftable(X, MeshQuality(1, 92.0, 0.7011, 44.52), before)  # inverted
+    assert not liftable(X, MeshQuality(0, 101.0, 0.7011, 44.52), before)  # NSF higher

@@ -27,11 +27,12 @@ from ufl_smooth.quality import corner_angles, planar_corner_angles, planar_shape
 DIRECTIONS = np.array([[np.cos(a), np.sin(a)] for a in np.arange(8) * np.pi / 4])
 FIRST_STEP, LAST_STEP, MAX_ROUNDS = 0.1, 1e-6, 100
 SWEEPS = 5  # over the worse cells' nodes, the set renewed after each
-# The lift serves a polish that fell short by a hair: where its worst cell or smallest angle is
-# further below the input's (relative), the polish from the input and the back-off do better
+# The lift serves a polish that fell short by a little: where its worst cell or smallest angle
+# is further below the input's (relative), the polish from the input and the back-off do better
 # (the bunched square with sliding walls, 3 % below: the lift got the worst cell to the
-# input's 0.893, the back-off to 0.930).
-MAX_SHORTFALL = 5e-3
+# input's 0.893, the back-off to 0.930). The engine grid at 1e6 cells, 1.1 % below (4 cells,
+# 44.52 degrees against 45), is lifted in 1.6 s, where the rest of the chain took 186 s.
+MAX_SHORTFALL = 2e-2
 # Nor where more cells than this are worse: a spread, not a few cells (every node of a 30 x 30
 # grid displaced by 1e-4 of a cell: 840 nodes moved in 22 s, and an angle still short).
 MAX_WORSE_CELLS = 100
