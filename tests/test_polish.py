@@ -177,9 +177,10 @@ def test_the_step_length_is_the_line_searchs_lambda(damping):
 def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeypatch):
     """gmsh's airfoil boundary layer in triangles (the polish from the input, whose paper
     stage folds): at p = 1 the exact Newton steps are far too long, the backtracking search
-    accepts 1/1000 to 1/8 of each, and without the rule the stage creeps to its iteration cap.
-    With the shift raised after such steps the stage converges, and the polish takes under
-    half the steps."""
+    accepts 1/1000 to 1/8 of each, and without the rule (nor the det limit, ``KEPT_DET``) the
+    stage creeps to its iteration cap. With the shift raised after such steps the stage
+    converges, and the polish takes under half the steps; the det limit alone also ends the
+    creep (17 steps at p = 1 where this was written)."""
     from mpi4py import MPI
 
     import ufl_smooth
@@ -199,9 +200,12 @@ def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeyp
 
     shifted = polish_stage()
     monkeypatch.setattr(untangle, "SHORT_STEP", 0.0)
+    limited = polish_stage()
+    monkeypatch.setattr(untangle._Parts, "step_within", lambda self, *args: 1.0)
     creeping = polish_stage()
     cap = 30  # improve's max_it, per solve (a stage repeats a solve whose line search fails)
     assert creeping["exponents"][0]["iterations"] >= cap
+    assert limited["exponents"][0]["iterations"] < cap
     assert shifted["exponents"][0]["iterations"] < cap / 2
     assert shifted["iterations"] < creeping["iterations"] / 2
 

@@ -114,6 +114,15 @@ INDEFINITE_SHIFT = 1e-2
 # --corpus --quick``: 837 -> 772 linear solves, no worst cell lower by more than 3e-4
 # (DECISIONS.md "A step the line search cuts short raises the Hessian shift").
 SHORT_STEP = 0.3
+# A Newton step of the minimisations (from a valid mesh) is halved until no det J falls below
+# this fraction of its value at the iterate, before the line search (fraction to the boundary,
+# as in interior-point methods; DECISIONS.md "A Newton step keeps every det J above a fifth of
+# its value"). The engine at 1e6 cells: the polish's first full step at p = 1 crushed cells
+# towards the barrier, and the stage took 14 Newton steps; with the rule 4 (the polish 24 ->
+# 14). 0.1 takes the same path there, 0.05 and 0.01 do not fire; ``bench_folded.py --corpus
+# --quick`` less its two randomly folded rows: 719 linear solves -> 727 (0.1: 735), the same
+# worst cells (to 1e-4).
+KEPT_DET = 0.2
 # Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
 STAGE_RETRIES = 3
 # The shift a failed line search brought in is eased tenfold after each accepted Newton step,
@@ -397,16 +406,24 @@ class _InversionCheck:
         self.orientation = np.reshape(orientation, (-1, 1))
         self.comm = mesh.comm
 
-    def __call__(self, X: dolfinx.fem.Function) -> int:
-        """Global number of inverted cells of X."""
+    def jacobians(self, X: dolfinx.fem.Function) -> np.ndarray:
+        """J at the checked points of the owned cells, (cells, d, points, d); linear in X."""
         # einsum, not matmul: BLAS threads fighting over shared cores made it 3-8x slower
-        J = np.einsum("cn,nm->cm", X.x.array[self.index], self.product).reshape(
+        return np.einsum("cn,nm->cm", X.x.array[self.index], self.product).reshape(
             len(self.index), self.dim, -1, self.dim)
+
+    def oriented_dets(self, J: np.ndarray) -> np.ndarray:
+        """Det J times the cell's orientation, (cells, points)."""
         if self.dim == 2:
             det = J[:, 0, :, 0] * J[:, 1, :, 1] - J[:, 1, :, 0] * J[:, 0, :, 1]
         else:
             det = determinants(J.transpose(0, 2, 3, 1))
-        local = int(np.count_nonzero(np.any(det * self.orientation <= 0.0, axis=1)))
+        return det * self.orientation
+
+    def __call__(self, X: dolfinx.fem.Function) -> int:
+        """Global number of inverted cells of X."""
+        det = self.oriented_dets(self.jacobians(X))
+        local = int(np.count_nonzero(np.any(det <= 0.0, axis=1)))
         return self.comm.allreduce(local, op=MPI.SUM)
 
 
@@ -445,6 +462,23 @@ class _Parts:
         for check, X in zip(self._checks, self.positions, strict=True):
             count += check(X)
         return count > 0
+
+    def step_within(self, system, x: PETSc.Vec, y: PETSc.Vec, keep: float) -> float:
+        """The largest a = 2^-k (k <= 20) with every det J of x - a y at least keep det J(x).
+
+        Collective; x valid. The parts hold x after it.
+        """
+        system.load(y)
+        directions = [check.jacobians(X) for check, X in zip(self._checks, self.positions,
+                                                              strict=True)]
+        system.load(x)
+        a = 1.0
+        for check, X, B in zip(self._checks, self.positions, directions, strict=True):
+            A = check.jacobians(X)
+            floor = keep * check.oriented_dets(A)
+            while a > 2.0**-20 and np.any(check.oriented_dets(A - a * B) < floor):
+                a /= 2.0
+        return self.comm.allreduce(a, op=MPI.MIN)
 
     def min_det(self, scales: list | None = None) -> float:
         """Global minimum of D / scale over the parts' checked points."""
@@ -693,17 +727,26 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     the translations as near null space, and the rotations too without ``check`` (the
     untangler). A Krylov solve gives a step that is only nearly zero at the held nodes (the
     preconditioner mixes them with the free ones), so it is set to zero there after every
-    solve.
+    solve. With ``check`` the step is then scaled by :meth:`_Parts.step_within` (``KEPT_DET``),
+    and the shift's rules see the line search's lambda times that factor.
     """
     if options.get("pc_type") == "gamg":
         space = system.near_null_space(rotations=not check)
         system.A.setNearNullSpace(space)
         space.destroy()
-    if options.get("ksp_type") != "preonly":
+    krylov = options.get("ksp_type") != "preonly"
+    linearised_at: list[PETSc.Vec] = []  # the iterate of the last Jacobian (not the SNES)
+    limited = [1.0]  # the factor KEPT_DET scaled the last Newton direction by
+    if krylov or check:
         held = system.held()
 
-        def post_solve(ksp: PETSc.KSP, rhs: PETSc.Vec, x: PETSc.Vec) -> None:
-            x.array[held] = 0.0
+        def post_solve(ksp: PETSc.KSP, rhs: PETSc.Vec, y: PETSc.Vec) -> None:
+            if krylov:
+                y.array[held] = 0.0
+            if check:
+                limited[0] = system.setup.step_within(system, linearised_at[0], y, KEPT_DET)
+                if limited[0] < 1.0:
+                    y.scale(limited[0])
 
         snes.getKSP().setPostSolve(post_solve)
 
@@ -724,8 +767,11 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
 
     def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
         system.jacobian(snes, x, A, P)
+        linearised_at[:] = [x]
         stepped = snes.getIterationNumber() > 0  # a Newton step was accepted since the last
         lam, before = step_length(snes, x), shift[0]
+        if lam is not None:  # of the Newton step, not of the direction KEPT_DET scaled
+            lam *= limited[0]
         if by_curvature and stepped:  # the last CG solve was this one's
             shift[0] = _curvature_shift(shift[0], snes.getKSP().getConvergedReason())
         elif stepped:
