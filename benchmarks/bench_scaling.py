@@ -583,7 +583,8 @@ def growth_text(rows: list[dict]) -> str:
 def plot_families(rows: list[dict], path: pathlib.Path) -> None:
     """Log-log time over floor against cells, per family (one rank; robust solid, paper dotted).
 
-    Of several rows of one family, method and size the last one is drawn (later files win).
+    Of several rows of one family, method and size the last one is drawn (later files win);
+    a run that did not converge is not drawn.
     """
     import matplotlib
 
@@ -596,7 +597,7 @@ def plot_families(rows: list[dict], path: pathlib.Path) -> None:
     for k, family in enumerate(families):
         for method, style in (("robust", "-"), ("paper", ":")):
             last = {r["cells"]: r for r in rows if r["family"] == family and r["ranks"] == 1
-                    and r["method"] == method}
+                    and r["method"] == method and r["converged"]}
             if last:
                 cells = sorted(last)
                 ax.loglog(cells, [last[c]["ratio_to_floor"] for c in cells], ls=style,
