@@ -735,7 +735,9 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
         system.A.setNearNullSpace(space)
         space.destroy()
     krylov = options.get("ksp_type") != "preonly"
-    linearised_at: list[PETSc.Vec] = []  # the iterate of the last Jacobian (not the SNES)
+    # the point of the last Jacobian: SNES's iterate or the sliding wrapper's copy of it on the
+    # curve; read in the solve that follows (a list, not the SNES: no reference cycle)
+    linearised_at: list[PETSc.Vec] = []
     limited = [1.0]  # the factor KEPT_DET scaled the last Newton direction by
     if krylov or check:
         held = system.held()
