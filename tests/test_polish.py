@@ -420,3 +420,45 @@ def test_smoothed_aggregation_changes_the_path_not_the_minimiser(monkeypatch):
     # both stop at 1e-10 of the residual; the nodes then agree to that times the Hessian's
     # condition (about 24^2): measured 1.7e-9 serially, 2.5e-9 on 2 ranks
     assert max_over_ranks(np.abs(nodes[1] - nodes[0]).max()) <= 1e-10 * 24**2
+
+
+@pytest.mark.mpi
+def test_a_stall_far_from_the_minimiser_is_a_failed_line_search(tmp_path_factory, monkeypatch):
+    """gmsh's DFG channel in order-2 quads: after a step KEPT_DET cut to 1/16 the line search
+    of the polish's p = 1 stage takes next to nothing (the energy moves by 1e-16 of itself at
+    0.79 of the stage's first residual, where the Newton direction promised a decrease: |F .
+    y| above ``STALL_SLOPE`` of the energy). That is no round-off stall: the stage is retried
+    with a larger shift instead of ending there, and no stage here ends as converged by a
+    stall above ``CONTINUATION_RTOL`` of its first residual."""
+    from mpi4py import MPI
+    from petsc4py import PETSc
+
+    import ufl_smooth
+    from ufl_smooth import corpus, untangle
+    from ufl_smooth.io import read_mesh
+
+    folder = MPI.COMM_WORLD.bcast(str(tmp_path_factory.mktemp("dfg"))
+                                  if MPI.COMM_WORLD.rank == 0 else None)
+    name = "dfg-quads-p2"
+    path = corpus.build(name, folder, **corpus.SMALL.get(name, {})).path
+    ends = []  # (||F|| / ||F0||, whether the energy stalled, the reason returned)
+    converged = untangle._Tracker.converged
+
+    def spy(self, snes, it, norms):
+        previous = self.previous
+        reason = converged(self, snes, it, norms)
+        if it and reason != PETSc.SNES.ConvergedReason.ITERATING:
+            stalled = abs(previous - self.previous) <= 1e-14 * abs(self.previous)
+            ends.append((norms[2] / self.fnorm0, stalled, reason))
+        return reason
+
+    monkeypatch.setattr(untangle._Tracker, "converged", spy)
+    result = ufl_smooth.smooth(read_mesh(path).mesh)
+    assert result.converged and result.quality_after["inverted_cells"] == 0
+    assert result.quality_after["worst_shape"] > result.quality_before["worst_shape"]
+    failed = PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH
+    assert any(stalled and reason == failed and relative > untangle.CONTINUATION_RTOL
+               for relative, stalled, reason in ends)
+    for relative, stalled, reason in ends:
+        if reason == PETSc.SNES.ConvergedReason.CONVERGED_SNORM_RELATIVE:
+            assert stalled and relative <= untangle.CONTINUATION_RTOL

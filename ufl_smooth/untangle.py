@@ -123,6 +123,11 @@ SHORT_STEP = 0.3
 # --quick`` less its two randomly folded rows: 719 linear solves -> 727 (0.1: 735), the same
 # worst cells (to 1e-4).
 KEPT_DET = 0.2
+# A stage whose energy stalls (moves by 1e-14 of itself) where the Newton direction y still
+# promises more, |F . y| above this fraction of the energy, had its step cut to nothing by the
+# line search: a failed line search, not round-off (DECISIONS.md "A stall far from the
+# minimiser is a failed line search").
+STALL_SLOPE = 1e-10
 # Repeats of a stage of improve whose line search failed, each with a tenfold larger shift.
 STAGE_RETRIES = 3
 # The shift a failed line search brought in is eased tenfold after each accepted Newton step,
@@ -1379,6 +1384,11 @@ class _Tracker:
         rtol = self.rtol if self.at_target() else max(self.rtol, CONTINUATION_RTOL)
         if fnorm <= rtol * self.fnorm0:
             return reason.CONVERGED_FNORM_RELATIVE
+        if stalled and abs(snes.getFunction()[0].dot(snes.getSolutionUpdate())) > (
+                STALL_SLOPE * abs(value)):
+            # not round-off: the Newton step promised a decrease that the line search cut to
+            # nothing; the stage is retried shifted (DECISIONS.md "A stall far from ...")
+            return reason.DIVERGED_LINE_SEARCH
         if stalled:
             return reason.CONVERGED_SNORM_RELATIVE
         return reason.ITERATING if it < self.max_it else reason.DIVERGED_MAX_IT
