@@ -120,8 +120,8 @@ SHORT_STEP = 0.3
 # its value"). The engine at 1e6 cells: the polish's first full step at p = 1 crushed cells
 # towards the barrier, and the stage took 14 Newton steps; with the rule 4 (the polish 24 ->
 # 14). 0.1 takes the same path there, 0.05 and 0.01 do not fire; ``bench_folded.py --corpus
-# --quick`` less its two randomly folded rows: 719 linear solves -> 727 (0.1: 735), the same
-# worst cells (to 1e-4).
+# --quick`` less its two randomly folded rows: 719 linear solves -> 727 (0.1: 735; 723 with
+# STALL_SLOPE), the same worst cells (to 1e-4).
 KEPT_DET = 0.2
 # A stage whose energy stalls (moves by 1e-14 of itself) where the Newton direction y still
 # promises more, |F . y| above this fraction of the energy, had its step cut to nothing by the
