@@ -50,8 +50,9 @@ def test_the_continued_stage_is_one_record_the_monitor_sees_numbered_on():
 @pytest.mark.mpi
 def test_a_stage_headed_for_a_folded_result_is_given_up(tmp_path_factory, monkeypatch):
     """The degenerate L grid's paper stage converges to a folded mesh, which the robust
-    default discards. Given up at the first folded iterate within ``PAPER_START_RTOL`` of
-    the solution, it saves its last Newton steps and changes nothing else: the polish starts
+    default discards (one cell inverted at every iterate). Given up at its second folded
+    iterate within ``PAPER_REFOLDED_RTOL``, it saves its last Newton steps and changes
+    nothing else: the polish starts
     from the same untangled mesh and ends at the same nodes (to round-off: two runs of the
     same code differ by 4e-16 here, serially and on 2 ranks)."""
     from mpi4py import MPI
@@ -71,13 +72,42 @@ def test_a_stage_headed_for_a_folded_result_is_given_up(tmp_path_factory, monkey
     assert ours["paper"]["given_up"] and not theirs["paper"]["given_up"]
     assert not ours["paper"]["kept"] and not theirs["paper"]["kept"]
     first, last = given_up.residual_history[0], given_up.residual_history[-1]
-    assert 1e-6 * first < last <= smooth.PAPER_START_RTOL * first
+    assert smooth.PAPER_START_RTOL * first < last <= smooth.PAPER_REFOLDED_RTOL * first
     assert ours["paper"]["iterations"] < theirs["paper"]["iterations"]
     assert ours["polish from the result"]["iterations"] == (
         theirs["polish from the result"]["iterations"])
     assert given_up.converged and given_up.quality_after["inverted_cells"] == 0
     nodes, again = given_up.coordinates.x.array, finished.coordinates.x.array
     assert np.allclose(nodes, again, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize(("iterates", "given_up_at"), [
+    ([(0.2, 1), (0.09, 1)], 2),  # folded twice in a row, the second within 1e-1
+    ([(0.2, 1), (0.15, 1), (0.05, 0), (0.02, 1)], None),  # the first pair is above 1e-1
+    ([(0.5, 0), (0.08, 1), (0.15, 0), (0.03, 1), (0.08, 0), (0.013, 1), (0.04, 0)], None),
+    ([(0.3, 0), (0.05, 1), (0.008, 1)], 3),  # and within PAPER_START_RTOL, folded
+])
+def test_a_stage_is_given_up_at_two_folded_iterates_in_a_row(iterates, given_up_at):
+    """``paper_stop`` gives up at the second of two folded iterates in a row within
+    ``PAPER_REFOLDED_RTOL`` (the L grid: one cell inverted at every iterate), and not where
+    folded and valid iterates alternate (the DFG quads with a moved hole, whose stage ends
+    valid and is kept: the third case is its history, to two digits)."""
+    from ufl_smooth.contract import MeshQuality
+
+    class Meter:  # the figures of the iterate of the moment
+        def inverted_cells(self):
+            return self.inverted
+
+        def __call__(self):
+            return MeshQuality(self.inverted, nsf=1.0, worst_shape=0.5, min_angle_deg=30.0)
+
+    smooth, meter = sys.modules["ufl_smooth.smooth"], Meter()
+    rule, reasons = smooth.paper_stop(meter, rtol=1e-6), []
+    for iteration, (relative, meter.inverted) in enumerate(iterates, start=1):
+        reasons.append(rule(iteration, relative))
+    gave_up = [i for i, r in enumerate(reasons, start=1) if r == smooth.PAPER_GIVEN_UP]
+    assert gave_up[:1] == ([given_up_at] if given_up_at else [])
+    assert all(r == 0 for r in reasons[:(given_up_at or len(reasons)) - 1])
 
 
 @pytest.mark.mpi

@@ -41,6 +41,10 @@ class QualityMeter:
         self.X, self.orientation = X, orientation
         self._smoothness = SmoothnessFunctional(X, equilateral=True)
 
+    def inverted_cells(self) -> int:
+        """The number of inverted cells of X now (one figure of :meth:`__call__`)."""
+        return count_inverted(self.X, self.orientation)
+
     def __call__(self) -> MeshQuality:
         """The figures of X now."""
         X, comm = self.X, self.X.function_space.mesh.comm

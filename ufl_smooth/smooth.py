@@ -102,6 +102,11 @@ PAPER_START_RTOL = 1e-2
 # many Newton steps (the kept stages of ``bench_folded.py --corpus --quick`` took at most 6;
 # DECISIONS.md "A paper stage headed for a folded result is given up").
 PAPER_FOLDED_AFTER = 10
+# It is also given up at the second of two folded iterates in a row, the second within this
+# relative residual: no stage whose result was kept had two (the full and quick corpora; the
+# DFG quads with a moved hole, kept, fold at 8e-2, 3e-2 and 1e-2 with valid iterates between;
+# DECISIONS.md "Two folded iterates in a row give a paper stage up").
+PAPER_REFOLDED_RTOL = 1e-1
 PAPER_GIVEN_UP = PETSc.SNES.ConvergedReason.DIVERGED_FUNCTION_DOMAIN  # the stage's reason then
 ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 
@@ -420,17 +425,18 @@ def paper_stop(meter: QualityMeter, rtol: float) -> Callable[[int, float], int]:
     At an iterate whose relative residual is at most ``PAPER_START_RTOL`` (where that is
     looser than ``rtol``), or from the ``PAPER_FOLDED_AFTER``-th on: give up (the reason
     ``PAPER_GIVEN_UP``) if a cell is inverted, as the result would be discarded; stop,
-    converged, if :func:`polish_start` accepts it. Collective (``meter`` is).
+    converged, if :func:`polish_start` accepts it. Give up too at a folded iterate within
+    ``PAPER_REFOLDED_RTOL`` that follows a folded one. Collective (``meter`` is).
     """
     start_rtol = PAPER_START_RTOL if PAPER_START_RTOL > rtol else 0.0
+    folded = [False]  # at the iterate before
 
     def rule(iteration: int, relative: float) -> int:
-        if relative > start_rtol and iteration < PAPER_FOLDED_AFTER:
-            return 0
-        figures = meter()
-        if figures.inverted_cells:
+        folded_before, folded[0] = folded[0], meter.inverted_cells() > 0
+        if folded[0] and (folded_before and relative <= PAPER_REFOLDED_RTOL
+                          or relative <= start_rtol or iteration >= PAPER_FOLDED_AFTER):
             return PAPER_GIVEN_UP
-        if relative <= start_rtol and polish_start(figures):
+        if relative <= start_rtol and polish_start(meter()):
             return PETSc.SNES.ConvergedReason.CONVERGED_FNORM_RELATIVE
         return 0
 
