@@ -3,12 +3,14 @@
 Run: ``python benchmarks/bench_folded.py [--corpus] [--quick] [--json FILE]``. For the swans
 21^2, 31^2, 41^2 (``gallery.swan``, folded TFI grids) and the corpus L-shaped TFI grid
 (``l-tfi``: one cell with a 180-degree corner, det J = 0, so it counts as folded), it runs
-``smooth(mesh)`` and prints the linear solves (Newton steps) of every stage: untangle (and
-its number of barrier parameters eps), the paper's method (its Jacobians), the polish, the
-repair's polishes, and their sum, which the speed issue asks to be at most 15; and the
-quality reached (worst shape, smallest angle, NSF against the input's). ``--corpus`` adds
-every single-type corpus mesh, clean, folded and with a moved hole (``--quick``: the
-corpus's small sizes), so that a change in the stages is seen on the quality too.
+``smooth(mesh)`` and prints the linear solves of every stage (the Jacobians or Hessians
+assembled: Newton steps and the directions a line search rejected; until session 22 the
+accepted steps only): untangle (and its number of barrier parameters eps), the paper's
+method, the polish, the repair's polishes (their Newton steps), and their sum, which the
+speed issue asks to be at most 15; and the quality reached (worst shape, smallest angle,
+NSF against the input's). ``--corpus`` adds every single-type corpus mesh, clean, folded and
+with a moved hole (``--quick``: the corpus's small sizes), so that a change in the stages is
+seen on the quality too.
 
 ``--paper`` measures the paper's method instead, on the four cases: ``method="paper"`` as it
 is (Picard steps untangle, Section 6), against the robust default's untangling (the same
@@ -73,11 +75,12 @@ def _percentile_shape(X, q: float) -> float:
 
 
 def measure(name: str, mesh) -> dict:
-    """One robust run: solves per stage (the paper's stage counts its Jacobians)."""
+    """One robust run: linear solves per stage (Jacobians or Hessians assembled: a Newton
+    direction the line search rejects costs a solve too; the repair counts its iterations)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result = ufl_smooth.smooth(mesh)
-    stages = {s["stage"]: s["iterations"] for s in result.stages}
+    stages = {s["stage"]: s.get("linear_solves", s["iterations"]) for s in result.stages}
     if "paper" in stages:  # its iterations are its accepted steps; the record holds its
         stages["paper"] = result.linear_solves  # continuation's too (smooth._continued)
         stages.pop("paper continued", None)

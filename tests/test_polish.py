@@ -214,7 +214,9 @@ def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeyp
 def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
     """The L grid just untangled (its worst cell 0.04): the p = 1 stage's first line searches
     fail and bring in the Hessian shift; eased after the accepted steps, the last steps are
-    Newton's again: the gap to the minimum energy falls quadratically, not by a fixed factor."""
+    Newton's again: the gap to the minimum energy falls quadratically, not by a fixed factor.
+    The record's linear solves count the rejected directions too: as many as MUMPS's solves
+    (one KSP iteration each), more than the accepted steps."""
     from mpi4py import MPI
     from petsc4py import PETSc
 
@@ -232,6 +234,7 @@ def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
     record = improve(X, bcs, orientation, p=1.0, rtol=1e-10, linear_solver="lu")
     assert record.reasons[0] == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH
     assert record.converged
+    assert record.linear_solves == record.linear_iterations > record.iterations
     energies = np.array(record.energy_history)
     gaps = (energies[:-1] - energies[-1]) / energies[-1]
     gaps = gaps[gaps > 1e-14]  # beyond round-off

@@ -43,12 +43,17 @@ class MixedQualityMeter:
         """(X, orientation) of each part."""
         return zip(self.field.parts, self.field.orientations, strict=True)
 
+    def inverted_cells(self) -> int:
+        """The number of inverted cells of the field now (one figure of :meth:`__call__`)."""
+        self.field.to_parts()
+        return sum(count_inverted(X, o) for X, o in self.pairs())
+
     def __call__(self) -> MeshQuality:
         """The figures of the field now."""
         self.field.to_parts()
         comm = self.field.comm
         return MeshQuality(
-            inverted_cells=sum(count_inverted(X, o) for X, o in self.pairs()),
+            inverted_cells=self.inverted_cells(),
             nsf=sum(s.value() for s in self._smoothness),
             worst_shape=_extreme(comm, [worst_shapes(X, o) for X, o in self.pairs()], MPI.MIN),
             min_angle_deg=_extreme(comm, [corner_angles(X) for X, _ in self.pairs()], MPI.MIN),

@@ -256,7 +256,7 @@ def displace_boundary(X: dolfinx.fem.Function, displacement) -> None:
 def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> dict:
     return {"stage": name, "time_s": time.perf_counter() - start,
             "converged": bool(record.converged), "iterations": record.iterations,
-            **X_quality.as_dict(), **more}
+            "linear_solves": record.linear_solves, **X_quality.as_dict(), **more}
 
 
 def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,

@@ -239,6 +239,8 @@ class EnergyResult:
             ``forms.shape_energy.quadrature_rule``).
         linear_solver: ``"lu-mumps"`` or ``"cg-gamg"`` (see ``linear_solver`` of the calls).
         linear_iterations: Krylov iterations over all Newton steps (1 per step with LU).
+        linear_solves: Newton directions solved for, one per Hessian assembled: the
+            iterations and the directions the line search rejected.
         exponents: improve: per stage of the continuation in p, its exponent, Newton
             iterations (repeats included), the secant step its start took (``secant``, 0 for
             none) and, with ``watch_worst``, the worst shape of its best iterate.
@@ -257,6 +259,7 @@ class EnergyResult:
     quadrature: str = "checked points"
     linear_solver: str = ""
     linear_iterations: int = 0
+    linear_solves: int = 0
     exponents: list[dict] = dataclasses.field(default_factory=list)
 
 
@@ -718,8 +721,10 @@ def near_null_space(A: PETSc.Mat, x: np.ndarray, rotations: bool) -> PETSc.NullS
 
 
 def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: str,
-               options: dict, shift: list, check: bool) -> None:
+               options: dict, shift: list, check: bool, record: EnergyResult) -> None:
     """Give the backend's SNES the energy's callbacks and read ``options`` under ``prefix``.
+
+    Each Hessian assembled counts one of ``record.linear_solves``.
 
     The objective is the energy (+inf at a point with a cell inverted if ``check``, where the
     residual is then a SNES domain error); the Jacobian is the Hessian plus ``shift[0]`` times
@@ -745,7 +750,7 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
     linearised_at: list[PETSc.Vec] = []
     limited = [1.0]  # the factor KEPT_DET scaled the last Newton direction by
     if krylov or check:
-        held = system.held()
+        held = system.held() if krylov else None
 
         def post_solve(ksp: PETSc.KSP, rhs: PETSc.Vec, y: PETSc.Vec) -> None:
             if krylov:
@@ -774,6 +779,7 @@ def _configure(system, snes: PETSc.SNES, point: _Point, energy: list, prefix: st
 
     def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
         system.jacobian(snes, x, A, P)
+        record.linear_solves += 1
         linearised_at[:] = [x]
         stepped = snes.getIterationNumber() > 0  # a Newton step was accepted since the last
         lam, before = step_length(snes, x), shift[0]
@@ -1009,7 +1015,8 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
     valid, more = None, 0  # the first valid mesh, the solves after it
     try:
         snes = system.start(residuals, hessians, prefix)
-        _configure(system, snes, point, energy, prefix, options, shift, check=False)
+        _configure(system, snes, point, energy, prefix, options, shift, check=False,
+                   record=record)
         if projections:
             _project_before_assembly(snes, system, projections)
         if until_valid:
@@ -1233,7 +1240,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
         hessians = [projection.form for projection in projections]
     try:
         snes = system.start(residuals, hessians, prefix)
-        _configure(system, snes, point, stage_energy, prefix, options, shift, check=True)
+        _configure(system, snes, point, stage_energy, prefix, options, shift, check=True,
+                   record=record)
         if projections:
             _project_before_assembly(snes, system, projections)
         snes.setConvergenceTest(track.converged)
