@@ -3,7 +3,8 @@
 Run: ``python benchmarks/bench_polish_solver.py dome --cells 3e5 [--variants
 plain:pc_gamg_agg_nsmooths=0 sa:pc_gamg_agg_nsmooths=1] [--repeat 2] [--json FILE]``.
 
-For each family (``benchmarks/families.py``) it runs the paper's method once, then the robust
+For each family (``benchmarks/families.py``) it runs the paper's method once (a family whose
+paper result folds, the plate with two holes, is skipped), then the robust
 default's polish (``smooth.ROBUST_POLISH`` with ``POLISH_P`` and ``POLISH_RTOL``) from that
 result with ``untangle.KRYLOV_OPTIONS`` as it is (``base``) and with each variant's options
 added (``label:key=value,key=value``; level options, ``mg_levels_*``, go where GAMG reads
@@ -110,6 +111,11 @@ def main() -> None:
     for family in args.families:
         ufl_smooth.smooth(build(family, 1e3))  # the forms compiled before the clock starts
         paper = ufl_smooth.smooth(build(family, args.cells), method="paper")
+        if paper.inverted_cells_after:  # the polish needs a valid start
+            if MPI.COMM_WORLD.rank == 0:
+                print(f"{family:10s} skipped: the paper's result has "
+                      f"{paper.inverted_cells_after} inverted cells", flush=True)
+            continue
         X, start = paper.coordinates, paper.coordinates.x.array.copy()
         for repeat in range(args.repeat):
             for label, options in variants.items():
