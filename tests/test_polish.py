@@ -180,7 +180,9 @@ def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeyp
     accepts 1/1000 to 1/8 of each, and without the rule (nor the det limit, ``KEPT_DET``) the
     stage creeps to its iteration cap. With the shift raised after such steps the stage
     converges, and the polish takes under half the steps; the det limit alone also ends the
-    creep (17 steps at p = 1 where this was written)."""
+    creep (17 steps at p = 1 where this was written). The input's worst cell, 0.06, would have
+    the stage start shifted (``SHIFTED_START_BELOW``), which ends the creep too (15 steps at
+    p = 1): that rule is off here, as this test is of the two others."""
     from mpi4py import MPI
 
     import ufl_smooth
@@ -198,6 +200,7 @@ def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeyp
         assert result.quality_after["worst_shape"] > result.quality_before["worst_shape"]
         return next(s for s in result.stages if s["stage"].startswith("polish"))
 
+    monkeypatch.setattr(untangle, "SHIFTED_START_BELOW", 0.0)
     shifted = polish_stage()
     monkeypatch.setattr(untangle, "SHORT_STEP", 0.0)
     limited = polish_stage()
@@ -210,37 +213,67 @@ def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeyp
     assert shifted["iterations"] < creeping["iterations"] / 2
 
 
-@pytest.mark.mpi
-def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
-    """The L grid just untangled (its worst cell 0.04): the p = 1 stage's first line searches
-    fail and bring in the Hessian shift; eased after the accepted steps, the last steps are
-    Newton's again: the gap to the minimum energy falls quadratically, not by a fixed factor.
-    The record's linear solves count the rejected directions too: as many as MUMPS's solves
-    (one KSP iteration each), more than the accepted steps."""
+def _untangled_l_grid(tmp_path_factory):
+    """The L grid just untangled (its worst cell 0.04), its orientation and conditions."""
     from mpi4py import MPI
-    from petsc4py import PETSc
 
     from ufl_smooth import corpus
     from ufl_smooth.coordinates import boundary_condition, coordinate_function
     from ufl_smooth.io import read_mesh
     from ufl_smooth.orientation import mesh_orientation
-    from ufl_smooth.untangle import improve, untangle
+    from ufl_smooth.untangle import untangle
 
     folder = MPI.COMM_WORLD.bcast(str(tmp_path_factory.mktemp("lgrid"))
                                   if MPI.COMM_WORLD.rank == 0 else None)
     X = coordinate_function(read_mesh(corpus.build("l-tfi", folder).path).mesh)
     orientation, bcs = mesh_orientation(X), [boundary_condition(X)]
     untangle(X, bcs, orientation, max_it=3, until_valid=True)
+    return X, bcs, orientation
+
+
+@pytest.mark.mpi
+def test_newton_converges_quadratically_after_a_shifted_start(tmp_path_factory):
+    """The L grid just untangled: its worst cell is below ``SHIFTED_START_BELOW``, so the p = 1
+    stage starts with the Hessian shift; eased after the accepted steps, the last steps are
+    Newton's again: the gap to the minimum energy falls quadratically, not by a fixed factor."""
+    from ufl_smooth.untangle import improve
+
+    X, bcs, orientation = _untangled_l_grid(tmp_path_factory)
     record = improve(X, bcs, orientation, p=1.0, rtol=1e-10, linear_solver="lu")
-    assert record.reasons[0] == PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH
     assert record.converged
-    assert record.linear_solves == record.linear_iterations > record.iterations
     energies = np.array(record.energy_history)
     gaps = (energies[:-1] - energies[-1]) / energies[-1]
     gaps = gaps[gaps > 1e-14]  # beyond round-off
     rates = gaps[1:] / gaps[:-1]
     assert rates[-1] < 1e-3 and rates[-2] < 1e-2  # a fixed-factor rate would be ~0.85
     assert np.all(np.diff(rates[-3:]) < 0)
+
+
+@pytest.mark.mpi
+def test_a_poor_start_is_shifted_from_the_first_step(tmp_path_factory, monkeypatch):
+    """Unshifted, the untangled L grid's first Newton direction at p = 1 (an indefinite
+    Hessian) fails the line search, and the stage is retried with ``SHIFT_START`` from the
+    same point. Started with that shift, the stage takes the same steps to the same nodes
+    without the rejected direction: one linear solve fewer. The record's linear solves count
+    the rejected direction too: as many as MUMPS's solves (one KSP iteration each)."""
+    from petsc4py import PETSc
+
+    from ufl_smooth import untangle
+    from ufl_smooth.untangle import improve
+
+    X, bcs, orientation = _untangled_l_grid(tmp_path_factory)
+    start = X.x.array.copy()
+    shifted = improve(X, bcs, orientation, p=1.0, rtol=1e-10, linear_solver="lu")
+    x_shifted, X.x.array[:] = X.x.array.copy(), start
+    monkeypatch.setattr(untangle, "SHIFTED_START_BELOW", 0.0)
+    unshifted = improve(X, bcs, orientation, p=1.0, rtol=1e-10, linear_solver="lu")
+    failed = PETSc.SNES.ConvergedReason.DIVERGED_LINE_SEARCH
+    assert unshifted.reasons[0] == failed and failed not in shifted.reasons
+    assert shifted.converged and unshifted.converged
+    assert shifted.iterations == unshifted.iterations
+    assert shifted.linear_solves == shifted.linear_iterations == shifted.iterations
+    assert unshifted.linear_solves == unshifted.linear_iterations == unshifted.iterations + 1
+    assert np.allclose(x_shifted, X.x.array, rtol=0.0, atol=1e-12)
 
 
 @pytest.mark.mpi

@@ -99,6 +99,12 @@ LINEAR_SOLVERS = ("auto", "lu", "krylov")
 THETA = 1.0 / 128.0
 # First Levenberg-Marquardt shift of the Hessian (times its mean |diagonal|).
 SHIFT_START = 0.1
+# A minimisation from a valid mesh whose worst cell shape is below this starts with the shift
+# SHIFT_START: the Hessian of so poor a start is indefinite, its first Newton direction fails
+# the line search, and the stage is then retried with SHIFT_START from the same point (the
+# L grid just untangled, worst 0.04: one linear solve saved, the same nodes; DECISIONS.md
+# "A poor start is shifted from the first step").
+SHIFTED_START_BELOW = 0.1
 # The least Hessian shift (times its mean |diagonal|) of the Newton steps of ``improve`` and
 # ``winslow.minimise_nsf`` after a CG solve that met negative curvature (the exact Hessian of
 # w^p is indefinite at the high exponents; CG then stops early and the line search creeps along
@@ -1106,7 +1112,8 @@ def improve(
     instead, where a point on it is valid and lower in energy: ``SECANT_STEPS``).
     A stage whose line search fails (an indefinite Hessian gives no descent direction) is
     repeated up to ``STAGE_RETRIES`` times from its best iterate with a Levenberg-Marquardt
-    shift of the Hessian, tenfold larger each time (see :func:`_configure`). Whatever
+    shift of the Hessian, tenfold larger each time (see :func:`_configure`); a start whose
+    worst cell is below ``SHIFTED_START_BELOW`` has the first shift from its first step. Whatever
     SNES does, X holds on return the valid iterate of least sum of w^p (at the requested p)
     seen in any stage, the input included: never folded, never worse in energy.
 
@@ -1225,7 +1232,9 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     if (level_options and system.vector.getSize() > SMOOTHED_AGGREGATION_FROM
             and all(s.mesh.topology.dim == 2 for s in setup.parts)):
         options["pc_gamg_agg_nsmooths"] = 1
-    shift, constrained = [0.0], None
+    worst_start = setup.worst_shape()
+    shift = [SHIFT_START if worst_start < SHIFTED_START_BELOW else 0.0]
+    constrained = None
     residuals, hessians = setup.derivatives(stage_energies)
     projections = []
     projected = all(s.degree >= 2 and s.mesh.topology.dim == 2 for s in setup.parts)
@@ -1247,7 +1256,7 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
         snes.setConvergenceTest(track.converged)
         constrained = sliding.attach(snes) if sliding is not None else None
         dips, still = 0, 0
-        worst_before = setup.worst_shape() if watch_worst else None
+        worst_before = worst_start
         for stage, q in enumerate(_exponents(p)):
             for c in stage_p:
                 c.value = q
