@@ -50,10 +50,10 @@ class MixedQualityMeter:
 
     def __call__(self) -> MeshQuality:
         """The figures of the field now."""
-        self.field.to_parts()
+        inverted = self.inverted_cells()  # the parts get the field's values here
         comm = self.field.comm
         return MeshQuality(
-            inverted_cells=self.inverted_cells(),
+            inverted_cells=inverted,
             nsf=sum(s.value() for s in self._smoothness),
             worst_shape=_extreme(comm, [worst_shapes(X, o) for X, o in self.pairs()], MPI.MIN),
             min_angle_deg=_extreme(comm, [corner_angles(X) for X, _ in self.pairs()], MPI.MIN),
