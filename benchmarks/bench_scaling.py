@@ -581,10 +581,11 @@ def growth_text(rows: list[dict]) -> str:
 
 
 def plot_families(rows: list[dict], path: pathlib.Path) -> None:
-    """Log-log time over floor against cells, per family (one rank; robust solid, paper dotted).
+    """Log-log time over floor against cells, per family (robust solid, paper dotted).
 
-    Of several rows of one family, method and size the last one is drawn (later files win);
-    a run that did not converge is not drawn.
+    One rank with filled circles, 2 ranks with open squares. Of several rows of one family,
+    method, rank count and size the last one is drawn (later files win); a run that did not
+    converge is not drawn.
     """
     import matplotlib
 
@@ -594,14 +595,18 @@ def plot_families(rows: list[dict], path: pathlib.Path) -> None:
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     families = list(dict.fromkeys(r["family"] for r in rows if r["method"] != "gmsh"))
     colours = plt.get_cmap("tab10")
+    markers = {1: {"marker": "o"}, 2: {"marker": "s", "markerfacecolor": "none"}}
     for k, family in enumerate(families):
         for method, style in (("robust", "-"), ("paper", ":")):
-            last = {r["cells"]: r for r in rows if r["family"] == family and r["ranks"] == 1
-                    and r["method"] == method and r["converged"]}
-            if last:
-                cells = sorted(last)
-                ax.loglog(cells, [last[c]["ratio_to_floor"] for c in cells], ls=style,
-                          marker="o", color=colours(k % 10), label=f"{family} ({method})")
+            for ranks, marker in markers.items():
+                last = {r["cells"]: r for r in rows if r["family"] == family
+                        and r["ranks"] == ranks and r["method"] == method and r["converged"]}
+                if last:
+                    cells = sorted(last)
+                    ax.loglog(cells, [last[c]["ratio_to_floor"] for c in cells], ls=style,
+                              color=colours(k % 10), **marker,
+                              label=f"{family} ({method})" if ranks == 1 else None)
+    ax.plot([], [], "ks", markerfacecolor="none", label="2 ranks")
     ax.axhline(10.0, color="k", lw=0.8, ls="--")
     ax.set_xlabel("cells")
     ax.set_ylabel("time / vector Poisson floor")
