@@ -1,7 +1,7 @@
 """Linear solves of the robust default on the folded swans and the degenerate L-shaped grid.
 
-Run: ``python benchmarks/bench_folded.py [--corpus] [--quick] [--json FILE]``. For the swans
-21^2, 31^2, 41^2 (``gallery.swan``, folded TFI grids) and the corpus L-shaped TFI grid
+Run: ``python benchmarks/bench_folded.py [--corpus] [--quick] [--krylov] [--json FILE]``. For
+the swans 21^2, 31^2, 41^2 (``gallery.swan``, folded TFI grids) and the corpus L-shaped TFI grid
 (``l-tfi``: one cell with a 180-degree corner, det J = 0, so it counts as folded), it runs
 ``smooth(mesh)`` and prints the linear solves of every stage (the Jacobians or Hessians
 assembled: Newton steps and the directions a line search rejected; until session 22 the
@@ -10,7 +10,9 @@ method, the polish, the repair's polishes (their Newton steps), and their sum, w
 speed issue asks to be at most 15; and the quality reached (worst shape, smallest angle,
 NSF against the input's). ``--corpus`` adds every single-type corpus mesh, clean, folded and
 with a moved hole (``--quick``: the corpus's small sizes), so that a change in the stages is
-seen on the quality too.
+seen on the quality too. ``--krylov`` solves the energy stages' Newton systems (untangling,
+polish) by CG + GAMG at every size, as they are above ``untangle.KRYLOV_THRESHOLD``: the
+corpus is small, and LU would otherwise leave the Krylov path out.
 
 ``--paper`` measures the paper's method instead, on the four cases: ``method="paper"`` as it
 is (Picard steps untangle, Section 6), against the robust default's untangling (the same
@@ -151,7 +153,11 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="the corpus's small sizes")
     parser.add_argument("--paper", action="store_true",
                         help="the paper's method alone against untangle-then-paper")
+    parser.add_argument("--krylov", action="store_true",
+                        help="the energy stages' Newton systems by CG + GAMG at every size")
     args = parser.parse_args()
+    if args.krylov:  # the energies' LU-or-Krylov threshold; the paper's stage keeps its own
+        sys.modules["ufl_smooth.untangle"].KRYLOV_THRESHOLD = 0
     if args.paper:
         main_paper(args.json)
         return
