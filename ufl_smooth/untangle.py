@@ -88,7 +88,10 @@ KRYLOV_OPTIONS = {
 # as 20 GMRES steps did (the channel: 7 Newton steps, 0.7663; 5 CG steps: 64) at less cost:
 # GAMG's set-ups in the polish from the paper's result, dome 1.7 -> 1.0 s at 1e5 cells,
 # 10.7 -> 7.9 s at 3e5 (DECISIONS.md "Lanczos for the smoothers' eigenvalue estimates").
-POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_type": "cg", "mg_levels_esteig_ksp_max_it": 10}
+# The estimate starts from PETSc's fixed "noisy" vector: without it the Newton path
+# depended on what the process had run before (a test's p = 1 stage took 22-30 steps).
+POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_type": "cg", "mg_levels_esteig_ksp_max_it": 10,
+                         "mg_levels_ksp_chebyshev_esteig_noisy": True}
 # Above this many unknowns (2D) the minimisations' GAMG smooths its aggregates' prolongator
 # once: its CG takes half the iterations, and from about 2e5 cells that outweighs the dearer
 # Galerkin products (``benchmarks/bench_polish_solver.py``, the polish from the paper's result,
