@@ -80,18 +80,12 @@ KRYLOV_OPTIONS = {
     "pc_gamg_agg_nsmooths": 0,  # plain aggregation: half the set-up, twice the (few) iterations
     "snes_max_linear_solve_fail": 10**6,  # a stopped CG is not a failure
 }
-# The polish's Hessians (w^p, p up to 16) span many orders of magnitude: GAMG's default
-# estimate of the largest eigenvalue of D^-1 A for its Chebyshev smoothers (10 GMRES steps)
-# is then too low, the preconditioner indefinite, and CG stops after 2 or 3 iterations (the
-# folded recombined channel of 5,201 cells, Krylov forced: a worst shape of 0.027 against
-# LU's 0.766; today 11 Newton steps against 7). 10 CG (Lanczos) steps estimate it as well
-# as 20 GMRES steps did (the channel: 7 Newton steps, 0.7663; 5 CG steps: 64) at less cost:
-# GAMG's set-ups in the polish from the paper's result, dome 1.7 -> 1.0 s at 1e5 cells,
-# 10.7 -> 7.9 s at 3e5 (DECISIONS.md "Lanczos for the smoothers' eigenvalue estimates").
-# The estimate starts from PETSc's fixed "noisy" vector: without it the Newton path
-# depended on what the process had run before (a test's p = 1 stage took 22-30 steps).
-POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_type": "cg", "mg_levels_esteig_ksp_max_it": 10,
-                         "mg_levels_ksp_chebyshev_esteig_noisy": True}
+# The polish's Hessians (w^p, p up to 16) span many orders of magnitude: GAMG's default 10
+# Krylov steps underestimate the largest eigenvalue of D^-1 A for its Chebyshev smoothers,
+# the preconditioner is then indefinite and CG stops after 2 or 3 iterations (on the folded
+# recombined channel of 5,201 cells the polish ended at a worst shape of 0.027 instead of
+# LU's 0.766). 20 steps: 0.766 in 29 Newton steps, 1.3 s (LU: 93, 5.1 s).
+POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_max_it": 20}
 # Above this many unknowns (2D) the minimisations' GAMG smooths its aggregates' prolongator
 # once: its CG takes half the iterations, and from about 2e5 cells that outweighs the dearer
 # Galerkin products (``benchmarks/bench_polish_solver.py``, the polish from the paper's result,
