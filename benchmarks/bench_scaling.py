@@ -606,7 +606,8 @@ def plot_families(rows: list[dict], path: pathlib.Path) -> None:
                     ax.loglog(cells, [last[c]["ratio_to_floor"] for c in cells], ls=style,
                               color=colours(k % 10), **marker,
                               label=f"{family} ({method})" if ranks == 1 else None)
-    ax.plot([], [], "ks", markerfacecolor="none", label="2 ranks")
+    if any(r["ranks"] == 2 for r in rows):
+        ax.plot([], [], "ks", markerfacecolor="none", label="2 ranks")
     ax.axhline(10.0, color="k", lw=0.8, ls="--")
     ax.set_xlabel("cells")
     ax.set_ylabel("time / vector Poisson floor")

@@ -1232,8 +1232,8 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
     if (level_options and system.vector.getSize() > SMOOTHED_AGGREGATION_FROM
             and all(s.mesh.topology.dim == 2 for s in setup.parts)):
         options["pc_gamg_agg_nsmooths"] = 1
-    worst_start = setup.worst_shape()
-    shift = [SHIFT_START if worst_start < SHIFTED_START_BELOW else 0.0]
+    worst_before = setup.worst_shape()  # the start's; with watch_worst, the last stage's
+    shift = [SHIFT_START if worst_before < SHIFTED_START_BELOW else 0.0]
     constrained = None
     residuals, hessians = setup.derivatives(stage_energies)
     projections = []
@@ -1256,7 +1256,6 @@ def _improve(system, *, p: float, max_it: int, rtol: float, linear_solver: str, 
         snes.setConvergenceTest(track.converged)
         constrained = sliding.attach(snes) if sliding is not None else None
         dips, still = 0, 0
-        worst_before = worst_start
         for stage, q in enumerate(_exponents(p)):
             for c in stage_p:
                 c.value = q
