@@ -175,14 +175,15 @@ def test_the_step_length_is_the_line_searchs_lambda(damping):
 
 @pytest.mark.mpi
 def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeypatch):
-    """gmsh's airfoil boundary layer in triangles (the polish from the input, whose paper
-    stage folds): at p = 1 the exact Newton steps are far too long, the backtracking search
-    accepts 1/1000 to 1/8 of each, and without the rule (nor the det limit, ``KEPT_DET``) the
-    stage creeps to its iteration cap. With the shift raised after such steps the stage
-    converges, and the polish takes under half the steps; the det limit alone also ends the
-    creep (17 steps at p = 1 where this was written). The input's worst cell, 0.06, would have
-    the stage start shifted (``SHIFTED_START_BELOW``), which ends the creep too (15 steps at
-    p = 1): that rule is off here, as this test is of the two others."""
+    """gmsh's airfoil boundary layer in triangles (the polish from the paper stage's result,
+    which folds): at p = 1 the exact Newton steps are far too long, and without the rule that
+    raises the shift after a short step (nor the det limit, ``KEPT_DET``) the backtracking
+    search accepts 1/1000 to 1/4 of each (the median 1/32 to 1/16) and the stage creeps. How
+    long it creeps follows the rounding: 25 to 36 steps at p = 1 over 8 builds of the mesh
+    (gmsh numbers it differently from run to run), 30 to 51 on 2 ranks. With the rule most
+    steps are full ones and the stage takes 7 steps in every one of those runs. The input's
+    worst cell, 0.06, would have the stage start shifted (``SHIFTED_START_BELOW``), which ends
+    the creep too: that rule is off here, as this test is of the short-step rule."""
     from mpi4py import MPI
 
     import ufl_smooth
@@ -193,24 +194,32 @@ def test_a_polish_the_line_search_creeps_in_is_shifted(tmp_path_factory, monkeyp
                                   if MPI.COMM_WORLD.rank == 0 else None)
     name = "airfoil-layer-triangles"
     path = corpus.build(name, folder, **corpus.SMALL[name]).path
+    accepted = []  # the line search's lambda of each accepted Newton step after the first
+    after_step, short = untangle._after_step, untangle.SHORT_STEP
 
-    def polish_stage():
+    def recorded(before, eased, lam):
+        accepted.append(lam)
+        return after_step(before, eased, lam)
+
+    def first_solve():
+        """Newton steps and the median accepted lambda of the polish's p = 1 solve."""
+        accepted.clear()
         result = ufl_smooth.smooth(read_mesh(path).mesh)
         assert result.converged and result.quality_after["inverted_cells"] == 0
         assert result.quality_after["worst_shape"] > result.quality_before["worst_shape"]
-        return next(s for s in result.stages if s["stage"].startswith("polish"))
+        polish = next(s for s in result.stages if s["stage"].startswith("polish"))
+        steps = polish["exponents"][0]["iterations"]  # the paper stage records no lambda
+        return steps, np.median(accepted[:steps - 1])
 
+    monkeypatch.setattr(untangle, "_after_step", recorded)
     monkeypatch.setattr(untangle, "SHIFTED_START_BELOW", 0.0)
-    shifted = polish_stage()
+    shifted_steps, shifted_lambda = first_solve()
     monkeypatch.setattr(untangle, "SHORT_STEP", 0.0)
-    limited = polish_stage()
     monkeypatch.setattr(untangle._Parts, "step_within", lambda self, *args: 1.0)
-    creeping = polish_stage()
-    cap = 30  # improve's max_it, per solve (a stage repeats a solve whose line search fails)
-    assert creeping["exponents"][0]["iterations"] >= cap
-    assert limited["exponents"][0]["iterations"] < cap
-    assert shifted["exponents"][0]["iterations"] < cap / 2
-    assert shifted["iterations"] < creeping["iterations"] / 2
+    creeping_steps, creeping_lambda = first_solve()
+    assert creeping_lambda < short < shifted_lambda
+    assert 3 * shifted_steps <= creeping_steps
+    assert shifted_steps < 15  # half improve's max_it
 
 
 def _untangled_l_grid(tmp_path_factory):
