@@ -457,7 +457,7 @@ def test_krylov_polish_after_a_poor_untangling_reaches_lu(tmp_path_factory):
     Its untangling leaves a worst shape near 0.03, and with GAMG's default 10-step estimate
     of its smoothers' eigenvalues the polish's preconditioner was indefinite: CG stopped
     after 2-3 iterations in every Newton step, and the polish ended at 0.027 (LU: 0.766).
-    ``untangle.POLISH_KRYLOV_OPTIONS`` estimates them by 10 CG steps.
+    ``untangle.POLISH_KRYLOV_OPTIONS`` estimates them by 20 GMRES steps.
     """
     from ufl_smooth.mixed_energy import improve_mixed, untangle_mixed
     from ufl_smooth.smooth import POLISH_P, POLISH_RTOL

@@ -13,7 +13,7 @@ from ufl_smooth.forms.harmonic_map import (
     quadrature_degree,
     smoothness_functional,
 )
-from ufl_smooth.reference import cell_edges, corner_cycle, corner_edges
+from ufl_smooth.reference import cell_edges, corner_cycle, corner_edges, vertex_edge_dofs
 
 
 def _owned_cell_nodes(X: dolfinx.fem.Function) -> np.ndarray:
@@ -80,6 +80,25 @@ def inverted_cells(X: dolfinx.fem.Function, orientation: np.ndarray) -> np.ndarr
     """Local indices of owned cells where det(grad_xi X) * orientation <= 0 somewhere."""
     det = jacobian_determinants(X) * np.reshape(orientation, (-1, 1))
     return np.flatnonzero(np.any(det <= 0.0, axis=1))
+
+
+def held_inversions(X: dolfinx.fem.Function, held: np.ndarray,
+                    orientation: np.ndarray) -> np.ndarray:
+    """Local indices of owned cells inverted at a vertex whose edges' nodes are all held.
+
+    det J at a vertex depends on the nodes of the cell's edges from it alone
+    (``reference.vertex_edge_dofs``), so no placement of the other nodes changes its sign
+    there: a curved boundary edge of order 2 that bends back over its cell's corner, say.
+    ``held``: a flag per local node (ghosts included).
+    """
+    mesh = X.function_space.mesh
+    edges = vertex_edge_dofs(mesh.basix_cell(), mesh.geometry.cmaps[0].degree)
+    nodes = held[X.function_space.dofmap.list[:mesh.topology.index_map(mesh.topology.dim)
+                                              .size_local]]
+    fixed = np.stack([nodes[:, dofs].all(axis=1) for dofs in edges], axis=1)
+    # the element's nodes come first among the checked points, its vertices first of those
+    det = jacobian_determinants(X)[:, :len(edges)] * np.reshape(orientation, (-1, 1))
+    return np.flatnonzero(np.any(fixed & (det <= 0.0), axis=1))
 
 
 def count_inverted(X: dolfinx.fem.Function, orientation: np.ndarray) -> int:

@@ -137,3 +137,20 @@ def corner_edges(cell: basix.CellType) -> np.ndarray:
 def cell_edges(cell: basix.CellType) -> np.ndarray:
     """The edges of the reference cell as pairs of local vertices."""
     return np.array(basix.topology(cell)[1])
+
+
+@functools.cache
+def vertex_edge_dofs(cell: basix.CellType, degree: int) -> tuple[np.ndarray, ...]:
+    """Per vertex, the cell-local dofs on the edges from it (the vertex's own included).
+
+    A Lagrange element restricted to an edge is that edge's interpolant, so these dofs alone
+    give the derivatives along the edges at the vertex, and with them det J there.
+    """
+    element = basix.create_element(
+        basix.ElementFamily.P, cell, degree, basix.LagrangeVariant.equispaced
+    )
+    closure = element.entity_closure_dofs[1]
+    return tuple(np.unique(np.concatenate([closure[e] for e, edge in enumerate(cell_edges(cell))
+                                           if v in edge]))
+                 for v in range(len(basix.geometry(cell))))
+

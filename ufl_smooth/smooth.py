@@ -49,9 +49,11 @@ from ufl_smooth.lift import cell_dofs, lift, liftable, worse_cells
 from ufl_smooth.options import SOLVERS
 from ufl_smooth.parallel import any_rank, mark_shared, raise_if_any
 from ufl_smooth.quality import (
+    cell_centres,
     collapsed_cells,
     gather_points,
     held_bounds,
+    held_inversions,
     inverted_locations,
 )
 from ufl_smooth.sliding import SlidingBoundary
@@ -114,6 +116,8 @@ ROBUST_POLISH = functools.partial(improve, watch_worst=True)
 REPAIR_STAGE, BACK_OFF_STAGE = "put back the cells made worse", "back off towards the input"
 LIFT_STAGE = "lift the cells made worse"
 NSF_STAGE = "minimise the NSF from the input"
+HELD_INVERSIONS = ("inverted at a corner whose edges' nodes are all held: no placement of the "
+                   "other nodes untangles them (remesh, or move those boundary nodes)")
 NOT_IMPROVED = ("no placement better than the input by more than the contract's tolerance "
                 "was found; the input is returned")
 
@@ -259,6 +263,22 @@ def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> d
             "linear_solves": record.linear_solves, **X_quality.as_dict(), **more}
 
 
+def held_inversion_note(X, bcs: list, orientation: np.ndarray) -> str | None:
+    """Cells inverted where the held nodes fix det J, and where (collective), or None.
+
+    No untangling can reach them (``quality.held_inversions``). A mixed mesh's field is not
+    checked (None).
+    """
+    if not isinstance(X, dolfinx.fem.Function):
+        return None
+    held = held_dofs(X, bcs).reshape(-1, X.function_space.dofmap.bs).any(axis=1)
+    cells, comm = held_inversions(X, held, orientation), X.function_space.mesh.comm
+    if not (count := comm.allreduce(len(cells))):
+        return None
+    where = gather_points(comm, cell_centres(X, cells[:3]), 3)
+    return f"{count} cells, at {', '.join(_point(p, '.4g') for p in where)}, {HELD_INVERSIONS}"
+
+
 def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,
             harmonic: dict | None, prefix: str,
             energies: tuple = (ROBUST_UNTANGLE, ROBUST_POLISH),
@@ -281,6 +301,10 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     polish_options = {} if sliding is None else {"sliding": sliding}
     stages, figures = [], meter()  # ``figures`` always measures the X of the moment
     run = None
+    if figures.inverted_cells and (held := held_inversion_note(X, bcs, orientation)):
+        stages.append({"stage": "untangle", "time_s": 0.0, "converged": False,
+                       "iterations": 0, "skipped": held, **figures.as_dict()})
+        return None, stages, figures
     if figures.inverted_cells:
         start = time.perf_counter()
         record = untangle_stage(X, bcs, orientation,
@@ -332,6 +356,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     near_ideal = 1.0 - POLISH_HELD_GAIN
     if len(sources) == 2 and before.worst_shape >= near_ideal > figures.worst_shape:
         sources = ["input"]
+    rejected = None  # the last polished placement the contract rejected, and its figures
     for source in sources:
         if source == "input":  # only with the contract: the input is valid and unmoved
             X.x.array[:], figures = x_input, before
@@ -363,6 +388,12 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                              **local_polish.region_of(record)))
         if undone:
             figures = finished(figures)
+        if (source == "input" and rejected is not None
+                and not any_rank(comm, not np.array_equal(X.x.array, x_input))):
+            # no iterate beat the input: that is the rejected smoothing ending at the input,
+            # not a fixed point; the steps back below start from the rejected placement
+            X.x.array[:], figures = rejected
+            break
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
         if liftable(X, figures, before):
@@ -377,6 +408,8 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             if kept:
                 return run, stages, lifted
             X.x.array[:] = polished
+        if source != "input":
+            rejected = X.x.array.copy(), figures
         if source == "result" and stopped_early():
             # The polish's end depends on its start (the engine at 1e6 cells: 0.7011 from the
             # stop at 1e-2, 0.70709 from the stage at rtol; the input's 0.70711), so before
@@ -779,6 +812,7 @@ def failure_message(result: SmoothResult) -> str:
     if result.inverted_cells_after:
         where = ", ".join(_point(p, ".4g") for p in result.inverted_at[:3])
         why.append(f"{result.inverted_cells_after} inverted cells remain, at {where}")
+    why += [s["skipped"] for s in result.stages if s["stage"] == "untangle" and "skipped" in s]
     if result.shortfalls and not result.inverted_cells_after:
         why.append("worse than the input: " + "; ".join(result.shortfalls))
     residual = f", |F|/|F0| = {last:.2e}" if history else ""  # no paper stage: no residual

@@ -84,11 +84,10 @@ KRYLOV_OPTIONS = {
 # GMRES steps underestimate the largest eigenvalue of D^-1 A for its Chebyshev smoothers,
 # the preconditioner is then indefinite and CG stops after 2 or 3 iterations (on the folded
 # recombined channel of 5,201 cells the polish ended at a worst shape of 0.027 instead of
-# LU's 0.766). 20 GMRES steps or 10 Lanczos (CG) steps from PETSc's fixed start vector: 0.766
-# in 7 Newton steps; CG's are cheaper, the polish 4-9 % faster at 1e5-1e6 cells with the same
-# steps (DECISIONS.md, "Lanczos for the smoothers' eigenvalue estimates").
-POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_type": "cg", "mg_levels_esteig_ksp_max_it": 10,
-                         "mg_levels_ksp_chebyshev_esteig_noisy": True}
+# LU's 0.766). 20 GMRES steps: 0.766 in 7 Newton steps. Lanczos (CG) steps are cheaper, but
+# they break down where a Hessian is indefinite (LAPACK's stev fails, PETSc error 77: a
+# folded Q2 quadrilateral mesh; DECISIONS.md "Lanczos ... taken back in session 25").
+POLISH_KRYLOV_OPTIONS = {"mg_levels_esteig_ksp_max_it": 20}
 # Above this many unknowns (2D) the minimisations' GAMG smooths its aggregates' prolongator
 # once: its CG takes half the iterations, and from about 2e5 cells that outweighs the dearer
 # Galerkin products (``benchmarks/bench_polish_solver.py``, the polish from the paper's result,

@@ -1,0 +1,115 @@
+"""Random gmsh domains (``ufl_smooth.random_domains``) that found faults, and the faults' fixes.
+
+Each seed below is a mesh nobody designed: a random star-shaped outline, holes, gmsh's
+choice of cells. ``benchmarks/bench_random_domains.py`` runs many seeds.
+"""
+
+import pathlib
+import warnings
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+import ufl_smooth
+from ufl_smooth import random_domains
+from ufl_smooth.contract import improved
+from ufl_smooth.coordinates import boundary_condition, coordinate_function, held_dofs
+from ufl_smooth.io import read_mesh
+from ufl_smooth.orientation import mesh_orientation
+from ufl_smooth.quality import held_inversions, inverted_cells
+from ufl_smooth.smooth import HELD_INVERSIONS
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    name = str(tmp_path_factory.mktemp("random")) if MPI.COMM_WORLD.rank == 0 else None
+    return pathlib.Path(MPI.COMM_WORLD.bcast(name))
+
+
+def _mesh(seed: int, folder):
+    return read_mesh(random_domains.build(seed, folder).path).mesh
+
+
+def test_a_seed_gives_one_mesh(folder):
+    """The same seed twice: the same file; the record says what was drawn."""
+    records = []
+    for name in ("a", "b"):
+        (folder / name).mkdir()
+        records.append(random_domains.build(8, folder / name))
+    first, second = records
+    assert first.path.read_bytes() == second.path.read_bytes()
+    assert first.meta["cells"] == "quadrilaterals" and first.order == 2 and first.folded
+
+
+@pytest.mark.mpi
+def test_folded_q2_quadrilaterals_are_polished_by_cg_and_gamg(folder):
+    """Random domain 8: folded Q2 quadrilaterals of 26,178 unknowns, above the threshold of
+    CG + GAMG. With 10 Lanczos (CG) steps for GAMG's smoothers' eigenvalue estimates, the
+    polish's first Hessian (indefinite at p = 1) broke LAPACK's tridiagonal solver (PETSc
+    error 77, a traceback to the user); with 20 GMRES steps the run keeps the contract."""
+    result = ufl_smooth.smooth(_mesh(8, folder))
+    polish = next(s for s in result.stages if s["stage"].startswith("polish"))
+    assert result.converged and result.inverted_cells_before == 4
+    assert result.quality_after["inverted_cells"] == 0 and polish["iterations"] > 0
+    assert result.quality_after["worst_shape"] > 0.6
+
+
+@pytest.mark.mpi
+def test_a_rejected_smoothing_does_not_end_at_the_input(folder):
+    """Random domain 0 (recombined quadrilaterals round a hole; the worst cell, 0.042, sits on
+    the boundary): both polishes from the paper's result raise the smallest angle but the
+    NSF too, so the contract rejects them, and the polish from the input finds no iterate
+    better than the input. That is not a fixed point but a rejected smoothing: the steps
+    back start from the rejected polish, and a placement better than the input is found
+    (until session 25 the input itself was returned as a success)."""
+    mesh = _mesh(0, folder)
+    x_input = mesh.geometry.x.copy()
+    result = ufl_smooth.smooth(mesh)
+    before, after = (ufl_smooth.contract.MeshQuality(**q)
+                     for q in (result.quality_before, result.quality_after))
+    stages = [s["stage"] for s in result.stages]
+    assert result.converged and improved(after, before)
+    assert after.nsf < before.nsf and after.min_angle_deg > before.min_angle_deg
+    assert MPI.COMM_WORLD.allreduce(not np.allclose(result.mesh.geometry.x, x_input),
+                                    op=MPI.LOR)
+    assert stages.index("polish from the input") < len(stages) - 1
+
+
+@pytest.mark.mpi
+def test_a_corner_the_boundary_holds_inverted_is_reported_at_once(folder):
+    """Random domain 25: gmsh's own Q2 quadrilaterals have a curved boundary edge bent back
+    over its cell's corner. det J at a vertex depends on the nodes of the cell's two edges
+    from it alone (here: a Q2 edge's derivative at t = 0 is -3 v + 4 m - w), and all of them
+    are held, so no untangling can succeed (it ran 100 eps solves, 65 s, before). The run
+    says so at once."""
+    mesh = _mesh(25, folder)
+    X = coordinate_function(mesh)
+    orientation = mesh_orientation(X)
+    held = held_dofs(X, [boundary_condition(X)]).reshape(-1, 2).any(axis=1)
+    fixed = held_inversions(X, held, orientation)
+    assert MPI.COMM_WORLD.allreduce(len(fixed)) == 1
+    assert set(fixed) <= set(inverted_cells(X, orientation))
+    x = X.x.array.reshape(-1, 2)
+    for c in fixed:  # an independent check: the tangents of corner 0's edges, from the nodes
+        # Q2 dofs: vertices 0-3, then the edges (0, 1), (0, 2), (1, 3), (2, 3)
+        v, a, b, m_a, m_b = x[X.function_space.dofmap.list[c][[0, 1, 2, 4, 5]]]
+        (ta, tb) = -3 * v + 4 * m_a - a, -3 * v + 4 * m_b - b
+        assert (ta[0] * tb[1] - ta[1] * tb[0]) * orientation[c] <= 0
+        assert held[X.function_space.dofmap.list[c][[0, 1, 2, 4, 5]]].all()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = ufl_smooth.smooth(mesh)
+    assert not result.converged and result.iterations == 0
+    assert [s["stage"] for s in result.stages] == ["untangle"]
+    assert any(HELD_INVERSIONS in str(w.message) for w in caught)
+
+
+@pytest.mark.mpi
+def test_a_fold_of_interior_nodes_is_not_held(folder):
+    """The corpus's folds move interior nodes only: no inverted corner is held there."""
+    X = coordinate_function(_mesh(8, folder))
+    orientation = mesh_orientation(X)
+    held = held_dofs(X, [boundary_condition(X)]).reshape(-1, 2).any(axis=1)
+    assert MPI.COMM_WORLD.allreduce(len(inverted_cells(X, orientation))) == 4
+    assert MPI.COMM_WORLD.allreduce(len(held_inversions(X, held, orientation))) == 0
