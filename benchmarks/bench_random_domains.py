@@ -72,6 +72,7 @@ def measure(seed: int, folder: pathlib.Path) -> dict:
     row.update(outcome=outcome(result), time_s=time.perf_counter() - start,
                before=result.quality_before, after=result.quality_after,
                stages=[s["stage"] for s in result.stages],
+               stage_seconds=[s["time_s"] for s in result.stages],
                warnings=[str(w.message) for w in caught])
     if not record.folded and not record.mixed and record.order == 1 and not record.inverted:
         row["gmsh"] = peers(mesh)

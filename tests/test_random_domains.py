@@ -13,6 +13,7 @@ from mpi4py import MPI
 
 import ufl_smooth
 from ufl_smooth import random_domains
+from ufl_smooth.cli import main
 from ufl_smooth.contract import improved
 from ufl_smooth.coordinates import boundary_condition, coordinate_function, held_dofs
 from ufl_smooth.io import read_mesh
@@ -103,6 +104,9 @@ def test_a_corner_the_boundary_holds_inverted_is_reported_at_once(folder):
     assert not result.converged and result.iterations == 0
     assert [s["stage"] for s in result.stages] == ["untangle"]
     assert any(HELD_INVERSIONS in str(w.message) for w in caught)
+    out = folder / f"out25-{MPI.COMM_WORLD.size}.msh"
+    assert main([str(folder / "random-25-folded.msh"), "-o", str(out), "-q"]) == 2
+    assert not out.exists()
 
 
 @pytest.mark.mpi

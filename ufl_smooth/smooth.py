@@ -276,7 +276,8 @@ def held_inversion_note(X, bcs: list, orientation: np.ndarray) -> str | None:
     if not (count := comm.allreduce(len(cells))):
         return None
     where = gather_points(comm, cell_centres(X, cells[:3]), 3)
-    return f"{count} cells, at {', '.join(_point(p, '.4g') for p in where)}, {HELD_INVERSIONS}"
+    places = ", ".join(_point(p, ".4g") for p in where)
+    return f"{count} cell{'s' if count > 1 else ''}, at {places}, {HELD_INVERSIONS}"
 
 
 def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: bool,
