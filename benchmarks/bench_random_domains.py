@@ -5,8 +5,9 @@ a mesh of ``ufl_smooth.random_domains`` (a random outline, holes, triangles, qua
 or both, order 1 or 2, folded or not). For each it runs ``smooth(mesh)`` and prints the
 outcome: ``kept`` (a valid input: valid, no worse and better in some figure), ``untangled``
 (a folded input: valid), ``returned`` (the input, with the run's warning), ``failed`` (with
-the run's reason) or ``error`` (an exception: a fault); the quality before and after, the
-stages and the time. Beside it, on the clean single-type meshes of order 1, gmsh's
+the run's reason) or ``error`` (an exception: a fault), or ``unmeshed`` where gmsh could not
+mesh what was drawn; the quality before and after, the stages and the time. Beside it, on
+the clean single-type meshes of order 1, gmsh's
 Laplace2D and Relocate2D (``ufl_smooth.gmsh_optimize``) with their worst cell, and whether
 they folded a cell. A summary line counts the outcomes.
 """
@@ -56,7 +57,11 @@ def peers(mesh) -> dict:
 
 def measure(seed: int, folder: pathlib.Path) -> dict:
     """One seed: the mesh drawn, the robust default's outcome, gmsh's where it applies."""
-    record = random_domains.build(seed, folder)
+    try:
+        record = random_domains.build(seed, folder)
+    except Exception as error:  # gmsh could not mesh what was drawn: no mesh to smooth
+        return {"seed": seed, "name": f"random-{seed}", "outcome": "unmeshed",
+                "error": f"{type(error).__name__}: {error}".splitlines()[0]}
     row = {"seed": seed, "name": record.name, "cells": record.cells, "nodes": record.nodes,
            "order": record.order, "mixed": record.mixed, "folded": record.folded,
            "drawn": record.meta}
@@ -92,6 +97,9 @@ def main() -> None:
         rows.append(row := measure(seed, folder))
         if comm.rank:
             continue
+        if row["outcome"] == "unmeshed":
+            print(f"{row['name']:20s} not meshed by gmsh: {row['error']}", flush=True)
+            continue
         what = (f"{row['name']:20s} {row['cells']:6d} cells "
                 f"{'mixed' if row['mixed'] else 'one type'} P{row['order']}")
         if row["outcome"] == "error":
@@ -108,7 +116,7 @@ def main() -> None:
         print(line + "".join(f"\n    {w}" for w in row["warnings"]), flush=True)
     if comm.rank == 0:
         counts = {k: sum(r["outcome"] == k for r in rows)
-                  for k in ("kept", "untangled", "returned", "failed", "error")}
+                  for k in ("kept", "untangled", "returned", "failed", "error", "unmeshed")}
         print("outcomes: " + ", ".join(f"{k} {v}" for k, v in counts.items()), flush=True)
         if args.json:
             args.json.write_text(json.dumps(rows, indent=1, default=float))

@@ -117,3 +117,19 @@ def test_a_fold_of_interior_nodes_is_not_held(folder):
     held = held_dofs(X, [boundary_condition(X)]).reshape(-1, 2).any(axis=1)
     assert MPI.COMM_WORLD.allreduce(len(inverted_cells(X, orientation))) == 4
     assert MPI.COMM_WORLD.allreduce(len(held_inversions(X, held, orientation))) == 0
+
+
+@pytest.mark.mpi
+def test_cells_put_back_leave_no_curved_cell_inverted(folder):
+    """Random domain 81 (clean mixed P2 cells): the polish lowers the smallest angle (44.87 ->
+    42.13 degrees), so the repair puts back the nodes of the cells below the input's figures.
+    That left 6 curved cells at the seam inverted inside while their corners' shapes and
+    angles looked fine, so no polish followed and the input was returned (no placement
+    better than it). Inverted cells count as worse (``lift.worse_cells``): more nodes go
+    back, the polish with them held follows, and the result is better than the input."""
+    result = ufl_smooth.smooth(_mesh(81, folder))
+    before, after = (ufl_smooth.contract.MeshQuality(**q)
+                     for q in (result.quality_before, result.quality_after))
+    repair = next(s for s in result.stages if s["stage"] == "put back the cells made worse")
+    assert result.converged and improved(after, before) and after.nsf < before.nsf
+    assert repair["converged"] and repair["iterations"] > 0 and repair["inverted_cells"] == 0

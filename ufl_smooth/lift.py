@@ -18,7 +18,13 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.contract import RTOL, MeshQuality
-from ufl_smooth.quality import corner_angles, planar_corner_angles, planar_shapes, worst_shapes
+from ufl_smooth.quality import (
+    corner_angles,
+    inverted_cells,
+    planar_corner_angles,
+    planar_shapes,
+    worst_shapes,
+)
 
 # The compass: 8 directions, the first step a tenth of the node's shortest edge, halved after
 # a round without gain, down to a millionth of it; it ends where the node's cells are no worse
@@ -42,12 +48,14 @@ def worse_cells(X: dolfinx.fem.Function, orientation: np.ndarray,
                 before: MeshQuality) -> np.ndarray:
     """Which owned cells are worse than the input's worst beyond the contract's tolerance.
 
-    Worse: a shape below the input's worst shape or an angle below its smallest (an inverted
-    cell's shape is negative).
+    Worse: a shape below the input's worst shape or an angle below its smallest, or inverted
+    (the corners of a curved cell can look fine where det J <= 0 inside it).
     """
     shape = before.worst_shape - RTOL * abs(before.worst_shape)
     angle = before.min_angle_deg * (1 - RTOL)
-    return (worst_shapes(X, orientation) < shape) | np.any(corner_angles(X) < angle, axis=1)
+    worse = (worst_shapes(X, orientation) < shape) | np.any(corner_angles(X) < angle, axis=1)
+    worse[inverted_cells(X, orientation)] = True
+    return worse
 
 
 def cell_dofs(V: dolfinx.fem.FunctionSpace) -> np.ndarray:

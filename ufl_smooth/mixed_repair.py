@@ -9,10 +9,10 @@ global vector), and ``mixed_energy.improve_mixed(held=...)`` its second.
 import dolfinx
 import numpy as np
 
-from ufl_smooth.contract import RTOL, MeshQuality
+from ufl_smooth.contract import MeshQuality
+from ufl_smooth.lift import worse_cells
 from ufl_smooth.mixed import MixedField
 from ufl_smooth.parallel import any_rank
-from ufl_smooth.quality import corner_angles, worst_shapes
 
 
 def nodes_of(field: MixedField, cells: list[np.ndarray]) -> np.ndarray:
@@ -53,14 +53,10 @@ def grow(field: MixedField, nodes: np.ndarray) -> np.ndarray:
 def worse_nodes(field: MixedField, before: MeshQuality) -> np.ndarray:
     """Per owned node: whether it is a node of a cell (any part, any rank) worse than before.
 
-    Worse as in ``smooth.put_back_worse_cells``: a shape below the input's worst shape or an
-    angle below its smallest, beyond the contract's tolerance.
+    Worse as ``lift.worse_cells`` says (and ``smooth.put_back_worse_cells`` takes back).
     """
     field.to_parts()
-    shape = before.worst_shape - RTOL * abs(before.worst_shape)
-    angle = before.min_angle_deg * (1 - RTOL)
-    return nodes_of(field, [(worst_shapes(X, o) < shape) | np.any(corner_angles(X) < angle,
-                                                                  axis=1)
+    return nodes_of(field, [worse_cells(X, o, before)
                             for X, o in zip(field.parts, field.orientations, strict=True)])
 
 
