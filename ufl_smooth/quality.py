@@ -93,8 +93,8 @@ def held_inversions(X: dolfinx.fem.Function, held: np.ndarray,
     """
     mesh = X.function_space.mesh
     edges = vertex_edge_dofs(mesh.basix_cell(), mesh.geometry.cmaps[0].degree)
-    nodes = held[X.function_space.dofmap.list[:mesh.topology.index_map(mesh.topology.dim)
-                                              .size_local]]
+    num_owned = mesh.topology.index_map(mesh.topology.dim).size_local
+    nodes = held[X.function_space.dofmap.list[:num_owned]]
     fixed = np.stack([nodes[:, dofs].all(axis=1) for dofs in edges], axis=1)
     # the element's nodes come first among the checked points, its vertices first of those
     det = jacobian_determinants(X)[:, :len(edges)] * np.reshape(orientation, (-1, 1))

@@ -153,4 +153,3 @@ def vertex_edge_dofs(cell: basix.CellType, degree: int) -> tuple[np.ndarray, ...
     return tuple(np.unique(np.concatenate([closure[e] for e, edge in enumerate(cell_edges(cell))
                                            if v in edge]))
                  for v in range(len(basix.geometry(cell))))
-
