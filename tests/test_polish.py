@@ -318,12 +318,13 @@ def test_the_polish_is_skipped_where_the_boundary_holds_the_worst_cell():
     node and both neighbours are on the boundary: the polish cannot lift them, so it does not
     run, and the result is the paper's stage's (continued to its rtol)."""
     import ufl_smooth
+    from ufl_smooth.smooth import WORST_HELD
 
     result = ufl_smooth.smooth(gallery.swan(21))
     stages = {s["stage"]: s for s in result.stages}
     paper, polish = stages["paper continued"], stages["polish from the result"]
     assert result.converged and polish["iterations"] == 0
-    assert polish["skipped"] == "worst cell held by the boundary"
+    assert polish["skipped"] == WORST_HELD
     assert result.quality_after == {k: paper[k] for k in result.quality_after}
 
 

@@ -133,3 +133,17 @@ def test_cells_put_back_leave_no_curved_cell_inverted(folder):
     repair = next(s for s in result.stages if s["stage"] == "put back the cells made worse")
     assert result.converged and improved(after, before) and after.nsf < before.nsf
     assert repair["converged"] and repair["iterations"] > 0 and repair["inverted_cells"] == 0
+
+
+@pytest.mark.mpi
+def test_a_held_worst_cell_does_not_skip_the_polish_of_the_input(folder):
+    """Random domain 123 (clean P2 triangles): the paper's stage folds and is not kept, and
+    the boundary holds the worst cell and the smallest angle. Skipping the polish there
+    (``smooth.WORST_HELD``) handed back the input as a success; where no stage moved the
+    input, the polish runs and lowers the NSF, the held figures kept."""
+    result = ufl_smooth.smooth(_mesh(123, folder))
+    before, after = (ufl_smooth.contract.MeshQuality(**q)
+                     for q in (result.quality_before, result.quality_after))
+    polish = next(s for s in result.stages if s["stage"] == "polish from the result")
+    assert "skipped" not in polish and polish["iterations"] > 0
+    assert result.converged and improved(after, before) and after.nsf < before.nsf

@@ -118,6 +118,7 @@ LIFT_STAGE = "lift the cells made worse"
 NSF_STAGE = "minimise the NSF from the input"
 HELD_INVERSIONS = ("inverted at a corner whose edges' nodes are all held: no placement of the "
                    "other nodes untangles them (remesh, or move those boundary nodes)")
+WORST_HELD = "worst cell held by the boundary"
 NOT_IMPROVED = ("no placement better than the input by more than the contract's tolerance "
                 "was found; the input is returned")
 
@@ -363,7 +364,10 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             X.x.array[:], figures = x_input, before
         start_figures, start_x = figures, X.x.array.copy()
         start = time.perf_counter()
-        if skipped := polish_needless(X, polish_bcs, orientation, figures):
+        skipped = polish_needless(X, polish_bcs, orientation, figures)
+        if skipped and not (from_input and skipped == WORST_HELD):
+            # (where no stage moved X, the polish may still lower the NSF: skipped, the
+            # input would come back as a success)
             stages.append({"stage": f"polish from the {source}", "time_s": 0.0,
                            "converged": True, "iterations": 0, "skipped": skipped,
                            **figures.as_dict(), **slid})
@@ -531,7 +535,7 @@ def polish_needless(X, bcs: list, orientation, figures: MeshQuality) -> str | No
         shape, angle = held_bounds(X, held, orientation)
         gain = 1.0 + POLISH_HELD_GAIN
         if shape <= figures.worst_shape * gain and angle <= figures.min_angle_deg * gain:
-            return "worst cell held by the boundary"
+            return WORST_HELD
     return None
 
 
