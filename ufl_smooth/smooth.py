@@ -349,7 +349,12 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
     # Where no stage has moved X, the polish from the result is the polish from the input:
     # it is not undone (that would hand back the input as a success), nor run twice.
     comm = X.comm if hasattr(X, "comm") else X.function_space.mesh.comm
-    from_input = contract and not any_rank(comm, not np.array_equal(X.x.array, x_input))
+
+    def at_input() -> bool:
+        """Whether X holds the input's positions on every rank (collective)."""
+        return not any_rank(comm, not np.array_equal(X.x.array, x_input))
+
+    from_input = contract and at_input()
     sources = ["result", "input"] if contract and not from_input else ["result"]
     # Against an input whose cells are all within POLISH_HELD_GAIN of ideal (the boundary
     # layer's annular sectors: worst 0.9997 at 1e3 cells) only a result as near ideal holds
@@ -364,10 +369,8 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             X.x.array[:], figures = x_input, before
         start_figures, start_x = figures, X.x.array.copy()
         start = time.perf_counter()
-        skipped = polish_needless(X, polish_bcs, orientation, figures)
-        if skipped and not (from_input and skipped == WORST_HELD):
-            # (where no stage moved X, the polish may still lower the NSF: skipped, the
-            # input would come back as a success)
+        if skipped := polish_needless(X, polish_bcs, orientation, figures,
+                                      moved=not from_input):
             stages.append({"stage": f"polish from the {source}", "time_s": 0.0,
                            "converged": True, "iterations": 0, "skipped": skipped,
                            **figures.as_dict(), **slid})
@@ -393,8 +396,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                              **local_polish.region_of(record)))
         if undone:
             figures = finished(figures)
-        if (source == "input" and rejected is not None
-                and not any_rank(comm, not np.array_equal(X.x.array, x_input))):
+        if source == "input" and rejected is not None and at_input():
             # no iterate beat the input: that is the rejected smoothing ending at the input,
             # not a fixed point; the steps back below start from the rejected placement
             X.x.array[:], figures = rejected
@@ -520,17 +522,20 @@ def _continued(run: HarmonicRun, X, bcs, orientation, paper_stage, prefix: str,
         steps=run.steps + more.steps, timings=timings)
 
 
-def polish_needless(X, bcs: list, orientation, figures: MeshQuality) -> str | None:
+def polish_needless(X, bcs: list, orientation, figures: MeshQuality,
+                    moved: bool = True) -> str | None:
     """Why the polish cannot better X's worst cell and smallest angle, or None (collective).
 
     The polish is judged by these two (it is undone where it lowers the worst cell), and it
     raises the NSF. Nothing is left for it where every cell is ideal to the contract's
     tolerance, or where corners the boundary holds (``quality.held_bounds``; 2D meshes of one
-    cell type) leave neither figure more than ``POLISH_HELD_GAIN`` to gain.
+    cell type) leave neither figure more than ``POLISH_HELD_GAIN`` to gain. That second rule
+    needs a stage to have ``moved`` X: from the input itself the polish may still lower the
+    NSF, and a skip would hand the input back as a success.
     """
     if figures.worst_shape >= 1.0 - POLISH_IDEAL:
         return "cells ideal"
-    if isinstance(X, dolfinx.fem.Function):
+    if moved and isinstance(X, dolfinx.fem.Function):
         held = held_dofs(X, bcs).reshape(-1, X.function_space.dofmap.bs).all(axis=1)
         shape, angle = held_bounds(X, held, orientation)
         gain = 1.0 + POLISH_HELD_GAIN
