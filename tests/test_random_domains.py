@@ -147,3 +147,26 @@ def test_a_held_worst_cell_does_not_skip_the_polish_of_the_input(folder):
     polish = next(s for s in result.stages if s["stage"] == "polish from the result")
     assert "skipped" not in polish and polish["iterations"] > 0
     assert result.converged and improved(after, before) and after.nsf < before.nsf
+
+
+@pytest.mark.mpi
+def test_a_polish_that_ends_at_its_start_is_not_a_fixed_point(folder):
+    """Random domain 161 (clean recombined quadrilaterals, two surfaces): the paper's stage
+    folds and is not kept; the boundary holds the worst cell, so the polish from the input
+    stops after p = 1 and 2, and no iterate is better than its start at p = 16. That start is
+    not a fixed point: the NSF minimised from the input is lower, the held figures kept
+    (until session 26 the input itself was returned as a success)."""
+    mesh = _mesh(161, folder)
+    x_input = mesh.geometry.x.copy()
+    result = ufl_smooth.smooth(mesh)
+    before, after = (ufl_smooth.contract.MeshQuality(**q)
+                     for q in (result.quality_before, result.quality_after))
+    stages = {s["stage"]: s for s in result.stages}
+    assert not stages["paper"]["kept"]
+    assert stages["polish from the result"]["nsf"] == before.nsf
+    assert stages["minimise the NSF from the input"]["kept"]
+    assert result.converged and improved(after, before) and after.nsf < before.nsf
+    assert after.worst_shape >= before.worst_shape
+    assert after.min_angle_deg >= before.min_angle_deg
+    assert MPI.COMM_WORLD.allreduce(not np.allclose(result.mesh.geometry.x, x_input),
+                                    op=MPI.LOR)

@@ -356,6 +356,10 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
 
     from_input = contract and at_input()
     sources = ["result", "input"] if contract and not from_input else ["result"]
+    # A polish that ends where it began after a discarded paper stage: the input is not a
+    # fixed point of the paper's method, nor of Eq. 45 (random domain 161: its polish stops
+    # at a held worst cell with its start best at p = 16); the NSF stage below is next.
+    discarded, handed_back = run is not None and not run.converged, False
     # Against an input whose cells are all within POLISH_HELD_GAIN of ideal (the boundary
     # layer's annular sectors: worst 0.9997 at 1e3 cells) only a result as near ideal holds
     # the contract. The polish of one further off did not get there (the boundary layer at
@@ -401,6 +405,8 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             # not a fixed point; the steps back below start from the rejected placement
             X.x.array[:], figures = rejected
             break
+        if handed_back := from_input and discarded and at_input():
+            break
         if not contract or not shortfalls(figures, before):
             return run, stages, figures
         if liftable(X, figures, before):
@@ -428,7 +434,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
                 X.x.array[:], figures = polished
             else:
                 sources.insert(1, "continued result")
-    if sliding is None:  # one cell type or a mixed field
+    if sliding is None and not handed_back:  # one cell type or a mixed field
         start, polished = time.perf_counter(), X.x.array.copy()
         figures, nodes, iterations = repair(X, x_input, orientation, before, meter, bcs,
                                             improve_stage, f"{prefix}repair_")
@@ -439,9 +445,11 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
         if kept:
             return run, stages, figures
         X.x.array[:] = polished
-    if isinstance(X, dolfinx.fem.Function) and X.function_space.mesh.topology.dim == 3:
+    if isinstance(X, dolfinx.fem.Function) and (
+            handed_back or X.function_space.mesh.topology.dim == 3):
         # In 3D the polish's w is not Eq. 45's density (in 2D its p = 1 stage is): minimise
-        # the contract's NSF itself from the input (ufl_smooth.winslow: the extruded plate)
+        # the contract's NSF itself from the input (ufl_smooth.winslow: the extruded plate);
+        # in 2D where the polish handed the input back
         start, polished = time.perf_counter(), X.x.array.copy()
         X.x.array[:] = x_input
         record = minimise_nsf(X, bcs, orientation, petsc_options_prefix=f"{prefix}nsf_")
