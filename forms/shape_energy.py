@@ -194,6 +194,53 @@ def hessian_in_shape_jacobian(H, X, cellname: str, degree: int, interior: bool =
     return H[i, j, k, m] * dF_u[k, m] * dF_v[i, j] * weight * dx
 
 
+# Orthonormal bases of the +1 and -1 eigenspaces of d^2 det F / dF^2 in 2D (it maps G to cof G).
+_PLUS = (((2**-0.5, 0.0), (0.0, 2**-0.5)), ((0.0, 2**-0.5), (-(2**-0.5), 0.0)))
+_MINUS = (((2**-0.5, 0.0), (0.0, -(2**-0.5))), ((0.0, 2**-0.5), (2**-0.5, 0.0)))
+
+
+def projected_hessian(H, F, on=1.0):
+    """H = d^2 f / dF^2 of a 2D density f(|F|^2, det F), its negative eigenvalues removed.
+
+    Such an H is 2 f_1 I + f_2 d^2 det + terms in span{F, cof F}, so span{a, b} with
+    a ~ F + cof F in the +1 eigenspace of d^2 det and b ~ F - cof F in the -1 one, and the
+    complements c, d of a and b in those spaces, are invariant: H is a 2 x 2 block B on
+    (a, b) and two eigenvalues on c and d. The projection subtracts the negative parts, in
+    closed form (Teran et al. 2005). ``on``: 1 projects, 0 gives H itself (a Constant).
+    """
+    cof = ufl.as_matrix([[F[1, 1], -F[1, 0]], [-F[0, 1], F[0, 0]]])
+    size = ufl.sqrt(ufl.inner(F, F))
+
+    def unit(v, fallback):  # v = 0: H is a multiple of the identity there, any unit will do
+        norm = ufl.sqrt(ufl.inner(v, v))
+        return ufl.conditional(ufl.gt(norm, 1e-14 * size), v / norm, ufl.as_matrix(fallback))
+
+    i, j, k, m = ufl.indices(4)
+
+    def quadratic(u, w):  # u : H : w
+        return H[i, j, k, m] * u[i, j] * w[k, m]
+
+    def outer(u, w):
+        return ufl.as_tensor(u[i, j] * w[k, m], (i, j, k, m))
+
+    a, b = unit(F + cof, _PLUS[0]), unit(F - cof, _MINUS[0])
+    plus, minus = ([ufl.as_matrix(e) for e in space] for space in (_PLUS, _MINUS))
+    haa, hab, hbb = quadratic(a, a), quadratic(a, b), quadratic(b, b)
+    hcc = sum(quadratic(e, e) for e in plus) - haa  # the trace on a space less a's part
+    hdd = sum(quadratic(e, e) for e in minus) - hbb
+    mean, radius = (haa + hbb) / 2, ufl.sqrt(((haa - hbb) / 2) ** 2 + hab**2)
+    low, high = ufl.min_value(mean - radius, 0.0), ufl.min_value(mean + radius, 0.0)
+    # B's negative part: (low + high) / 2 I + g (B - mean I), g the divided difference
+    g = ufl.conditional(ufl.gt(radius, 0.0), (high - low) / (2 * ufl.max_value(radius, 1e-300)),
+                        0.0)
+    aa, bb = outer(a, a), outer(b, b)
+    negative = (ufl.min_value(hcc, 0.0) * (sum(outer(e, e) for e in plus) - aa)
+                + ufl.min_value(hdd, 0.0) * (sum(outer(e, e) for e in minus) - bb)
+                + (low + high) / 2 * (aa + bb)
+                + g * ((haa - mean) * aa + hab * (outer(a, b) + outer(b, a)) + (hbb - mean) * bb))
+    return H - on * negative
+
+
 def polish_energy(X, orientation, p, cellname: str, degree: int, interior: bool = False,
                   stretch=None):
     """Sum over cells of the reference integral of :func:`polish_density`.

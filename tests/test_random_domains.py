@@ -15,7 +15,7 @@ import ufl_smooth
 from ufl_smooth import random_domains
 from ufl_smooth.cli import main
 from ufl_smooth.contract import improved
-from ufl_smooth.coordinates import boundary_condition, coordinate_function, held_dofs
+from ufl_smooth.coordinates import boundary_condition, coordinate_function, held_nodes
 from ufl_smooth.io import read_mesh
 from ufl_smooth.orientation import mesh_orientation
 from ufl_smooth.quality import held_inversions, inverted_cells
@@ -87,7 +87,7 @@ def test_a_corner_the_boundary_holds_inverted_is_reported_at_once(folder):
     mesh = _mesh(25, folder)
     X = coordinate_function(mesh)
     orientation = mesh_orientation(X)
-    held = held_dofs(X, [boundary_condition(X)]).reshape(-1, 2).any(axis=1)
+    held = held_nodes(X, [boundary_condition(X)])
     fixed = held_inversions(X, held, orientation)
     assert MPI.COMM_WORLD.allreduce(len(fixed)) == 1
     assert set(fixed) <= set(inverted_cells(X, orientation))
@@ -114,7 +114,7 @@ def test_a_fold_of_interior_nodes_is_not_held(folder):
     """The corpus's folds move interior nodes only: no inverted corner is held there."""
     X = coordinate_function(_mesh(8, folder))
     orientation = mesh_orientation(X)
-    held = held_dofs(X, [boundary_condition(X)]).reshape(-1, 2).any(axis=1)
+    held = held_nodes(X, [boundary_condition(X)])
     assert MPI.COMM_WORLD.allreduce(len(inverted_cells(X, orientation))) == 4
     assert MPI.COMM_WORLD.allreduce(len(held_inversions(X, held, orientation))) == 0
 

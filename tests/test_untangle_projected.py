@@ -11,7 +11,7 @@ from test_untangle import orientation_function, setup
 from ufl_smooth.forms import shape_energy
 
 from ufl_smooth import gallery
-from ufl_smooth.projected_newton import ProjectedHessian, _project_isotropic
+from ufl_smooth.projected_newton import ProjectedHessian
 from ufl_smooth.quality import count_inverted
 from ufl_smooth.untangle import untangle
 
@@ -66,6 +66,21 @@ def test_the_hessian_through_the_shape_jacobian_is_ufls(case):
     assert np.abs(A - B).max() <= 1e-11 * np.abs(A).max()
 
 
+def tensors(projection: ProjectedHessian, H) -> tuple[np.ndarray, np.ndarray]:
+    """The exact and the projected tensors at every point of every owned cell, (c, q, m, m)."""
+    mesh, m = projection.mesh, projection.size
+    cells = np.arange(mesh.topology.index_map(mesh.topology.dim).size_local, dtype=np.int32)
+    exact = dolfinx.fem.Expression(H, projection.points).eval(mesh, cells)
+    if m == 4:  # 2D: the form's own UFL projection
+        projected = dolfinx.fem.Expression(projection.tensor, projection.points).eval(mesh,
+                                                                                    cells)
+    else:
+        projection.update()
+        dofs = projection.tensor.function_space.dofmap.list[cells]
+        projected = projection.tensor.x.array.reshape(-1, m * m)[dofs]
+    return tuple(array.reshape(len(cells), -1, m, m) for array in (exact, projected))
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("case", list(MESHES))
 def test_the_projection_keeps_the_positive_part(case):
@@ -73,12 +88,7 @@ def test_the_projection_keeps_the_positive_part(case):
     that is positive semi-definite, and differs from it by its negative eigenvalues only."""
     X, H, _, cellname, degree = parts(MESHES[case]())
     projection = ProjectedHessian(X, *H, cellname, degree, False)
-    projection.update()
-    m = projection.size
-    exact = projection.expression.eval(projection.mesh, projection.cells).reshape(
-        len(projection.cells), -1, m, m)
-    dofs = projection.values.function_space.dofmap.list
-    projected = projection.values.x.array.reshape(-1, m, m)[dofs]
+    exact, projected = tensors(projection, H[0])
     scale = np.abs(exact).max()
     eigenvalues = np.linalg.eigvalsh(0.5 * (exact + exact.transpose(0, 1, 3, 2)))
     assert np.linalg.eigvalsh(projected).min() >= -1e-12 * scale
@@ -93,13 +103,29 @@ def test_the_projection_keeps_the_positive_part(case):
     assert np.abs(projected - lapack).max() <= 1e-12 * scale
 
 
-def test_the_closed_form_needs_the_isotropic_structure():
-    """A tensor that is not a Hessian of f(|F|^2, det F) is left to LAPACK, not projected."""
-    rng = np.random.default_rng(0)
-    A = rng.standard_normal((5, 4, 4))
-    H = A + A.transpose(0, 2, 1)
-    projected, structured = _project_isotropic(H.copy(), rng.standard_normal((5, 4)))
-    assert not structured.any() and np.array_equal(projected, H)
+@pytest.mark.mpi
+@pytest.mark.parametrize("p", [1.0, 16.0])
+def test_the_closed_form_projects_the_polish_at_ideal_and_stretched_cells(p):
+    """The polish's Hessian at ideal cells (F - cof F = 0: the closed form's fallback basis)
+    and at stretched ones, against LAPACK's projection; unprojected it is the exact tensor."""
+    mesh = gallery.perturbed_square(4, "quadrilateral", amplitude=0.0)
+    X, _, orientation = setup(mesh)
+    x = X.x.array.reshape(-1, 2)
+    x[:, 1] *= np.where(x[:, 0] > 0.5, 1.0, 3.0)  # the cells left of x = 1/2 stretched 3:1
+    o = orientation_function(mesh, orientation)
+    q = dolfinx.fem.Constant(mesh, p)
+    H = shape_energy.polish_density_hessian(X, o, q, "quadrilateral")
+    F = shape_energy.shape_jacobian(X, o, "quadrilateral")[0]
+    projection = ProjectedHessian(X, H, F, "quadrilateral", 1, False)
+    exact, projected = tensors(projection, H)
+    values, vectors = np.linalg.eigh(exact)
+    lapack = np.einsum("cpik,cpk,cpjk->cpij", vectors, np.maximum(values, 0.0), vectors)
+    scale = np.abs(exact).max()
+    assert values.min() < -1e-3 * scale  # the stretched cells' tensors are indefinite
+    assert np.all(np.isfinite(projected))
+    assert np.abs(projected - lapack).max() <= 1e-12 * scale
+    projection.project = False
+    assert np.abs(tensors(projection, H)[1] - exact).max() <= 1e-14 * scale
 
 
 @pytest.mark.mpi

@@ -94,3 +94,8 @@ def held_dofs(X: dolfinx.fem.Function, bcs: list) -> np.ndarray:
     for bc in bcs:
         held[bc.dof_indices()[0]] = True
     return held
+
+
+def held_nodes(X: dolfinx.fem.Function, bcs: list) -> np.ndarray:
+    """A flag per node of X (owned and ghost): one of its components held by ``bcs``."""
+    return held_dofs(X, bcs).reshape(-1, X.function_space.dofmap.bs).any(axis=1)

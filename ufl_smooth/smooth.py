@@ -41,6 +41,7 @@ from ufl_smooth.coordinates import (
     check_mesh,
     coordinate_function,
     held_dofs,
+    held_nodes,
     mesh_with_coordinates,
     planar_mesh,
 )
@@ -272,7 +273,7 @@ def held_inversion_note(X, bcs: list, orientation: np.ndarray) -> str | None:
     """
     if not isinstance(X, dolfinx.fem.Function):
         return None
-    held = held_dofs(X, bcs).reshape(-1, X.function_space.dofmap.bs).any(axis=1)
+    held = held_nodes(X, bcs)
     cells, comm = held_inversions(X, held, orientation), X.function_space.mesh.comm
     if not (count := comm.allreduce(len(cells))):
         return None
@@ -411,7 +412,7 @@ def _robust(X, bcs, orientation, meter, before: MeshQuality, x_input, contract: 
             return run, stages, figures
         if liftable(X, figures, before):
             start, polished = time.perf_counter(), X.x.array.copy()
-            held = held_dofs(X, bcs).reshape(-1, X.function_space.dofmap.bs).any(axis=1)
+            held = held_nodes(X, bcs)
             moved = lift(X, orientation, before, held)
             lifted = meter()
             kept = not shortfalls(lifted, before) and improved(lifted, before)
