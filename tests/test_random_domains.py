@@ -12,7 +12,7 @@ import pytest
 from mpi4py import MPI
 
 import ufl_smooth
-from ufl_smooth import random_domains
+from ufl_smooth import corpus, random_domains
 from ufl_smooth.cli import main
 from ufl_smooth.contract import improved
 from ufl_smooth.coordinates import boundary_condition, coordinate_function, held_nodes
@@ -170,3 +170,60 @@ def test_a_polish_that_ends_at_its_start_is_not_a_fixed_point(folder):
     assert after.min_angle_deg >= before.min_angle_deg
     assert MPI.COMM_WORLD.allreduce(not np.allclose(result.mesh.geometry.x, x_input),
                                     op=MPI.LOR)
+
+
+def _bend_a_corner_edge(path: pathlib.Path, out: pathlib.Path) -> None:
+    """Write ``path`` to ``out`` with one cell's held corner inverted (gmsh, order 2).
+
+    The cell has two boundary edges from one vertex v; the mid node of one, (v, w), moves to
+    1.5 v - 0.5 w, which reverses that edge's tangent at v (-3 v + 4 m - w = 3 (v - w)).
+    """
+    import gmsh
+
+    gmsh.initialize()
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.open(str(path))
+        _, _, boundary = gmsh.model.mesh.getElements(1)
+        lines = {frozenset(line[:2]): line for line in np.reshape(boundary[0], (-1, 3))}
+        types, _, nodes = gmsh.model.mesh.getElements(2)
+        for kind, cells in zip(types, nodes, strict=True):
+            corners, size = {9: (3, 6), 10: (4, 9)}[kind]
+            for cell in np.reshape(cells, (-1, size))[:, :corners]:
+                held = [e for i in range(corners)
+                        if (e := frozenset((cell[i], cell[(i + 1) % corners]))) in lines]
+                pairs = [(a, b) for a in held for b in held if a != b and a & b]
+                if pairs:
+                    a, b = pairs[0]
+                    (v,), line = a & b, lines[a]
+                    w = line[1] if line[0] == v else line[0]
+                    x_v, x_w = (np.array(gmsh.model.mesh.getNode(int(t))[0]) for t in (v, w))
+                    gmsh.model.mesh.setNode(int(line[2]), list(1.5 * x_v - 0.5 * x_w), [])
+                    gmsh.write(str(out))
+                    return
+        raise AssertionError("no cell with two boundary edges")
+    finally:
+        gmsh.finalize()
+
+
+@pytest.mark.mpi
+def test_a_held_inverted_corner_of_a_mixed_mesh_is_reported_at_once(folder):
+    """Random domain 85 (clean mixed P2) with one corner cell's boundary edge bent back over
+    its corner: that corner's det J depends on held nodes alone. The untangling of the
+    mixed mesh ran 582 steps (51 s) before and failed with 2 cells inverted and no reason;
+    the held inversion is now found per part and said at once."""
+    comm = MPI.COMM_WORLD
+    path = random_domains.build(85, folder).path
+    out = folder / f"random-85-bent-{comm.size}.msh"
+    corpus._on_rank0(comm, _bend_a_corner_edge, path, out)
+    mesh = read_mesh(out).mesh
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = ufl_smooth.smooth(mesh)
+    assert not result.converged and result.inverted_cells_before == 1
+    assert [s["stage"] for s in result.stages] == ["untangle"]
+    assert any("1 cell, at " in str(w.message) and HELD_INVERSIONS in str(w.message)
+               for w in caught)
+    written = folder / f"out85-{comm.size}.msh"
+    assert main([str(out), "-o", str(written), "-q"]) == 2
+    assert not written.exists()

@@ -176,7 +176,9 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
             run, stages, after = _robust(
                 field, None, None, meter, before, x_input, contract, harmonic if use else None,
                 petsc_options_prefix, energies=energies, sliding=slide)
-            if before.inverted_cells and boundary_displacement is None and slide is None:
+            held = any("skipped" in s for s in stages if s["stage"] == "untangle")
+            if (before.inverted_cells and boundary_displacement is None and slide is None
+                    and not held):  # no start reaches an inversion the boundary holds
                 stages, after = _from_the_folds(field, meter, x_input, stages, after,
                                                 energies[:2], petsc_options_prefix)
         after = meter()  # and the parts hold the result

@@ -268,17 +268,22 @@ def _stage(name: str, start: float, record, X_quality: MeshQuality, **more) -> d
 def held_inversion_note(X, bcs: list, orientation: np.ndarray) -> str | None:
     """Cells inverted where the held nodes fix det J, and where (collective), or None.
 
-    No untangling can reach them (``quality.held_inversions``). A mixed mesh's field is not
-    checked (None).
+    No untangling can reach them (``quality.held_inversions``). A mixed mesh's field
+    (``bcs`` None) holds the whole mesh's boundary; each of its parts is checked.
     """
-    if not isinstance(X, dolfinx.fem.Function):
+    if isinstance(X, dolfinx.fem.Function):
+        parts, comm = [(X, held_nodes(X, bcs), orientation)], X.function_space.mesh.comm
+    else:
+        from ufl_smooth.mixed import node_indices
+
+        X.to_parts()
+        parts, comm = [(part, X.mesh.fixed[node_indices(part)], o)
+                       for part, o in zip(X.parts, X.orientations, strict=True)], X.comm
+    found = [(part, held_inversions(part, held, o)) for part, held, o in parts]
+    if not (count := comm.allreduce(sum(len(cells) for _, cells in found))):
         return None
-    held = held_nodes(X, bcs)
-    cells, comm = held_inversions(X, held, orientation), X.function_space.mesh.comm
-    if not (count := comm.allreduce(len(cells))):
-        return None
-    where = gather_points(comm, cell_centres(X, cells[:3]), 3)
-    places = ", ".join(_point(p, ".4g") for p in where)
+    centres = np.concatenate([cell_centres(part, cells[:3]) for part, cells in found])
+    places = ", ".join(_point(p, ".4g") for p in gather_points(comm, centres, 3))
     return f"{count} cell{'s' if count > 1 else ''}, at {places}, {HELD_INVERSIONS}"
 
 
