@@ -44,6 +44,24 @@ def _generated(path, dim, order=1):
         gmsh.write(str(path))
 
 
+def _one_quadrilateral_beside_triangles(path):
+    """A mixed mesh: one square cell beside a triangulated 2 x 1 rectangle."""
+    with gmsh_session() as gmsh:
+        gmsh.model.add("m")
+        square = gmsh.model.occ.addRectangle(0, 0, 0, 1, 1)
+        rest = gmsh.model.occ.addRectangle(1, 0, 0, 2, 1)
+        gmsh.model.occ.fragment([(2, square)], [(2, rest)])
+        gmsh.model.occ.synchronize()
+        for _, curve in gmsh.model.getBoundary([(2, square)], oriented=False):
+            gmsh.model.mesh.setTransfiniteCurve(curve, 2)
+        gmsh.model.mesh.setTransfiniteSurface(square)
+        gmsh.model.mesh.setRecombine(2, square)
+        gmsh.model.addPhysicalGroup(2, [square, rest], name="domain")
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 0.3)
+        gmsh.model.mesh.generate(2)
+        gmsh.write(str(path))
+
+
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
     name = str(tmp_path_factory.mktemp("reliability")) if MPI.COMM_WORLD.rank == 0 else None
@@ -52,6 +70,8 @@ def folder(tmp_path_factory):
     if MPI.COMM_WORLD.rank == 0:
         square = [[0, 0], [1, 0], [1, 1], [0, 1]]
         _discrete(folder / "nan.msh", [[0, 0], [1, 0], [1, 1], [np.nan, 1]], [1, 2, 3, 4], 3)
+        _discrete(folder / "one-cell.msh", square, [1, 2, 3, 4], 3)
+        _one_quadrilateral_beside_triangles(folder / "one-quadrilateral.msh")
         _discrete(folder / "inf.msh", [[0, 0], [1, 0], [np.inf, 1], [0, 1]], [1, 2, 3, 4], 3)
         _discrete(folder / "zero-area.msh", [[0, 0], [1, 0], [1, 0], [0, 1]], [1, 2, 3, 4], 3)
         _discrete(folder / "not-planar.msh", [[*p, z] for p, z in zip(square, [0, 0, 1, 0],
@@ -217,6 +237,25 @@ def test_bad_file_every_rank(folder, case, capsys):
     assert not out.exists()
     if MPI.COMM_WORLD.rank == 0:
         assert BAD_FILES[case][1] in capsys.readouterr().err
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize(("name", "cells"), [("one-cell", "cells"),
+                                             ("one-quadrilateral", "quadrilaterals")])
+def test_a_mesh_of_fewer_cells_than_ranks(folder, capsys, name, cells):
+    """One cell (of a mixed mesh's quadrilaterals): serially it is smoothed; on 2 ranks one
+    rank owns none, which every rank says at once (it raised on that rank alone, or hung)."""
+    comm = MPI.COMM_WORLD
+    out = folder / f"{name}-out{comm.size}.msh"
+    status = main([str(folder / f"{name}.msh"), "-o", str(out), "-q"])
+    comm.barrier()
+    if comm.size == 1:
+        assert status == 0 and out.exists()
+        out.unlink()
+        return
+    assert status == 1 and not out.exists()
+    if comm.rank == 0:
+        assert f"a rank has no {cells} of the mesh (1 on 2 ranks)" in capsys.readouterr().err
 
 
 @pytest.mark.serial

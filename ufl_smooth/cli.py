@@ -254,7 +254,7 @@ def run_smooth(argv: list[str]) -> int:
 
 def run_quality(argv: list[str]) -> int:
     """Print the quality of a mesh file: NSF, inverted cells, angles, scaled Jacobian."""
-    from ufl_smooth.coordinates import check_mesh, coordinate_function
+    from ufl_smooth.coordinates import check_mesh, check_partition, coordinate_function
     from ufl_smooth.io import read_mesh
     from ufl_smooth.orientation import mesh_orientation
     from ufl_smooth.quality import SmoothnessFunctional, inverted_locations, summary, worst_cells
@@ -274,6 +274,7 @@ def run_quality(argv: list[str]) -> int:
 
         return print_quality(args.input, mesh, args.worst)
     check_mesh(mesh)
+    check_partition(mesh)
     X = coordinate_function(mesh)
     orientation = mesh_orientation(X)
     figures = summary(X, orientation)

@@ -11,6 +11,7 @@ import numpy as np
 from mpi4py import MPI
 
 from ufl_smooth.meshes import with_planar_geometry
+from ufl_smooth.parallel import raise_if_any
 
 CELLS = {2: (basix.CellType.triangle, basix.CellType.quadrilateral),
          3: (basix.CellType.tetrahedron, basix.CellType.hexahedron)}
@@ -29,6 +30,17 @@ def check_mesh(mesh: dolfinx.mesh.Mesh) -> None:
         )
     if mesh.basix_cell() not in CELLS[mesh.topology.dim]:
         raise ValueError(f"unsupported cell type {mesh.basix_cell().name}")
+
+
+def check_partition(mesh: dolfinx.mesh.Mesh, what: str = "cells") -> None:
+    """Raise ValueError on every rank if a rank owns no cell of the mesh (collective).
+
+    ``what``: the cells' name in the message (a mixed mesh's part: its cell type's).
+    """
+    cells = mesh.topology.index_map(mesh.topology.dim)
+    raise_if_any(mesh.comm, None if cells.size_local else (
+        f"a rank has no {what} of the mesh ({cells.size_global} on {mesh.comm.size} ranks): "
+        "run on fewer ranks"))
 
 
 def coordinate_function(mesh: dolfinx.mesh.Mesh) -> dolfinx.fem.Function:

@@ -15,6 +15,7 @@ import time
 import basix
 import numpy as np
 
+from ufl_smooth.coordinates import check_partition
 from ufl_smooth.mixed import EdgeTags, MixedField, MixedMesh
 from ufl_smooth.mixed_energy import improve_mixed, like, untangle_mixed
 from ufl_smooth.mixed_folds import (
@@ -154,6 +155,8 @@ def smooth_mixed(mesh, *, method: str = "robust", boundary_displacement=None,
     harmonic["ghost"] = resolve_ghost(harmonic["ghost"])
     if boundary_displacement is not None and not callable(boundary_displacement):
         raise ValueError("boundary_displacement on a mixed mesh must be a callable u(x)")
+    for part in user.parts:
+        check_partition(part, f"{part.basix_cell().name}s")
     field = MixedField(user)
     try:
         for X in field.parts:

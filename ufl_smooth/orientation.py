@@ -21,7 +21,8 @@ def _global_vertices(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
     topology = mesh.topology
     tdim = topology.dim
     topology.create_connectivity(tdim, 0)
-    c2v = topology.connectivity(tdim, 0).array.reshape(num_cells_all(mesh), -1)
+    c2v = topology.connectivity(tdim, 0).array.reshape(num_cells_all(mesh),
+                                                      _entities(mesh, 0))
     return topology.index_map(0).local_to_global(c2v.ravel()).reshape(c2v.shape)
 
 
@@ -46,6 +47,11 @@ def _facet_directions(mesh: dolfinx.mesh.Mesh) -> np.ndarray:
     return counterclockwise_facets(mesh.basix_cell())[None, :] * np.sign(b - a)
 
 
+def _entities(mesh: dolfinx.mesh.Mesh, dim: int) -> int:
+    """Entities of dimension ``dim`` per cell (a rank may have no cells: no -1 in reshape)."""
+    return dolfinx.cpp.mesh.cell_num_entities(mesh.topology.cell_type, dim)
+
+
 def num_cells_all(mesh: dolfinx.mesh.Mesh) -> int:
     """Owned plus ghost cells on this rank."""
     index_map = mesh.topology.index_map(mesh.topology.dim)
@@ -62,7 +68,8 @@ def topological_parity(mesh: dolfinx.mesh.Mesh, neighbour: np.ndarray) -> np.nda
     num_owned = neighbour.shape[0]
     directions = _facet_directions(mesh)
     tdim = mesh.topology.dim
-    c2f = mesh.topology.connectivity(tdim, tdim - 1).array.reshape(num_cells_all(mesh), -1)
+    c2f = mesh.topology.connectivity(tdim, tdim - 1).array.reshape(num_cells_all(mesh),
+                                                                   _entities(mesh, tdim - 1))
     e, k = np.nonzero(neighbour >= 0)
     n = neighbour[e, k]
     k_other = np.argmax(c2f[n] == c2f[e, k][:, None], axis=1)

@@ -39,6 +39,7 @@ from ufl_smooth.coordinates import (
     boundary_condition,
     boundary_dofs,
     check_mesh,
+    check_partition,
     coordinate_function,
     held_dofs,
     held_nodes,
@@ -758,6 +759,7 @@ def smooth(
         resolve_target(target, mesh.basix_cell())  # refuse a bad name before any work
     X = coordinate_function(mesh)
     check_coordinates(X)
+    check_partition(mesh)
     orientation = mesh_orientation(X)
     meter = QualityMeter(X, orientation)
     before = meter()
