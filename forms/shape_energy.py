@@ -230,9 +230,9 @@ def projected_hessian(H, F, on=1.0):
     hdd = sum(quadratic(e, e) for e in minus) - hbb
     mean, radius = (haa + hbb) / 2, ufl.sqrt(((haa - hbb) / 2) ** 2 + hab**2)
     low, high = ufl.min_value(mean - radius, 0.0), ufl.min_value(mean + radius, 0.0)
-    # B's negative part: (low + high) / 2 I + g (B - mean I), g the divided difference
-    g = ufl.conditional(ufl.gt(radius, 0.0), (high - low) / (2 * ufl.max_value(radius, 1e-300)),
-                        0.0)
+    # B's negative part: (low + high) / 2 I + g (B - mean I), g the divided difference of
+    # min(., 0) (0 where the radius is: there high = low)
+    g = (high - low) / (2 * ufl.max_value(radius, 1e-300))
     aa, bb = outer(a, a), outer(b, b)
     negative = (ufl.min_value(hcc, 0.0) * (sum(outer(e, e) for e in plus) - aa)
                 + ufl.min_value(hdd, 0.0) * (sum(outer(e, e) for e in minus) - bb)
