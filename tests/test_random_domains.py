@@ -14,7 +14,7 @@ from mpi4py import MPI
 import ufl_smooth
 from ufl_smooth import corpus, random_domains
 from ufl_smooth.cli import main
-from ufl_smooth.contract import improved
+from ufl_smooth.contract import MeshQuality, improved
 from ufl_smooth.coordinates import boundary_condition, coordinate_function, held_nodes
 from ufl_smooth.io import read_mesh
 from ufl_smooth.orientation import mesh_orientation
@@ -30,6 +30,11 @@ def folder(tmp_path_factory):
 
 def _mesh(seed: int, folder):
     return read_mesh(random_domains.build(seed, folder).path).mesh
+
+
+def _figures(result) -> tuple[MeshQuality, MeshQuality]:
+    """The contract's figures of a run's input and result."""
+    return MeshQuality(**result.quality_before), MeshQuality(**result.quality_after)
 
 
 def test_a_seed_gives_one_mesh(folder):
@@ -67,8 +72,7 @@ def test_a_rejected_smoothing_does_not_end_at_the_input(folder):
     mesh = _mesh(0, folder)
     x_input = mesh.geometry.x.copy()
     result = ufl_smooth.smooth(mesh)
-    before, after = (ufl_smooth.contract.MeshQuality(**q)
-                     for q in (result.quality_before, result.quality_after))
+    before, after = _figures(result)
     stages = [s["stage"] for s in result.stages]
     assert result.converged and improved(after, before)
     assert after.nsf < before.nsf and after.min_angle_deg > before.min_angle_deg
@@ -128,8 +132,7 @@ def test_cells_put_back_leave_no_curved_cell_inverted(folder):
     better than it). Inverted cells count as worse (``lift.worse_cells``): more nodes go
     back, the polish with them held follows, and the result is better than the input."""
     result = ufl_smooth.smooth(_mesh(81, folder))
-    before, after = (ufl_smooth.contract.MeshQuality(**q)
-                     for q in (result.quality_before, result.quality_after))
+    before, after = _figures(result)
     repair = next(s for s in result.stages if s["stage"] == "put back the cells made worse")
     assert result.converged and improved(after, before) and after.nsf < before.nsf
     assert repair["converged"] and repair["iterations"] > 0 and repair["inverted_cells"] == 0
@@ -142,8 +145,7 @@ def test_a_held_worst_cell_does_not_skip_the_polish_of_the_input(folder):
     (``smooth.WORST_HELD``) handed back the input as a success; where no stage moved the
     input, the polish runs and lowers the NSF, the held figures kept."""
     result = ufl_smooth.smooth(_mesh(123, folder))
-    before, after = (ufl_smooth.contract.MeshQuality(**q)
-                     for q in (result.quality_before, result.quality_after))
+    before, after = _figures(result)
     polish = next(s for s in result.stages if s["stage"] == "polish from the result")
     assert "skipped" not in polish and polish["iterations"] > 0
     assert result.converged and improved(after, before) and after.nsf < before.nsf
@@ -159,8 +161,7 @@ def test_a_polish_that_ends_at_its_start_is_not_a_fixed_point(folder):
     mesh = _mesh(161, folder)
     x_input = mesh.geometry.x.copy()
     result = ufl_smooth.smooth(mesh)
-    before, after = (ufl_smooth.contract.MeshQuality(**q)
-                     for q in (result.quality_before, result.quality_after))
+    before, after = _figures(result)
     stages = {s["stage"]: s for s in result.stages}
     assert not stages["paper"]["kept"]
     assert stages["polish from the result"]["nsf"] == before.nsf
