@@ -185,7 +185,7 @@ def hessian_in_shape_jacobian(H, X, cellname: str, degree: int, interior: bool =
     by point it is the projected Newton matrix. ``stretch``: the ideal box of H's F
     (:func:`shape_jacobian`).
     """
-    V = X.function_space
+    V = X.ufl_function_space()
     u, v = ufl.TrialFunction(V), ufl.TestFunction(V)
     dF_u, _ = shape_jacobian(u, 1.0, cellname, stretch)
     dF_v, _ = shape_jacobian(v, 1.0, cellname, stretch)
@@ -289,6 +289,10 @@ untangling_hessian = ufl.derivative(untangling_residual, X, _dX)
 polish = polish_energy(X, orientation, p, _cell, 1)
 polish_residual = ufl.derivative(polish, X, _w)
 polish_hessian = ufl.derivative(polish_residual, X, _dX)
+# the projected Newton matrix of the polish (``ufl_smooth.projected_newton``)
+polish_projected_hessian = hessian_in_shape_jacobian(
+    projected_hessian(polish_density_hessian(X, orientation, p, _cell),
+                      shape_jacobian(X, orientation, _cell)[0]), X, _cell, 1)
 
 forms = [untangling, untangling_residual, untangling_hessian,
-         polish, polish_residual, polish_hessian]
+         polish, polish_residual, polish_hessian, polish_projected_hessian]
