@@ -53,7 +53,8 @@ class ProjectedHessian:
         self.size = shape[0] * shape[1]  # the tensor as a (size x size) matrix
         rule = quadrature_rule(cellname, degree, interior)
         self.points = rule["quadrature_points"]
-        if self.size == 4:  # in the form itself, in closed form
+        self.in_form = self.size == 4  # 2D: the closed form is in the form itself
+        if self.in_form:
             self._on = dolfinx.fem.Constant(mesh, 1.0)
             self.tensor = projected_hessian(hessian, F, self._on)
         else:
@@ -76,7 +77,7 @@ class ProjectedHessian:
     @project.setter
     def project(self, value: bool) -> None:
         self._project = bool(value)
-        if self.size == 4:
+        if self.in_form:
             self._on.value = float(self._project)
 
     def update(self) -> None:
@@ -84,7 +85,7 @@ class ProjectedHessian:
 
         In 2D there is nothing to do: the form evaluates the projection where it assembles.
         """
-        if self.size == 4:
+        if self.in_form:
             return
         m = self.size
         H = self.expression.eval(self.mesh, self.cells).reshape(-1, m, m)

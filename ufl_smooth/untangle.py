@@ -1072,7 +1072,13 @@ def _untangle(system, *, max_solves: int, max_it: int, theta: float, linear_solv
 
 
 def _project_before_assembly(snes: PETSc.SNES, system, projections: list) -> None:
-    """Make the SNES's Jacobian callback evaluate and project the Hessians in F first."""
+    """Make the SNES's Jacobian callback evaluate and project the Hessians in F first.
+
+    Not where every projection is in its form (2D): the callback is left as it is.
+    """
+    projections = [projection for projection in projections if not projection.in_form]
+    if not projections:
+        return
     A, P, (assemble, args, kargs) = snes.getJacobian()
 
     def jacobian(snes: PETSc.SNES, x: PETSc.Vec, A: PETSc.Mat, P: PETSc.Mat) -> None:
